@@ -1,0 +1,263 @@
+"""The project's own dataset format (SPEC §2, format 1): reader and atomic writer.
+
+Layout:
+  ROOT/dataset.json          {"format": "selfsup_jax.folder", "version": 1, "name", "metadata",
+                              "experiences": [{"name", "path", "metadata"}, ...]}  (temporal order)
+  ROOT/<exp>/calib.json      StereoCalibration.to_dict()
+  ROOT/<exp>/left/000000.png, right/000000.png, ...
+  ROOT/<exp>/times.txt       one timestamp (s) per frame
+  ROOT/<exp>/vo.txt          optional, N-1 lines: T_{k+1,k} as a 3x4 row-major matrix
+  ROOT/<exp>/poses_gt.txt    optional, N lines: T_world_cam as a 3x4 row-major matrix (KITTI style)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import pathlib
+import shutil
+import tempfile
+from collections.abc import Iterator, Mapping
+from typing import Any
+
+import numpy as np
+
+from selfsup_jax.data.calibration import CalibrationError, StereoCalibration
+from selfsup_jax.data.experience import DataError, Dataset, Experience, write_image
+
+FORMAT_NAME = "selfsup_jax.folder"
+FORMAT_VERSION = 1
+
+
+def read_poses_txt(path: str | pathlib.Path, delimiter: str | None = None) -> np.ndarray:
+    """Reads one 3x4 row-major matrix per line into (N, 4, 4) float64."""
+    path = pathlib.Path(path)
+    try:
+        rows = np.loadtxt(path, delimiter=delimiter, ndmin=2, dtype=np.float64)
+    except (OSError, ValueError) as e:
+        raise DataError(f"{path}: cannot read 3x4 pose rows ({e})") from None
+    if rows.shape[1] != 12:
+        raise DataError(f"{path}: expected 12 numbers per line, got {rows.shape[1]}")
+    if not np.all(np.isfinite(rows)):
+        raise DataError(f"{path}: contains non-finite values")
+    poses = np.tile(np.eye(4), (rows.shape[0], 1, 1))
+    poses[:, :3, :] = rows.reshape(-1, 3, 4)
+    return poses
+
+
+def format_poses_txt(poses: np.ndarray) -> str:
+    poses = np.asarray(poses, dtype=np.float64)
+    return "".join(" ".join(f"{x:.9g}" for x in T[:3, :].ravel()) + "\n" for T in poses)
+
+
+def _read_json(path: pathlib.Path) -> Any:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise DataError(f"{path}: file not found") from None
+    except json.JSONDecodeError as e:
+        raise DataError(f"{path}: not valid JSON ({e})") from None
+
+
+def read_experience(path: str | pathlib.Path, name: str | None = None,
+                    metadata: Mapping[str, Any] | None = None) -> Experience:
+    """Reads one experience folder; images stay on disk."""
+    path = pathlib.Path(path)
+    if not path.is_dir():
+        raise DataError(f"{path}: experience folder not found")
+    name = name or path.name
+    try:
+        calibration = StereoCalibration.load(path / "calib.json")
+    except CalibrationError as e:
+        raise DataError(str(e)) from None
+    times_file = path / "times.txt"
+    if not times_file.is_file():
+        raise DataError(f"{times_file}: file not found")
+    try:
+        times = np.loadtxt(times_file, ndmin=1, dtype=np.float64)
+    except ValueError as e:
+        raise DataError(f"{times_file}: cannot parse timestamps ({e})") from None
+    if times.size == 0:
+        raise DataError(f"{path}: experience '{name}' is empty (no timestamps in {times_file})")
+    n = times.shape[0]
+    left = [path / "left" / f"{k:06d}.png" for k in range(n)]
+    right = [path / "right" / f"{k:06d}.png" for k in range(n)]
+    for side, files in (("left", left), ("right", right)):
+        found = len(list((path / side).glob("*.png"))) if (path / side).is_dir() else 0
+        if found != n:
+            raise DataError(f"{path / side}: {found} images but {times_file} lists {n} frames")
+    vo = None
+    if (path / "vo.txt").is_file():
+        vo = read_poses_txt(path / "vo.txt")
+        if vo.shape[0] != n - 1:
+            raise DataError(f"{path / 'vo.txt'}: {vo.shape[0]} rows, expected {n - 1}")
+    gt_file = path / "poses_gt.txt"
+    loader = (lambda: read_poses_txt(gt_file)) if gt_file.is_file() else None
+    return Experience(
+        name=name, calibration=calibration, left_paths=left, right_paths=right,
+        timestamps=times, vo=vo, metadata=metadata or {}, ground_truth_loader=loader,
+    )
+
+
+def read_folder(root: str | pathlib.Path) -> Dataset:
+    """Reads a dataset in the folder format."""
+    root = pathlib.Path(root)
+    index_file = root / "dataset.json"
+    index = _read_json(index_file)
+    if not isinstance(index, dict) or index.get("format") != FORMAT_NAME:
+        raise DataError(f"{index_file}: field 'format' must be '{FORMAT_NAME}'")
+    entries = index.get("experiences")
+    if not isinstance(entries, list) or not entries:
+        raise DataError(f"{index_file}: field 'experiences' must be a non-empty list")
+    experiences = []
+    for i, entry in enumerate(entries):
+        if not isinstance(entry, dict) or "name" not in entry:
+            raise DataError(f"{index_file}: experiences[{i}] needs a 'name'")
+        folder = root / entry.get("path", entry["name"])
+        if not folder.is_dir():
+            raise DataError(
+                f"{index_file}: experiences[{i}] ('{entry['name']}') names missing folder {folder}"
+            )
+        experiences.append(read_experience(folder, entry["name"], entry.get("metadata", {})))
+    return Dataset(tuple(experiences), name=index.get("name", root.name), root=root,
+                   metadata=index.get("metadata", {}))
+
+
+def _atomic_write_text(path: pathlib.Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+class ExperienceWriter:
+    """Streams the frames of one experience to disk; created by `DatasetWriter.experience`."""
+
+    def __init__(self, folder: pathlib.Path, name: str, calibration: StereoCalibration):
+        self.folder, self.name, self.calibration = folder, name, calibration
+        (folder / "left").mkdir(parents=True)
+        (folder / "right").mkdir()
+        self._times: list[float] = []
+        self._poses: list[np.ndarray | None] = []
+        self._vo: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self._times)
+
+    def add_frame(self, left: np.ndarray, right: np.ndarray, timestamp: float,
+                  T_world_cam: np.ndarray | None = None) -> None:
+        """Appends one rectified stereo frame ((H, W, 3) uint8 each) and, optionally, its true pose."""
+        expected = (self.calibration.height, self.calibration.width, 3)
+        for side, image in (("left", left), ("right", right)):
+            if np.shape(image) != expected:
+                raise DataError(
+                    f"experience '{self.name}' frame {len(self)}: {side} image has shape "
+                    f"{np.shape(image)}, the calibration needs {expected}"
+                )
+        k = len(self)
+        write_image(self.folder / "left" / f"{k:06d}.png", left)
+        write_image(self.folder / "right" / f"{k:06d}.png", right)
+        self._times.append(float(timestamp))
+        self._poses.append(None if T_world_cam is None else np.asarray(T_world_cam, np.float64))
+
+    def set_vo(self, vo: np.ndarray) -> None:
+        """(N-1, 4, 4) odometry, vo[k] = T_{k+1,k}; checked against the frame count on close."""
+        self._vo = np.asarray(vo, dtype=np.float64)
+
+    def _close(self) -> None:
+        n = len(self)
+        if n == 0:
+            raise DataError(f"experience '{self.name}': no frames were written")
+        (self.folder / "calib.json").write_text(json.dumps(self.calibration.to_dict(), indent=1))
+        (self.folder / "times.txt").write_text("".join(f"{t:.9f}\n" for t in self._times))
+        has_pose = [p is not None for p in self._poses]
+        if all(has_pose):
+            (self.folder / "poses_gt.txt").write_text(format_poses_txt(np.stack(self._poses)))
+        elif any(has_pose):
+            raise DataError(f"experience '{self.name}': ground truth given for some frames only")
+        if self._vo is not None:
+            if self._vo.shape != (n - 1, 4, 4):
+                raise DataError(f"experience '{self.name}': vo has shape {self._vo.shape}, "
+                                f"expected ({n - 1}, 4, 4)")
+            (self.folder / "vo.txt").write_text(format_poses_txt(self._vo))
+
+
+class DatasetWriter:
+    """Writes a folder-format dataset atomically.
+
+    Everything goes to a hidden temporary folder next to `root`, renamed into place only when the
+    `with` block finishes without error; an error leaves no trace. An existing `root` is refused
+    unless `overwrite=True`.
+
+        with DatasetWriter(out, name="world") as writer:
+            with writer.experience("exp_000", calibration, {"hour": 6.0}) as ew:
+                ew.add_frame(left, right, t, T_world_cam)
+    """
+
+    def __init__(self, root: str | pathlib.Path, name: str | None = None,
+                 metadata: Mapping[str, Any] | None = None, overwrite: bool = False):
+        self.root = pathlib.Path(root)
+        self.name = name or self.root.name
+        self.metadata = dict(metadata or {})
+        self.overwrite = overwrite
+        self._entries: list[dict[str, Any]] = []
+        self._tmp: pathlib.Path | None = None
+
+    def __enter__(self) -> "DatasetWriter":
+        if self.root.exists() and not self.overwrite:
+            raise FileExistsError(f"{self.root}: already exists (pass overwrite=True to replace it)")
+        self.root.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{self.root.name}.", dir=self.root.parent))
+        return self
+
+    @contextlib.contextmanager
+    def experience(self, name: str, calibration: StereoCalibration,
+                   metadata: Mapping[str, Any] | None = None) -> Iterator[ExperienceWriter]:
+        if self._tmp is None:
+            raise RuntimeError("DatasetWriter.experience() must be used inside `with DatasetWriter(...)`")
+        if any(e["name"] == name for e in self._entries):
+            raise DataError(f"dataset '{self.name}': experience '{name}' written twice")
+        writer = ExperienceWriter(self._tmp / name, name, calibration)
+        yield writer
+        writer._close()
+        self._entries.append({"name": name, "path": name, "metadata": dict(metadata or {})})
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        assert self._tmp is not None
+        try:
+            if exc_type is None:
+                if not self._entries:
+                    raise DataError(f"dataset '{self.name}': no experiences were written")
+                index = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "name": self.name,
+                         "metadata": self.metadata, "experiences": self._entries}
+                _atomic_write_text(self._tmp / "dataset.json", json.dumps(index, indent=1))
+                if self.root.exists():
+                    old = self.root.with_name(f".{self.root.name}.old")
+                    shutil.rmtree(old, ignore_errors=True)
+                    os.replace(self.root, old)
+                    os.replace(self._tmp, self.root)
+                    shutil.rmtree(old)
+                else:
+                    os.replace(self._tmp, self.root)
+        finally:
+            if self._tmp.exists():
+                shutil.rmtree(self._tmp)
+            self._tmp = None
+
+
+def write_dataset(dataset: Dataset, root: str | pathlib.Path, overwrite: bool = False,
+                  include_ground_truth: bool = True) -> pathlib.Path:
+    """Copies any `Dataset` (rectified frames, odometry, optional ground truth) into the folder format."""
+    with DatasetWriter(root, dataset.name, dataset.metadata, overwrite=overwrite) as writer:
+        for experience in dataset:
+            poses = (experience.ground_truth()
+                     if include_ground_truth and experience.has_ground_truth else None)
+            with writer.experience(experience.name, experience.calibration,
+                                   experience.metadata) as ew:
+                for k in range(len(experience)):
+                    left, right = experience.stereo(k)
+                    ew.add_frame(left, right, experience.timestamps[k],
+                                 None if poses is None else poses[k])
+                if experience.vo is not None:
+                    ew.set_vo(experience.vo)
+    return pathlib.Path(root)
