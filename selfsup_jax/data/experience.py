@@ -41,6 +41,25 @@ def read_image(path: str | pathlib.Path) -> np.ndarray:
     return np.ascontiguousarray(image[:, :, ::-1])
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def image_size(path: str | pathlib.Path) -> tuple[int, int]:
+    """(width, height) of an image file; PNG sizes come from the header without decoding pixels."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: image file not found")
+    with open(path, "rb") as f:
+        head = f.read(24)
+    if head[:8] == _PNG_SIGNATURE and head[12:16] == b"IHDR":
+        width, height = int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+        if width > 0 and height > 0:
+            return width, height
+        raise DataError(f"{path}: PNG header gives an empty image ({width}x{height})")
+    image = read_image(path)
+    return image.shape[1], image.shape[0]
+
+
 def write_image(path: str | pathlib.Path, image: np.ndarray) -> None:
     """Writes an (H, W, 3) uint8 RGB image (PNG by extension)."""
     image = np.asarray(image)
@@ -123,7 +142,10 @@ class Experience:
                 f"left image {self.left_paths[k]} ({left.shape[1]}x{left.shape[0]})"
             )
         if self.transform is not None:
-            left, right = self.transform(left, right)
+            try:
+                left, right = self.transform(left, right)
+            except DataError as e:
+                raise DataError(f"{self.left_paths[k]}: {e}") from None
         expected = self.calibration.image_shape
         if left.shape[:2] != expected:
             raise DataError(
@@ -155,7 +177,10 @@ class Experience:
         return self.ground_truth_loader is not None
 
     def ground_truth(self) -> np.ndarray:
-        """(N, 4, 4) float64 T_world_cam of every frame. For evaluation and reports only."""
+        """(N, 4, 4) float64 T_world_cam of every frame. For evaluation and reports only.
+
+        A frame whose pose the source does not know is an all-NaN matrix.
+        """
         if self.ground_truth_loader is None:
             raise DataError(f"experience '{self.name}': has no ground-truth poses")
         poses = np.asarray(self.ground_truth_loader(), dtype=np.float64)

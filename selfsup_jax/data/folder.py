@@ -7,7 +7,8 @@ Layout:
   ROOT/<exp>/left/000000.png, right/000000.png, ...
   ROOT/<exp>/times.txt       one timestamp (s) per frame
   ROOT/<exp>/vo.txt          optional, N-1 lines: T_{k+1,k} as a 3x4 row-major matrix
-  ROOT/<exp>/poses_gt.txt    optional, N lines: T_world_cam as a 3x4 row-major matrix (KITTI style)
+  ROOT/<exp>/poses_gt.txt    optional, N lines: T_world_cam as a 3x4 row-major matrix (KITTI style);
+                             a line of twelve `nan` marks a frame whose pose is unknown
 """
 
 from __future__ import annotations
@@ -30,19 +31,31 @@ FORMAT_NAME = "selfsup_jax.folder"
 FORMAT_VERSION = 1
 
 
-def read_poses_txt(path: str | pathlib.Path, delimiter: str | None = None) -> np.ndarray:
-    """Reads one 3x4 row-major matrix per line into (N, 4, 4) float64."""
+def read_poses_txt(path: str | pathlib.Path, delimiter: str | None = None,
+                   allow_unknown: bool = False) -> np.ndarray:
+    """Reads one 3x4 row-major matrix per line into (N, 4, 4) float64.
+
+    With `allow_unknown`, a line of twelve NaNs stands for a frame whose pose is unknown and gives an
+    all-NaN matrix; any other non-finite value is an error.
+    """
     path = pathlib.Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: file not found")
+    if not path.read_text().strip():
+        return np.zeros((0, 4, 4))
     try:
         rows = np.loadtxt(path, delimiter=delimiter, ndmin=2, dtype=np.float64)
     except (OSError, ValueError) as e:
         raise DataError(f"{path}: cannot read 3x4 pose rows ({e})") from None
     if rows.shape[1] != 12:
         raise DataError(f"{path}: expected 12 numbers per line, got {rows.shape[1]}")
-    if not np.all(np.isfinite(rows)):
-        raise DataError(f"{path}: contains non-finite values")
+    unknown = np.all(np.isnan(rows), axis=1) if allow_unknown else np.zeros(len(rows), bool)
+    bad = ~np.all(np.isfinite(rows), axis=1) & ~unknown
+    if np.any(bad):
+        raise DataError(f"{path}: line {int(np.argmax(bad)) + 1} contains non-finite values")
     poses = np.tile(np.eye(4), (rows.shape[0], 1, 1))
     poses[:, :3, :] = rows.reshape(-1, 3, 4)
+    poses[unknown] = np.nan
     return poses
 
 
@@ -74,26 +87,33 @@ def read_experience(path: str | pathlib.Path, name: str | None = None,
     times_file = path / "times.txt"
     if not times_file.is_file():
         raise DataError(f"{times_file}: file not found")
+    text = times_file.read_text()
     try:
-        times = np.loadtxt(times_file, ndmin=1, dtype=np.float64)
+        times = np.array([float(x) for x in text.split()], dtype=np.float64)
     except ValueError as e:
         raise DataError(f"{times_file}: cannot parse timestamps ({e})") from None
     if times.size == 0:
         raise DataError(f"{path}: experience '{name}' is empty (no timestamps in {times_file})")
     n = times.shape[0]
-    left = [path / "left" / f"{k:06d}.png" for k in range(n)]
-    right = [path / "right" / f"{k:06d}.png" for k in range(n)]
-    for side, files in (("left", left), ("right", right)):
-        found = len(list((path / side).glob("*.png"))) if (path / side).is_dir() else 0
-        if found != n:
-            raise DataError(f"{path / side}: {found} images but {times_file} lists {n} frames")
+    names = [f"{k:06d}.png" for k in range(n)]
+    for side in ("left", "right"):
+        folder = path / side
+        found = {p.name for p in folder.glob("*.png")} if folder.is_dir() else set()
+        if not found:
+            raise DataError(f"{folder}: no images (experience '{name}' is empty)")
+        missing = [f for f in names if f not in found]
+        if missing or len(found) != n:
+            detail = f"missing {folder / missing[0]}" if missing else f"{len(found) - n} extra images"
+            raise DataError(f"{folder}: {len(found)} images but {times_file} lists {n} frames ({detail})")
+    left = [path / "left" / f for f in names]
+    right = [path / "right" / f for f in names]
     vo = None
     if (path / "vo.txt").is_file():
         vo = read_poses_txt(path / "vo.txt")
         if vo.shape[0] != n - 1:
             raise DataError(f"{path / 'vo.txt'}: {vo.shape[0]} rows, expected {n - 1}")
     gt_file = path / "poses_gt.txt"
-    loader = (lambda: read_poses_txt(gt_file)) if gt_file.is_file() else None
+    loader = (lambda: read_poses_txt(gt_file, allow_unknown=True)) if gt_file.is_file() else None
     return Experience(
         name=name, calibration=calibration, left_paths=left, right_paths=right,
         timestamps=times, vo=vo, metadata=metadata or {}, ground_truth_loader=loader,
@@ -155,10 +175,20 @@ class ExperienceWriter:
                     f"{np.shape(image)}, the calibration needs {expected}"
                 )
         k = len(self)
+        where = f"experience '{self.name}' frame {k}"
+        timestamp = float(timestamp)
+        if not np.isfinite(timestamp) or (self._times and timestamp < self._times[-1]):
+            raise DataError(f"{where}: timestamp {timestamp} must be finite and non-decreasing")
+        if T_world_cam is not None:
+            T_world_cam = np.asarray(T_world_cam, np.float64)
+            if T_world_cam.shape != (4, 4):
+                raise DataError(f"{where}: T_world_cam has shape {T_world_cam.shape}, expected (4, 4)")
+            if not (np.all(np.isfinite(T_world_cam)) or np.all(np.isnan(T_world_cam))):
+                raise DataError(f"{where}: T_world_cam must be finite (or all NaN for an unknown pose)")
         write_image(self.folder / "left" / f"{k:06d}.png", left)
         write_image(self.folder / "right" / f"{k:06d}.png", right)
-        self._times.append(float(timestamp))
-        self._poses.append(None if T_world_cam is None else np.asarray(T_world_cam, np.float64))
+        self._times.append(timestamp)
+        self._poses.append(T_world_cam)
 
     def set_vo(self, vo: np.ndarray) -> None:
         """(N-1, 4, 4) odometry, vo[k] = T_{k+1,k}; checked against the frame count on close."""
@@ -176,9 +206,9 @@ class ExperienceWriter:
         elif any(has_pose):
             raise DataError(f"experience '{self.name}': ground truth given for some frames only")
         if self._vo is not None:
-            if self._vo.shape != (n - 1, 4, 4):
-                raise DataError(f"experience '{self.name}': vo has shape {self._vo.shape}, "
-                                f"expected ({n - 1}, 4, 4)")
+            if self._vo.shape != (n - 1, 4, 4) or not np.all(np.isfinite(self._vo)):
+                raise DataError(f"experience '{self.name}': vo must be finite with shape "
+                                f"({n - 1}, 4, 4), got {self._vo.shape}")
             (self.folder / "vo.txt").write_text(format_poses_txt(self._vo))
 
 
@@ -203,9 +233,12 @@ class DatasetWriter:
         self._entries: list[dict[str, Any]] = []
         self._tmp: pathlib.Path | None = None
 
-    def __enter__(self) -> "DatasetWriter":
+    def _refuse_existing(self) -> None:
         if self.root.exists() and not self.overwrite:
             raise FileExistsError(f"{self.root}: already exists (pass overwrite=True to replace it)")
+
+    def __enter__(self) -> "DatasetWriter":
+        self._refuse_existing()
         self.root.parent.mkdir(parents=True, exist_ok=True)
         self._tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{self.root.name}.", dir=self.root.parent))
         return self
@@ -215,6 +248,8 @@ class DatasetWriter:
                    metadata: Mapping[str, Any] | None = None) -> Iterator[ExperienceWriter]:
         if self._tmp is None:
             raise RuntimeError("DatasetWriter.experience() must be used inside `with DatasetWriter(...)`")
+        if not name or name != pathlib.Path(name).name or name.startswith("."):
+            raise DataError(f"dataset '{self.name}': experience name {name!r} is not a plain folder name")
         if any(e["name"] == name for e in self._entries):
             raise DataError(f"dataset '{self.name}': experience '{name}' written twice")
         writer = ExperienceWriter(self._tmp / name, name, calibration)
@@ -228,6 +263,8 @@ class DatasetWriter:
             if exc_type is None:
                 if not self._entries:
                     raise DataError(f"dataset '{self.name}': no experiences were written")
+                # Another writer may have created the root while this one was busy.
+                self._refuse_existing()
                 index = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "name": self.name,
                          "metadata": self.metadata, "experiences": self._entries}
                 _atomic_write_text(self._tmp / "dataset.json", json.dumps(index, indent=1))
@@ -235,7 +272,11 @@ class DatasetWriter:
                     old = self.root.with_name(f".{self.root.name}.old")
                     shutil.rmtree(old, ignore_errors=True)
                     os.replace(self.root, old)
-                    os.replace(self._tmp, self.root)
+                    try:
+                        os.replace(self._tmp, self.root)
+                    except OSError:
+                        os.replace(old, self.root)
+                        raise
                     shutil.rmtree(old)
                 else:
                     os.replace(self._tmp, self.root)
