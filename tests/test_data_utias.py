@@ -1,8 +1,10 @@
 """UTIAS multi-experience reader on small files written in that layout."""
 
+import cv2
 import numpy as np
 import pytest
 
+from selfsup_jax.data import experience as experience_module
 from selfsup_jax.data import load_dataset, write_image
 from selfsup_jax.data.experience import DataError
 
@@ -68,11 +70,16 @@ def _write_utias(root, rng, T_sv):
     return teach, repeat, repeat2
 
 
-def test_reads_runs_vo_and_ground_truth(tmp_path):
+def test_reads_runs_vo_and_ground_truth(tmp_path, monkeypatch):
     rng = np.random.default_rng(0)
     root = tmp_path / "multiseason_small"
     teach, repeat, repeat2 = _write_utias(root, rng, GRIZZLY)
+    decoded = []
+    real_imread = cv2.imread
+    monkeypatch.setattr(experience_module.cv2, "imread",
+                        lambda *a, **k: decoded.append(a[0]) or real_imread(*a, **k))
     ds = load_dataset(root)  # format and calibration both inferred
+    assert decoded == []  # frames stay on disk until asked for
     assert ds.names == ["run_000000", "run_000001", "run_000002"]
     run0, run1, run2 = ds
     assert run0.metadata["role"] == "teach" and run1.metadata["role"] == "repeat"
