@@ -1,0 +1,186 @@
+"""RANSAC over minimal three-point sets, then a weighted SVD refit on the inliers (SPEC §4)."""
+
+from __future__ import annotations
+
+import math
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from selfsup_jax.geometry import se3
+from selfsup_jax.geometry.kabsch import MIN_TOTAL_WEIGHT, kabsch_three_points, weighted_kabsch
+from selfsup_jax.geometry.stereo import StereoCamera, points_to_stereo
+
+# Inlier thresholds used when `threshold` is None: metres for 'metric', pixels for 'stereo'.
+DEFAULT_THRESHOLDS = {"metric": 0.2, "stereo": 5.0}
+
+
+class PoseEstimate(NamedTuple):
+    """Result of `ransac_pose` (a pytree; under vmap every field gains the batch axis).
+
+    T_ts: (4, 4) source → target transform; the identity when no usable hypothesis existed.
+    inliers: (N,) bool, the correspondences that support the selected hypothesis (never invalid ones).
+    num_inliers: () int32, inliers.sum().
+    success: () bool, num_inliers ≥ min_inliers and T_ts finite.
+    """
+
+    T_ts: jax.Array
+    inliers: jax.Array
+    num_inliers: jax.Array
+    success: jax.Array
+
+
+def _sample_triples(key: jax.Array, num_valid: jax.Array, num: int) -> jax.Array:
+    """(num, 3) int32 ranks of three distinct elements of range(num_valid), uniformly over triples.
+
+    Draws i₀ from m values, i₁ from the m − 1 others and i₂ from the m − 2 remaining ones, shifting
+    each past the ones already taken, so no permutation of all N points is ever built.
+    """
+    k0, k1, k2 = jax.random.split(key, 3)
+    m = num_valid.astype(jnp.int32)
+    i0 = jax.random.randint(k0, (num,), 0, jnp.maximum(m, 1))
+    i1 = jax.random.randint(k1, (num,), 0, jnp.maximum(m - 1, 1))
+    i2 = jax.random.randint(k2, (num,), 0, jnp.maximum(m - 2, 1))
+    i1 = i1 + (i1 >= i0)
+    lo, hi = jnp.minimum(i0, i1), jnp.maximum(i0, i1)
+    i2 = i2 + (i2 >= lo)
+    i2 = i2 + (i2 >= hi)
+    return jnp.stack([i0, i1, i2], axis=-1)
+
+
+def _inlier_fn(p_src, p_trg, valid, threshold, threshold_space, calib):
+    """Returns `inliers(T_ts) -> (N,) bool` for the chosen error space."""
+    thr2 = jnp.square(jnp.asarray(threshold, dtype=p_src.dtype))
+    if threshold_space == "metric":
+
+        def inliers(T_ts):
+            err = se3.transform_points(T_ts, p_src) - p_trg
+            return valid & (jnp.sum(err * err, axis=-1) < thr2)
+
+        return inliers
+
+    uvd_trg = points_to_stereo(jnp.where(valid[:, None], p_trg, jnp.ones_like(p_trg)), calib)
+
+    def inliers(T_ts):
+        p = se3.transform_points(T_ts, p_src)
+        in_front = p[:, 2] > 0
+        # Points that land behind the camera have no projection; keep the division finite.
+        p = jnp.where(in_front[:, None], p, jnp.ones_like(p))
+        err = points_to_stereo(p, calib) - uvd_trg
+        return valid & in_front & (jnp.sum(err * err, axis=-1) < thr2)
+
+    return inliers
+
+
+def ransac_pose(
+    p_src: jax.Array,
+    p_trg: jax.Array,
+    weights: jax.Array,
+    valid: jax.Array,
+    key: jax.Array,
+    *,
+    num_hypotheses: int = 256,
+    chunk_size: int = 64,
+    threshold: float | jax.Array | None = None,
+    threshold_space: str = "metric",
+    calib: Any = None,
+    min_inliers: int = 6,
+    refit: bool = True,
+) -> PoseEstimate:
+    """Robust pose of 3-D correspondences: RANSAC on minimal sets, weighted SVD refit on the inliers.
+
+    Hypotheses come from `num_hypotheses` minimal sets of three distinct valid correspondences (pose by
+    `kabsch_three_points`; near-collinear sets are rejected). They are scored in chunks of `chunk_size`
+    (`lax.scan` over chunks, `vmap` inside one) by inlier count, ties broken by the inliers' weight sum.
+    The best hypothesis's inliers are refit with `weighted_kabsch` (weights × inlier mask); the refit is
+    the only differentiable path to the inputs (hypothesis search is under stop_gradient). The returned
+    inlier mask is that of the best hypothesis, i.e. the set the refit used.
+
+    Args:
+      p_src, p_trg: (N, 3) source / target points, camera frames (metres).
+      weights: (N,) non-negative correspondence weights.
+      valid: (N,) bool; invalid (or non-finite) correspondences are never sampled nor inliers.
+      key: PRNG key; the result is a deterministic function of the inputs and the key.
+      num_hypotheses, chunk_size: hypothesis count and how many are scored at once (static).
+      threshold: inlier threshold; metres for 'metric' (‖T p_src − p_trg‖), pixels for 'stereo'
+        (‖g(T p_src) − g(p_trg)‖ over (u, v, d)); None picks DEFAULT_THRESHOLDS[threshold_space].
+      threshold_space: 'metric' or 'stereo' (static).
+      calib: stereo intrinsics (`StereoCamera`, `StereoCalibration`, ...), required for 'stereo'.
+      min_inliers: success needs at least this many inliers (static).
+      refit: refit on the inliers (True) or return the best minimal-set pose (False).
+    Returns:
+      PoseEstimate. With fewer than three valid correspondences, or no well-shaped minimal set:
+      identity, no inliers, success False.
+    """
+    if threshold_space not in DEFAULT_THRESHOLDS:
+        raise ValueError(f"threshold_space must be 'metric' or 'stereo', got {threshold_space!r}")
+    if threshold_space == "stereo" and calib is None:
+        raise ValueError("threshold_space='stereo' needs calib (stereo intrinsics)")
+    if num_hypotheses < 1 or chunk_size < 1:
+        raise ValueError(f"num_hypotheses and chunk_size must be positive, got {num_hypotheses}, {chunk_size}")
+    if calib is not None and not isinstance(calib, StereoCamera):
+        calib = StereoCamera.from_calibration(calib)
+    if threshold is None:
+        threshold = DEFAULT_THRESHOLDS[threshold_space]
+
+    dtype = jnp.result_type(p_src, p_trg, jnp.float32)
+    valid = (
+        jnp.asarray(valid, dtype=bool)
+        & jnp.all(jnp.isfinite(p_src), axis=-1)
+        & jnp.all(jnp.isfinite(p_trg), axis=-1)
+        & jnp.isfinite(weights)
+    )
+    p_src = jnp.where(valid[:, None], p_src, 0).astype(dtype)
+    p_trg = jnp.where(valid[:, None], p_trg, 0).astype(dtype)
+    weights = jnp.where(valid, weights, 0).astype(dtype)
+    num_points = p_src.shape[0]
+
+    # The search is discrete: only the refit below carries gradients.
+    s_src, s_trg, s_weights = jax.lax.stop_gradient((p_src, p_trg, weights))
+    inliers_of = _inlier_fn(s_src, s_trg, valid, threshold, threshold_space, calib)
+
+    chunk_size = min(chunk_size, num_hypotheses)
+    num_chunks = math.ceil(num_hypotheses / chunk_size)
+    num_valid = jnp.sum(valid)
+    valid_index = jnp.nonzero(valid, size=num_points, fill_value=0)[0]
+    # Draw exactly num_hypotheses sets (then pad) so that the result does not depend on chunk_size.
+    sets = valid_index[_sample_triples(key, num_valid, num_hypotheses)]
+    padding = num_chunks * chunk_size - num_hypotheses
+    sets = jnp.pad(sets, ((0, padding), (0, 0)))
+    active = jnp.arange(num_chunks * chunk_size) < num_hypotheses
+
+    def score_chunk(best, chunk):
+        idx, chunk_active = chunk
+        T_k, ok = kabsch_three_points(s_src[idx], s_trg[idx])
+        inl = jax.vmap(inliers_of)(T_k)
+        usable = ok & chunk_active
+        counts = jnp.where(usable, jnp.sum(inl, axis=-1), -1)
+        wsums = jnp.where(usable, inl.astype(dtype) @ s_weights, -jnp.inf)
+        top = jnp.max(counts)
+        k = jnp.argmax(jnp.where(counts == top, wsums, -jnp.inf))
+        best_count, best_wsum, best_T = best
+        better = (counts[k] > best_count) | ((counts[k] == best_count) & (wsums[k] > best_wsum))
+        return (
+            jnp.where(better, counts[k], best_count),
+            jnp.where(better, wsums[k], best_wsum),
+            jnp.where(better, T_k[k], best_T),
+        ), None
+
+    init = (jnp.array(-1, jnp.int32), jnp.array(-jnp.inf, dtype), jnp.eye(4, dtype=dtype))
+    chunks = (sets.reshape(num_chunks, chunk_size, 3), active.reshape(num_chunks, chunk_size))
+    (best_count, _, T_hyp), _ = jax.lax.scan(score_chunk, init, chunks)
+
+    found = (best_count >= 0) & (num_valid >= 3)
+    inliers = inliers_of(T_hyp) & found
+    num_inliers = jnp.sum(inliers, dtype=jnp.int32)
+    T_ts = T_hyp
+    if refit:
+        refit_weights = weights * inliers
+        T_refit = weighted_kabsch(p_src, p_trg, refit_weights)
+        # All inliers may carry zero weight; the minimal-set pose is then the better answer.
+        use_refit = (jnp.sum(refit_weights) > MIN_TOTAL_WEIGHT) & jnp.all(jnp.isfinite(T_refit))
+        T_ts = jnp.where(use_refit, T_refit, T_hyp)
+    T_ts = jnp.where(found, T_ts, jnp.eye(4, dtype=dtype))
+    success = found & (num_inliers >= min_inliers) & jnp.all(jnp.isfinite(T_ts))
+    return PoseEstimate(T_ts, inliers, num_inliers, success)
