@@ -1,0 +1,108 @@
+"""Classical baselines for the localization table: OpenCV ORB, SIFT and AKAZE (SPEC §7).
+
+Detection and descriptor matching run in OpenCV; the 3-D points, RANSAC and refit are the learned
+pipeline's (`localize.keypoint_points`, `localize.pose_from_matches`), so the methods differ only in
+their keypoints, descriptors and matcher. Matching: k = 2 nearest neighbours both ways (Hamming for
+the binary ORB / AKAZE descriptors, L2 for SIFT), Lowe's ratio test in both directions and a mutual
+check. Keypoints are padded to a fixed count so that every frame reuses one compiled RANSAC.
+
+AKAZE lives in OpenCV's main module up to 4.x; the 5.x wheels on PyPI moved it out (no
+`cv2.AKAZE_create`), so `available(method)` says whether this build has it and the evaluation reports
+an unavailable method as such instead of failing.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+METHODS = ("orb", "sift", "akaze")
+
+
+class ClassicalFeatures(NamedTuple):
+    """Keypoints of one image, padded to a fixed count.
+
+    keypoints: (K, 2) float32 (u, v) pixels (zeros in the padding).
+    descriptors: (K, D) uint8 (ORB, AKAZE) or float32 (SIFT).
+    count: number of real keypoints (the first `count` rows).
+    """
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    count: int
+
+
+_FACTORIES = {"orb": "ORB_create", "sift": "SIFT_create", "akaze": "AKAZE_create"}
+
+
+def available(method: str) -> bool:
+    """Whether this OpenCV build provides the method."""
+    if method not in _FACTORIES:
+        raise ValueError(f"unknown classical method {method!r}; expected one of {METHODS}")
+    return hasattr(cv2, _FACTORIES[method])
+
+
+def make_detector(method: str, max_keypoints: int) -> cv2.Feature2D:
+    """An OpenCV detector + descriptor for 'orb', 'sift' or 'akaze'."""
+    if not available(method):
+        raise RuntimeError(f"classical method {method!r} is not available in OpenCV {cv2.__version__} "
+                           f"(cv2.{_FACTORIES[method]} is missing)")
+    if method == "orb":
+        # A small patch size and edge threshold keep keypoints close to the border of small images.
+        return cv2.ORB_create(nfeatures=max_keypoints, edgeThreshold=15, patchSize=15)
+    if method == "sift":
+        return cv2.SIFT_create(nfeatures=max_keypoints)
+    if method == "akaze":
+        # A lower threshold than OpenCV's default: the default finds very few keypoints on small,
+        # dark images.
+        return cv2.AKAZE_create(threshold=1e-4)
+
+
+def _norm(method: str) -> int:
+    return cv2.NORM_L2 if method == "sift" else cv2.NORM_HAMMING
+
+
+def detect(method: str, detector: cv2.Feature2D, image: np.ndarray, max_keypoints: int) -> ClassicalFeatures:
+    """Keypoints and descriptors of an (H, W, 3) uint8 RGB image, strongest first, padded to max_keypoints."""
+    grey = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
+    keypoints, descriptors = detector.detectAndCompute(grey, None)
+    dim, dtype = (128, np.float32) if method == "sift" else (detector.descriptorSize(), np.uint8)
+    if method == "akaze" and descriptors is not None:
+        dim = descriptors.shape[1]
+    out_kp = np.zeros((max_keypoints, 2), np.float32)
+    out_desc = np.zeros((max_keypoints, dim), dtype)
+    if descriptors is None or not keypoints:
+        return ClassicalFeatures(out_kp, out_desc, 0)
+    order = np.argsort([-k.response for k in keypoints], kind="stable")[:max_keypoints]
+    count = len(order)
+    out_kp[:count] = np.array([keypoints[i].pt for i in order], np.float32)
+    out_desc[:count] = descriptors[order]
+    return ClassicalFeatures(out_kp, out_desc, count)
+
+
+def match(method: str, live: ClassicalFeatures, map_: ClassicalFeatures, ratio: float = 0.8) -> np.ndarray:
+    """Live → map matches with the ratio test both ways and a mutual check.
+
+    Returns:
+      (K_live,) int32 index into the map keypoints, −1 for none (and for the padding).
+    """
+    matches = np.full(live.keypoints.shape[0], -1, np.int32)
+    if live.count < 2 or map_.count < 2:
+        return matches
+    matcher = cv2.BFMatcher(_norm(method))
+    d_live, d_map = live.descriptors[: live.count], map_.descriptors[: map_.count]
+
+    def ratio_nn(a, b) -> np.ndarray:
+        nn = np.full(a.shape[0], -1, np.int64)
+        for pair in matcher.knnMatch(a, b, k=2):
+            if len(pair) == 2 and pair[0].distance < ratio * pair[1].distance:
+                nn[pair[0].queryIdx] = pair[0].trainIdx
+        return nn
+
+    forward, backward = ratio_nn(d_live, d_map), ratio_nn(d_map, d_live)
+    ok = forward >= 0
+    ok[ok] = backward[forward[ok]] == np.flatnonzero(ok)
+    matches[: live.count][ok] = forward[ok]
+    return matches

@@ -1,0 +1,127 @@
+"""Sparse features of one image from trained network parameters (SPEC §7, inference API).
+
+`extract_features(params, image, config)` is pure: it can be called inside a user's own `jax.jit`, be
+`jax.vmap`-ed over a batch of images and be exported with `jax.export` (`export.py`). The model config
+(the `model` section of a training config) fixes the network; it is static (hashable values only).
+
+A frame gives one keypoint per 16×16 cell (the per-cell spatial-softmax expectation), the score map
+bilinearly sampled at the keypoint and the normalised descriptor sampled there, so that ZNCC between
+two descriptors is their dot product ÷ C.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from selfsup_jax.features import descriptors as descriptors_lib
+from selfsup_jax.features import keypoints as keypoints_lib
+from selfsup_jax.features import sampling
+from selfsup_jax.features import unet
+
+
+class Features(NamedTuple):
+    """Sparse features of one image (a pytree; under vmap every field gains the batch axis).
+
+    keypoints: (N, 2) float32, (u, v) pixels, one per cell in row-major cell order.
+    descriptors: (N, C) float32, zero mean and unit std over C.
+    scores: (N,) float32 in (0, 1).
+    """
+
+    keypoints: jax.Array
+    descriptors: jax.Array
+    scores: jax.Array
+
+
+class ImageSizeError(ValueError):
+    """An image does not have the size that the extractor was built for."""
+
+
+def _get(config: Any, name: str, default: Any) -> Any:
+    if isinstance(config, Mapping):
+        return config.get(name, default)
+    return getattr(config, name, default)
+
+
+def image_shape(config: Any) -> tuple[int, int]:
+    """(height, width) that the model config was built for."""
+    return int(_get(config, "image_height", 0)), int(_get(config, "image_width", 0))
+
+
+def build_model(config: Any) -> unet.FeatureNet:
+    """The `FeatureNet` described by a model config."""
+    return unet.FeatureNet(
+        width=float(_get(config, "width", 1.0)),
+        dtype=jnp.dtype(_get(config, "dtype", "float32")),
+        imagenet_normalize=bool(_get(config, "imagenet_normalize", True)),
+    )
+
+
+def _as_float_image(image: jax.Array) -> jax.Array:
+    """uint8 images to [0, 1]; float images are taken to be in [0, 1] already."""
+    if jnp.issubdtype(image.dtype, jnp.integer):
+        return image.astype(jnp.float32) / 255.0
+    return image.astype(jnp.float32)
+
+
+def check_image(image_hw: tuple[int, ...], config: Any, where: str = "extract_features") -> None:
+    """Raises `ImageSizeError` naming both sizes when an image does not match the config."""
+    expected = image_shape(config)
+    if all(expected) and tuple(image_hw) != expected:
+        raise ImageSizeError(
+            f"{where}: image is {image_hw[1]}x{image_hw[0]} (WxH) but the model config was built for "
+            f"{expected[1]}x{expected[0]} (image_width x image_height)"
+        )
+
+
+def extract_features(params: Any, image: jax.Array, config: Any) -> Features:
+    """Keypoints, descriptors and scores of one image.
+
+    Args:
+      params: the network's parameters (the `params` collection, as in `FeatureNet.init(...)['params']`).
+      image: (H, W, 3) uint8, or float in [0, 1]; RGB. H and W must match the config's
+        image_height / image_width when the config has them, and be multiples of 16.
+      config: model config (mapping or ConfigDict): width, dtype, imagenet_normalize, cell_size
+        (default 16), keypoint_temperature (default 1.0), image_height, image_width.
+    Returns:
+      Features with N = (H / cell) · (W / cell) keypoints and C = `unet.descriptor_dim(width)`.
+    """
+    if image.ndim != 3 or image.shape[-1] != 3:
+        raise ValueError(f"extract_features: image must be (H, W, 3), got shape {image.shape}")
+    check_image(image.shape[:2], config)
+    model = build_model(config)
+    out = model.apply({"params": params}, _as_float_image(image)[None])
+    keypoints = keypoints_lib.spatial_softmax_keypoints(
+        out.keypoint_logits[0],
+        cell_size=int(_get(config, "cell_size", 16)),
+        temperature=float(_get(config, "keypoint_temperature", 1.0)),
+    )
+    maps = tuple(m[0] for m in out.descriptor_maps)
+    return Features(
+        keypoints=keypoints,
+        descriptors=descriptors_lib.sample_descriptors(maps, keypoints),
+        scores=sampling.bilinear_sample(out.scores[0], keypoints),
+    )
+
+
+def make_extractor(params: Any, config: Any) -> Callable[[Any], Features]:
+    """A jitted `image -> Features` for one image (H, W, 3) or a batch (B, H, W, 3).
+
+    The size check happens before tracing, so a wrong-sized image is an `ImageSizeError` naming both
+    sizes, not a shape error from inside the network. Returns NumPy-convertible JAX arrays.
+    """
+    single = jax.jit(lambda p, x: extract_features(p, x, config))
+    batched = jax.jit(jax.vmap(lambda p, x: extract_features(p, x, config), in_axes=(None, 0)))
+
+    def extractor(image) -> Features:
+        image = jnp.asarray(image) if not isinstance(image, np.ndarray) else image
+        if image.ndim not in (3, 4) or image.shape[-1] != 3:
+            raise ValueError(f"extractor: expected (H, W, 3) or (B, H, W, 3) images, got shape {image.shape}")
+        check_image(image.shape[-3:-1], config, where="extractor")
+        return (single if image.ndim == 3 else batched)(params, image)
+
+    return extractor

@@ -1,0 +1,185 @@
+"""Metric localization of a live stereo frame against a map keyframe (SPEC §7).
+
+The pipeline shared by the learned features and the classical baselines:
+  1. 3-D points of the keypoints of both frames from their disparity maps (`keypoint_points`:
+     bilinear sample of the disparity, then the inverse stereo model g⁻¹);
+  2. matches live → map (learned: mutual nearest neighbours on ZNCC; classical: OpenCV matching);
+  3. RANSAC over the matched 3-D points and a weighted-SVD refit (`geometry.ransac_pose`).
+
+The estimated transform is `T_map_live` (`T_ts` with source = live, target = map): it maps points in
+the live camera frame into the map keyframe's camera frame, so `PoseEstimate.T_ts` is the pose of the
+live camera in the map camera frame. `PoseEstimate.inliers` is indexed by live keypoint.
+
+Everything is pure and jittable; batch frames with `jax.vmap` (settings are static).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from selfsup_jax.features import matching, sampling
+from selfsup_jax.geometry import PoseEstimate, StereoCamera, ransac_pose, stereo_to_points
+from selfsup_jax.localization.inference import Features
+
+
+@dataclasses.dataclass(frozen=True)
+class LocalizationSettings:
+    """Static settings of the stereo + RANSAC pipeline (identical for every method compared).
+
+    match_threshold: minimum ZNCC for a learned-feature match (mutual nearest neighbours).
+    num_hypotheses, chunk_size, threshold, threshold_space, min_inliers, refit: `ransac_pose` options
+      (threshold in pixels for 'stereo', metres for 'metric'; None = the geometry default).
+    min_depth, max_depth: valid depth range of a keypoint's 3-D point, metres.
+    """
+
+    match_threshold: float = 0.0
+    num_hypotheses: int = 512
+    chunk_size: int = 64
+    threshold: float | None = None
+    threshold_space: str = "stereo"
+    min_inliers: int = 6
+    refit: bool = True
+    min_depth: float = 0.1
+    max_depth: float = 400.0
+
+    @classmethod
+    def from_config(cls, config: Any) -> "LocalizationSettings":
+        """From a mapping / ConfigDict with any subset of the field names (others keep defaults)."""
+        values = dict(config)
+        unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
+        if unknown:
+            raise ValueError(f"localization settings: unknown field(s) {unknown}")
+        return cls(**values)
+
+
+def _camera(calibration: Any) -> StereoCamera:
+    return calibration if isinstance(calibration, StereoCamera) else StereoCamera.from_calibration(calibration)
+
+
+def keypoint_points(
+    keypoints: jax.Array,
+    disparity: jax.Array,
+    calibration: Any,
+    settings: LocalizationSettings = LocalizationSettings(),
+) -> tuple[jax.Array, jax.Array]:
+    """Camera-frame 3-D points of keypoints from a disparity map.
+
+    Args:
+      keypoints: (N, 2) float, (u, v) pixels.
+      disparity: (H, W) float32 pixels; NaN, inf or ≤ 0 where unknown.
+      calibration: `StereoCalibration` or `StereoCamera`.
+      settings: depth range.
+    Returns:
+      points: (N, 3) float32 metres (zero where invalid); valid: (N,) bool — the interpolation cell
+      has four known disparities and the depth lies in [min_depth, max_depth].
+    """
+    disparity = jnp.asarray(disparity, jnp.float32)
+    # A zero or negative disparity means "unknown"; interpolating it with its neighbours would
+    # invent a depth, so it is treated like NaN.
+    disparity = jnp.where(disparity > 0, disparity, jnp.nan)
+    d, known = sampling.bilinear_sample_finite(disparity, keypoints.astype(jnp.float32))
+    uvd = jnp.concatenate([keypoints.astype(jnp.float32), d[:, None]], axis=-1)
+    points, valid = stereo_to_points(uvd, _camera(calibration), settings.min_depth, settings.max_depth)
+    return points, valid & known
+
+
+def pose_from_matches(
+    live_points: jax.Array,
+    live_valid: jax.Array,
+    map_points: jax.Array,
+    map_valid: jax.Array,
+    matches: jax.Array,
+    weights: jax.Array,
+    calibration: Any,
+    key: jax.Array,
+    settings: LocalizationSettings = LocalizationSettings(),
+) -> PoseEstimate:
+    """RANSAC pose `T_map_live` from matched keypoints' 3-D points.
+
+    Args:
+      live_points: (N, 3), live_valid: (N,) bool — live keypoints' points (`keypoint_points`).
+      map_points: (M, 3), map_valid: (M,) bool — map keypoints' points.
+      matches: (N,) int, index of each live keypoint's map match, −1 for none.
+      weights: (N,) non-negative correspondence weights (RANSAC tie-break and refit).
+      calibration: stereo intrinsics (for the 'stereo' threshold space).
+      key: PRNG key.
+    Returns:
+      PoseEstimate (T_ts = T_map_live, inliers (N,) over live keypoints). Without three valid
+      correspondences: identity, success False.
+    """
+    matched = matches >= 0
+    safe = jnp.where(matched, matches, 0)
+    valid = matched & live_valid & map_valid[safe]
+    return ransac_pose(
+        live_points,
+        map_points[safe],
+        jnp.where(valid, weights, 0.0),
+        valid,
+        key,
+        num_hypotheses=settings.num_hypotheses,
+        chunk_size=settings.chunk_size,
+        threshold=settings.threshold,
+        threshold_space=settings.threshold_space,
+        calib=_camera(calibration),
+        min_inliers=settings.min_inliers,
+        refit=settings.refit,
+    )
+
+
+def match_features(
+    map_features: Features,
+    live_features: Features,
+    threshold: float,
+    map_valid: jax.Array | None = None,
+    live_valid: jax.Array | None = None,
+) -> tuple[jax.Array, jax.Array]:
+    """Sparse matches live → map: mutual nearest neighbours on ZNCC ≥ threshold.
+
+    Args:
+      map_valid: optional (M,) bool, live_valid: optional (N,) bool — keypoints allowed to match
+        (those with a 3-D point, so that a keypoint's nearest neighbour is never one without depth).
+    Returns:
+      matches: (N,) int32 map index per live keypoint (−1 none); similarity: (N,) float32 ZNCC.
+    """
+    return matching.mutual_nearest_neighbours(
+        live_features.descriptors, map_features.descriptors, threshold, live_valid, map_valid
+    )
+
+
+def localize(
+    map_features: Features,
+    live_features: Features,
+    map_disparity: jax.Array,
+    live_disparity: jax.Array,
+    calibration: Any,
+    key: jax.Array,
+    settings: LocalizationSettings = LocalizationSettings(),
+) -> PoseEstimate:
+    """Pose of a live frame in a map keyframe from learned features.
+
+    Correspondence weights follow the E-step: w = ½ (zncc + 1) · s_live · s_map.
+
+    Args:
+      map_features, live_features: `Features` of the map keyframe (M keypoints) and the live frame (N).
+      map_disparity, live_disparity: (H, W) disparity maps of the two left images (NaN / ≤ 0 unknown).
+      calibration: `StereoCalibration` or `StereoCamera` (both frames share the camera).
+      key: PRNG key for RANSAC.
+      settings: `LocalizationSettings` (static).
+    Returns:
+      PoseEstimate with T_ts = T_map_live; success False (never an exception or NaN) when the live
+      frame has too few valid points or matches.
+    """
+    live_points, live_valid = keypoint_points(live_features.keypoints, live_disparity, calibration, settings)
+    map_points, map_valid = keypoint_points(map_features.keypoints, map_disparity, calibration, settings)
+    matches, similarity = match_features(
+        map_features, live_features, settings.match_threshold, map_valid, live_valid
+    )
+    map_scores = map_features.scores[jnp.where(matches >= 0, matches, 0)]
+    weights = 0.5 * (similarity + 1.0) * live_features.scores * map_scores
+    return pose_from_matches(
+        live_points, live_valid, map_points, map_valid, matches, weights, calibration, key, settings
+    )

@@ -1,0 +1,204 @@
+"""Inference API, the shared stereo + RANSAC localization pipeline and the classical matchers."""
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from selfsup_jax.data import StereoCalibration
+from selfsup_jax.geometry import StereoCamera
+from selfsup_jax.localization import classical, inference
+from selfsup_jax.localization.localize import LocalizationSettings, localize
+
+CONFIG = {"width": 1 / 16, "image_height": 32, "image_width": 64, "cell_size": 16}
+
+
+@pytest.fixture(scope="module")
+def params():
+    model = inference.build_model(CONFIG)
+    return jax.jit(model.init)(jax.random.key(0), jnp.zeros((1, 32, 64, 3)))["params"]
+
+
+def _images(n, seed=0):
+    return np.random.default_rng(seed).integers(0, 256, (n, 32, 64, 3), dtype=np.uint8)
+
+
+def _np_bilinear(image, uv):
+    """NumPy bilinear sample at (u, v) with pixel centres at integers (points strictly inside)."""
+    u, v = uv[:, 0], uv[:, 1]
+    u0, v0 = np.floor(u).astype(int), np.floor(v).astype(int)
+    tu, tv = u - u0, v - v0
+    u1, v1 = np.minimum(u0 + 1, image.shape[1] - 1), np.minimum(v0 + 1, image.shape[0] - 1)
+    return ((1 - tv) * ((1 - tu) * image[v0, u0] + tu * image[v0, u1])
+            + tv * ((1 - tu) * image[v1, u0] + tu * image[v1, u1]))
+
+
+def test_extract_features_matches_network_outputs(params):
+    image = _images(1)[0]
+    features = inference.extract_features(params, jnp.asarray(image), CONFIG)
+    out = inference.build_model(CONFIG).apply({"params": params}, jnp.asarray(image[None] / 255.0, jnp.float32))
+    logits = np.asarray(out.keypoint_logits[0], np.float64)
+    # NumPy reference: softmax expectation of (u, v) inside each 16x16 cell, row-major cells.
+    expected = []
+    for r in range(2):
+        for c in range(4):
+            cell = logits[16 * r:16 * r + 16, 16 * c:16 * c + 16]
+            w = np.exp(cell - cell.max())
+            w /= w.sum()
+            vv, uu = np.mgrid[0:16, 0:16]
+            expected.append([16 * c + (w * uu).sum(), 16 * r + (w * vv).sum()])
+    np.testing.assert_allclose(features.keypoints, np.array(expected), atol=1e-3)
+    np.testing.assert_allclose(features.scores, _np_bilinear(np.asarray(out.scores[0]), np.array(expected)),
+                               atol=1e-4)
+    desc = np.asarray(features.descriptors)
+    assert desc.shape == (8, 4 + 8 + 16 + 32)
+    np.testing.assert_allclose(desc.mean(axis=1), 0, atol=1e-4)
+    np.testing.assert_allclose(desc.std(axis=1), 1, atol=1e-2)
+
+
+def test_extract_features_inside_user_jit_and_vmap(params):
+    images = _images(3, seed=1)
+
+    @jax.jit
+    def user_fn(p, batch):
+        f = jax.vmap(lambda im: inference.extract_features(p, im, CONFIG))(batch)
+        return f, jnp.sum(f.scores, axis=-1)
+
+    batched, total = user_fn(params, jnp.asarray(images))
+    for i, image in enumerate(images):
+        single = inference.extract_features(params, jnp.asarray(image), CONFIG)
+        for a, b in zip(batched, single):
+            np.testing.assert_allclose(a[i], b, atol=1e-4)
+        np.testing.assert_allclose(total[i], np.sum(single.scores), rtol=1e-5)
+    # Float images in [0, 1] give the same features as uint8.
+    as_float = inference.extract_features(params, jnp.asarray(images[0] / 255.0, jnp.float32), CONFIG)
+    np.testing.assert_allclose(as_float.keypoints, batched.keypoints[0], atol=1e-4)
+
+
+def test_make_extractor_batches_and_rejects_wrong_size(params):
+    extractor = inference.make_extractor(params, CONFIG)
+    images = _images(2, seed=2)
+    batch = extractor(images)
+    single = extractor(images[1])
+    np.testing.assert_allclose(batch.descriptors[1], single.descriptors, atol=1e-4)
+    with pytest.raises(inference.ImageSizeError, match=r"64x48.*64x32"):
+        extractor(np.zeros((48, 64, 3), np.uint8))
+
+
+CALIB = StereoCalibration(fu=100.0, fv=100.0, cu=63.5, cv=47.5, baseline=0.24, width=128, height=96)
+CAMERA = StereoCamera.from_calibration(CALIB)
+
+
+def _rot(axis, angle):
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.asarray(axis, float) * angle)[0]
+    return T
+
+
+def _synthetic_frames(num_outliers=6, seed=0):
+    """Live keypoints on integer pixels with known depth; map keypoints by a known T_map_live.
+
+    Each keypoint's disparity fills the 2x2 interpolation cell around it, so bilinear sampling returns
+    it exactly.
+    """
+    rng = np.random.default_rng(seed)
+    T_map_live = _rot([0.1, 1.0, 0.2], 0.05)
+    T_map_live[:3, 3] = [0.3, -0.05, 0.8]
+    uu, vv = np.meshgrid(np.arange(12, 116, 8), np.arange(12, 84, 8))
+    live_uv = np.stack([uu.ravel(), vv.ravel()], 1).astype(np.float64)
+    n = len(live_uv)
+    depth = rng.uniform(4.0, 12.0, n)
+    d_live = CALIB.fu * CALIB.baseline / depth
+    x = (live_uv[:, 0] - CALIB.cu) * depth / CALIB.fu
+    y = (live_uv[:, 1] - CALIB.cv) * depth / CALIB.fv
+    p_live = np.stack([x, y, depth], 1)
+    p_map = p_live @ T_map_live[:3, :3].T + T_map_live[:3, 3]
+    map_uv = np.stack([CALIB.fu * p_map[:, 0] / p_map[:, 2] + CALIB.cu,
+                       CALIB.fv * p_map[:, 1] / p_map[:, 2] + CALIB.cv], 1)
+    d_map = CALIB.fu * CALIB.baseline / p_map[:, 2]
+    inside = (map_uv[:, 0] > 1) & (map_uv[:, 0] < 126) & (map_uv[:, 1] > 1) & (map_uv[:, 1] < 94)
+    keep = np.flatnonzero(inside)
+    live_uv, d_live, map_uv, d_map = live_uv[keep], d_live[keep], map_uv[keep], d_map[keep]
+    n = len(keep)
+    live_disp = np.full((96, 128), np.nan, np.float32)
+    map_disp = np.zeros((96, 128), np.float32)  # zero = unknown, like NaN
+    for (u, v), d in zip(live_uv.astype(int), d_live):
+        live_disp[v:v + 2, u:u + 2] = d
+    for (u, v), d in zip(map_uv, d_map):
+        u0, v0 = int(np.floor(u)), int(np.floor(v))
+        map_disp[v0:v0 + 2, u0:u0 + 2] = d
+    desc = rng.standard_normal((n, 32))
+    desc = (desc - desc.mean(1, keepdims=True)) / desc.std(1, keepdims=True)
+    perm = rng.permutation(n)
+    map_desc = desc[perm]
+    map_kp = map_uv[perm]
+    # Outliers: map keypoints moved elsewhere (their descriptors still match the live ones).
+    outliers = perm[:num_outliers]
+    shifted = map_kp[:num_outliers] + np.array([9.0, 5.0])
+    map_kp[:num_outliers] = shifted
+    live = inference.Features(jnp.asarray(live_uv, jnp.float32), jnp.asarray(desc, jnp.float32),
+                              jnp.full((n,), 0.9))
+    map_ = inference.Features(jnp.asarray(map_kp, jnp.float32), jnp.asarray(map_desc, jnp.float32),
+                              jnp.full((n,), 0.8))
+    return live, map_, jnp.asarray(live_disp), jnp.asarray(map_disp), T_map_live, outliers
+
+
+localize_jit = jax.jit(localize, static_argnums=6)
+SETTINGS = {"stereo": LocalizationSettings(threshold_space="stereo", threshold=1.0, num_hypotheses=64,
+                                           chunk_size=32),
+            "metric": LocalizationSettings(threshold_space="metric", threshold=0.05, num_hypotheses=64,
+                                           chunk_size=32)}
+
+
+@pytest.mark.parametrize("space", ["stereo", "metric"])
+def test_localize_recovers_known_pose_and_inliers(space):
+    live, map_, live_disp, map_disp, T_map_live, outliers = _synthetic_frames()
+    est = localize_jit(map_, live, map_disp, live_disp, CAMERA, jax.random.key(3), SETTINGS[space])
+    assert bool(est.success)
+    np.testing.assert_allclose(np.asarray(est.T_ts), T_map_live, atol=2e-3)
+    expected = np.ones(live.keypoints.shape[0], bool)
+    # Shifted map keypoints sample the disparity of unknown pixels or the wrong place: never inliers.
+    expected[outliers] = False
+    assert not np.asarray(est.inliers)[outliers].any()
+    assert int(est.num_inliers) >= int(expected.sum()) - 2
+
+
+def test_localize_without_valid_points_fails_cleanly():
+    live, map_, _, map_disp, _, _ = _synthetic_frames()
+    for live_disp in (np.full((96, 128), np.nan, np.float32), np.zeros((96, 128), np.float32)):
+        est = localize_jit(map_, live, map_disp, live_disp, CAMERA, jax.random.key(0), SETTINGS["stereo"])
+        assert not bool(est.success)
+        assert int(est.num_inliers) == 0
+        np.testing.assert_array_equal(np.asarray(est.T_ts), np.eye(4))
+
+
+def _textured(seed=0, shape=(120, 160)):
+    rng = np.random.default_rng(seed)
+    small = rng.integers(0, 256, (shape[0] // 4, shape[1] // 4), dtype=np.uint8)
+    grey = cv2.GaussianBlur(cv2.resize(small, shape[::-1], interpolation=cv2.INTER_NEAREST), (3, 3), 0)
+    return np.repeat(grey[:, :, None], 3, axis=2)
+
+
+@pytest.mark.parametrize("method", classical.METHODS)
+def test_classical_matches_follow_a_known_shift(method):
+    if not classical.available(method):
+        with pytest.raises(RuntimeError, match=method):
+            classical.make_detector(method, 10)
+        pytest.skip(f"{method} is not in this OpenCV build")
+    base = _textured(1, (140, 200))
+    shift = (7, 4)  # (du, dv) pixels of the live image relative to the map image
+    map_image = np.ascontiguousarray(base[10:130, 10:190])
+    live_image = np.ascontiguousarray(base[10 - shift[1]:130 - shift[1], 10 - shift[0]:190 - shift[0]])
+    detector = classical.make_detector(method, 300)
+    live = classical.detect(method, detector, live_image, 300)
+    map_ = classical.detect(method, detector, map_image, 300)
+    matches = classical.match(method, live, map_)
+    ok = matches >= 0
+    assert ok.sum() >= 20
+    assert not ok[live.count:].any()
+    displacement = map_.keypoints[matches[ok]] - live.keypoints[ok]
+    correct = np.linalg.norm(displacement - np.array([-shift[0], -shift[1]]), axis=1) < 1.5
+    assert correct.mean() > 0.9
+    # Mutual: no map keypoint is used twice.
+    assert len(set(matches[ok].tolist())) == ok.sum()
