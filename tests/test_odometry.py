@@ -1,0 +1,116 @@
+"""Stereo visual odometry: matching, refinement, drift metric, real static frames, synthetic world."""
+
+import pathlib
+
+import cv2
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from selfsup_jax.data import DisparityCache, Experience, StereoCalibration, load_dataset, write_image
+from selfsup_jax.geometry.stereo import StereoCamera
+from selfsup_jax.odometry import chain_odometry, estimate_odometry, match_ratio, odometry_drift, refine_pose
+
+
+def _rotation(axis, angle):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def _pose(axis, angle, t):
+    T = np.eye(4)
+    T[:3, :3] = _rotation(axis, angle)
+    T[:3, 3] = t
+    return T
+
+
+def _project(p, fu, fv, cu, cv, b):
+    return np.stack([fu * p[:, 0] / p[:, 2] + cu, fv * p[:, 1] / p[:, 2] + cv, fu * b / p[:, 2]], 1)
+
+
+def test_refine_pose_recovers_true_pose_from_a_perturbed_start():
+    rng = np.random.default_rng(0)
+    calib = StereoCalibration(fu=200.0, fv=210.0, cu=128.0, cv=64.0, baseline=0.24, width=256, height=128)
+    camera = StereoCamera.from_calibration(calib)
+    p_src = np.stack([rng.uniform(-4, 4, 80), rng.uniform(-1, 1.5, 80), rng.uniform(3, 25, 80)], 1)
+    T_true = _pose([0.1, 1.0, 0.05], 0.03, [0.05, -0.02, -0.9])
+    p_trg = p_src @ T_true[:3, :3].T + T_true[:3, 3]
+    uvd_src = _project(p_src, 200.0, 210.0, 128.0, 64.0, 0.24)
+    uvd_trg = _project(p_trg, 200.0, 210.0, 128.0, 64.0, 0.24)
+    T_start = _pose([1.0, 0.2, 0.0], 0.01, [0.0, 0.0, 0.1]) @ T_true
+    inliers = np.ones(80, bool)
+    inliers[:5] = False
+    uvd_trg[:5] += 40.0  # outliers, masked out
+    T = np.asarray(refine_pose(jnp.asarray(T_start, jnp.float32), jnp.asarray(uvd_src, jnp.float32),
+                               jnp.asarray(uvd_trg, jnp.float32), jnp.asarray(inliers), camera, 8, 1.0))
+    assert np.abs(T[:3, 3] - T_true[:3, 3]).max() < 2e-3
+    assert np.abs(T[:3, :3] - T_true[:3, :3]).max() < 2e-4
+    assert np.abs(T_start - T_true).max() > 5e-2
+
+
+def test_match_ratio_keeps_unambiguous_nearest_neighbours():
+    rng = np.random.default_rng(1)
+    target = rng.normal(size=(40, 16)).astype(np.float32)
+    source = target[[3, 7, 11, 20]] + 0.01 * rng.normal(size=(4, 16)).astype(np.float32)
+    ambiguous = (target[30] + target[31]) / 2  # equidistant from two targets: fails the ratio test
+    matches = match_ratio(np.vstack([source, ambiguous[None]]), target, cv2.NORM_L2, 0.8)
+    np.testing.assert_array_equal(matches, [[0, 3], [1, 7], [2, 11], [3, 20]])
+    assert match_ratio(None, target, cv2.NORM_L2, 0.8).shape == (0, 2)
+
+
+def test_odometry_drift_of_a_scaled_straight_line():
+    n, step = 51, 0.5
+    T_world_cam = np.tile(np.eye(4), (n, 1, 1))
+    T_world_cam[:, 2, 3] = step * np.arange(n)
+    vo = np.linalg.inv(T_world_cam[1:]) @ T_world_cam[:-1]
+    exact = odometry_drift(vo, T_world_cam)
+    assert exact["path_length_m"] == pytest.approx(25.0)
+    assert exact["end_translation_drift_pct"] == pytest.approx(0.0, abs=1e-9)
+    scaled = vo.copy()
+    scaled[:, :3, 3] *= 1.02
+    drift = odometry_drift(scaled, T_world_cam)
+    assert drift["end_translation_drift_pct"] == pytest.approx(2.0, rel=1e-6)
+    assert drift["segment_translation_drift_pct"] == pytest.approx(2.0, rel=1e-3)
+    assert drift["end_rotation_drift_deg_per_m"] == pytest.approx(0.0, abs=1e-9)
+    # A constant yaw error of 0.01 rad per step: end rotation error 0.5 rad over 25 m.
+    yawed = vo @ _pose([0, 1, 0], 0.01, [0, 0, 0])
+    assert odometry_drift(yawed, T_world_cam)["end_rotation_drift_deg_per_m"] == pytest.approx(
+        np.degrees(0.5) / 25.0, rel=1e-6)
+
+
+def test_static_euroc_frames_give_near_identity_odometry(shared_data, tmp_path):
+    dataset = load_dataset(shared_data / "euroc_v101_micro", format="euroc")
+    experience = dataset[0]
+    vo, info = estimate_odometry(experience, DisparityCache(tmp_path / "disparity"), progress=False,
+                                 max_features=400, num_hypotheses=128)
+    assert vo.shape == (len(experience) - 1, 4, 4)
+    assert not info["fallback"].any()
+    T_last_first = chain_odometry(vo)[-1]
+    assert np.linalg.norm(T_last_first[:3, 3]) < 0.02
+    angle = np.degrees(np.arccos(np.clip((np.trace(T_last_first[:3, :3]) - 1) / 2, -1, 1)))
+    assert angle < 0.5
+
+
+def _constant_experience(root: pathlib.Path, n=4, size=(48, 64)):
+    calib = StereoCalibration(fu=40.0, fv=40.0, cu=31.5, cv=23.5, baseline=0.24, width=size[1], height=size[0])
+    lefts, rights = [], []
+    for k in range(n):
+        for side, paths in (("l", lefts), ("r", rights)):
+            path = root / f"{side}{k}.png"
+            write_image(path, np.full(size + (3,), 128, np.uint8))
+            paths.append(path)
+    return Experience("flat", calib, lefts, rights, np.arange(n, dtype=float))
+
+
+def test_constant_images_fall_back_without_nan_and_results_are_cached(tmp_path):
+    experience = _constant_experience(tmp_path)
+    cache = DisparityCache(tmp_path / "cache")
+    vo, info = estimate_odometry(experience, cache, progress=False, max_features=400, num_hypotheses=128)
+    assert info["fallback"].all() and not info["cached"]
+    np.testing.assert_array_equal(vo, np.tile(np.eye(4), (3, 1, 1)))
+    again, info2 = estimate_odometry(experience, cache, progress=False, max_features=400, num_hypotheses=128)
+    assert info2["cached"]
+    np.testing.assert_array_equal(again, vo)
+    with pytest.raises(ValueError, match="detector"):
+        estimate_odometry(experience, cache, detector="surf")
