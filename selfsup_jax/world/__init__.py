@@ -1,0 +1,35 @@
+"""The embedded default data (SPEC §3): a procedural multi-experience stereo world, ray cast exactly.
+
+- `scene`: route, ground bands, vertical structures, texture atlas (`build_world`).
+- `textures`: periodic procedural tiles and trilinear sampling.
+- `raycast`: ray–plane / box / cylinder intersection, screen-space culling, shadow caster grid.
+- `lighting`, `sensor`: conditions of a time of day (sun, sky, headlight) and the camera response.
+- `render`: `render_frame`, `render_stereo`, `render_depth`, `exact_disparity`.
+- `trajectory`: one drive along the route (offsets, heading, speed).
+- `generate`: the dataset writer (`generate_world`) and `world_from_metadata`.
+"""
+
+from selfsup_jax.world.generate import (
+    calibration,
+    experience_conditions,
+    experience_names,
+    generate_world,
+    make_drives,
+    world_from_metadata,
+)
+from selfsup_jax.world.lighting import conditions_for_hour
+from selfsup_jax.world.render import (
+    cast,
+    exact_disparity,
+    render_depth,
+    render_frame,
+    render_stereo,
+)
+from selfsup_jax.world.scene import World, build_route, build_world
+from selfsup_jax.world.trajectory import Drive, make_drive
+
+__all__ = [
+    "Drive", "World", "build_route", "build_world", "calibration", "cast", "conditions_for_hour",
+    "exact_disparity", "experience_conditions", "experience_names", "generate_world", "make_drive",
+    "make_drives", "render_depth", "render_frame", "render_stereo", "world_from_metadata",
+]
