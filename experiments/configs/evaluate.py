@@ -1,0 +1,72 @@
+"""Teach & repeat evaluation (the paper's Table I): learned features vs ORB / SIFT / AKAZE.
+
+    python -m experiments.evaluate --config=experiments/configs/evaluate.py --workdir=/tmp/train \
+        --data=/tmp/world_default [--out=/tmp/train/eval] [--config.stage1.dir=/tmp/pairs_default]
+
+`:tiny` evaluates two pairs on a few frames with few RANSAC hypotheses (tests, the :smoke main job).
+"""
+
+import ml_collections
+
+from experiments.configs import pairs as pairs_config
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+    c = ml_collections.ConfigDict()
+    c.seed = 0
+    # () = Table I's six teach-repeat hours mapped to the nearest experiences; or a tuple of
+    # 'teach:repeat' entries (experience names or indices), e.g. ('exp05_1200:exp12_2200',).
+    c.pairs = ()
+    c.num_pairs = 6                       # keep the first N pairs (0 = all)
+    c.methods = ("learned", "orb", "sift", "akaze")  # 'orb:128' = ORB with a 128-keypoint budget
+    c.associations = ("ground_truth", "stage1")      # keyframe association(s) to report
+    c.checkpoint = "best"                 # 'best' or 'latest' checkpoint of the workdir
+    c.export = True                       # write the jax.export extractor next to that checkpoint
+    c.frame_stride = 1                    # evaluate every n-th repeat frame
+    c.max_frames = 0                      # at most this many repeat frames per pair (0 = all)
+    c.batch_size = 16                     # frames per jitted extraction / localization call
+    c.cache_dir = ""                      # disparity / VO cache root ('' = $SELFSUP_JAX_CACHE or ~/.cache)
+    c.train_pairs = ""                    # training manifest (pairs_train.csv) for the held-out subset
+    c.plots = True
+
+    # The stereo + RANSAC pipeline, identical for every method.
+    c.localization = ml_collections.ConfigDict()
+    c.localization.match_threshold = 0.0  # minimum ZNCC of a learned mutual-nearest-neighbour match
+    c.localization.num_hypotheses = 512
+    c.localization.chunk_size = 64
+    c.localization.threshold = 2.0        # pixels in (u, v, d)
+    c.localization.threshold_space = "stereo"
+    c.localization.min_inliers = 10       # success = at least this many RANSAC inliers
+    c.localization.refit = True
+    c.localization.min_depth = 0.1
+    c.localization.max_depth = 400.0
+
+    c.classical = ml_collections.ConfigDict()
+    c.classical.max_keypoints = 500       # per frame, strongest first (OpenCV's ORB default)
+    c.classical.ratio = 0.8               # Lowe's ratio test, both directions, plus a mutual check
+
+    # Stage-1 association: a build_pairs output folder (correspondences.npz), or '' to run SeqSLAM +
+    # VO validation on each pair with these settings.
+    c.stage1 = ml_collections.ConfigDict()
+    c.stage1.dir = ""
+    c.stage1.matching = pairs_config.get_config()
+    c.stage1.matching.sampling.num_train = 16   # one pair's graph: sampling is not used here
+    c.stage1.matching.sampling.num_val = 4
+    c.stage1.matching.plots = False
+
+    if arg == "tiny":
+        c.num_pairs = 2
+        c.max_frames = 12
+        c.frame_stride = 2
+        c.batch_size = 6
+        c.localization.num_hypotheses = 64
+        c.localization.min_inliers = 6
+        c.classical.max_keypoints = 200
+        c.stage1.matching = pairs_config.get_config("tiny")
+        c.stage1.matching.sampling.num_train = 16
+        c.stage1.matching.sampling.num_val = 4
+        c.stage1.matching.plots = False
+        c.stage1.matching.progress = False
+    elif arg:
+        raise ValueError(f"unknown evaluate config variant {arg!r} (known: tiny)")
+    return c

@@ -1,0 +1,251 @@
+"""The end-to-end main job: world → stage-1 pairs → training → teach & repeat evaluation.
+
+    python -m experiments.run --workdir=DIR [--config=experiments/configs/run.py[:smoke]]
+
+Stages and their outputs (each in its own folder of WORKDIR):
+  world   WORKDIR/world   the procedural multi-experience dataset (`world.generate_world`)
+  pairs   WORKDIR/pairs   SeqSLAM + VO validation + experience graph → training pairs (`build_pairs`)
+  train   WORKDIR/train   EM training of the network (`train_and_evaluate`), checkpoints + exports
+  eval    WORKDIR/eval    Table I: learned vs classical features, both keyframe associations
+With `ablations=True`, before eval:
+  ablation_supervised  WORKDIR/ablations/supervised   trained with the ground-truth pose loss (upper reference)
+  ablation_gt_pairs    WORKDIR/ablations/gt_pairs     self-supervised, on pairs chosen by ground truth
+and the eval table gains their rows.
+
+Re-running reuses finished stages: a stage writes WORKDIR/<stage folder>/DONE.json only after its
+outputs are complete. The marker records the stage's config and a key chaining the keys of the stages
+it reads, so a finished stage made with another config (or from changed inputs) is an error that
+names the differing fields, never a silent reuse. An unfinished stage is redone from scratch, except
+training, which resumes from its latest checkpoint. Disparity and VO caches live in WORKDIR/cache.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import pathlib
+import shutil
+import time
+from collections.abc import Callable
+from typing import Any
+
+import ml_collections
+
+from selfsup_jax.localization.evaluate import EvaluationError, config_differences
+
+MARKER = "DONE.json"
+
+
+class StageError(RuntimeError):
+    """A stage cannot run or cannot be reused; the message names the folder and the cause."""
+
+
+def _plain(config: Any) -> Any:
+    if hasattr(config, "to_dict"):
+        config = config.to_dict()
+    return json.loads(json.dumps(config, sort_keys=True, default=str))
+
+
+@dataclasses.dataclass
+class Stage:
+    """One step of the job.
+
+    name: label and marker name; folder: its output folder; config: what shapes its outputs;
+    inputs: names of the stages whose outputs it reads; run: (folder) -> summary dict;
+    resumable: an unfinished folder is continued rather than removed.
+    """
+
+    name: str
+    folder: pathlib.Path
+    config: Any
+    inputs: tuple[str, ...]
+    run: Callable[[pathlib.Path], dict]
+    resumable: bool = False
+
+
+def _key(config: Any, input_keys: list[str]) -> str:
+    h = hashlib.blake2b(digest_size=12)
+    h.update(json.dumps({"config": _plain(config), "inputs": input_keys}, sort_keys=True).encode())
+    return h.hexdigest()
+
+
+def read_marker(folder: pathlib.Path) -> dict | None:
+    path = folder / MARKER
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise StageError(f"{path}: corrupt completion marker ({e}); delete {folder} to redo the stage") from None
+
+
+def _write_marker(folder: pathlib.Path, record: dict) -> None:
+    tmp = folder / f".{MARKER}.tmp"
+    tmp.write_text(json.dumps(record, indent=2) + "\n")
+    os.replace(tmp, folder / MARKER)
+
+
+def run_stages(stages: list[Stage], log: Callable[[str], None] = print) -> dict[str, dict]:
+    """Runs or reuses each stage in order; returns {name: marker record}."""
+    records: dict[str, dict] = {}
+    start = time.perf_counter()
+    for i, stage in enumerate(stages, start=1):
+        key = _key(stage.config, [records[n]["key"] for n in stage.inputs])
+        marker = read_marker(stage.folder)
+        prefix = f"[{i}/{len(stages)} {stage.name}]"
+        if marker is not None:
+            if marker.get("key") != key:
+                differences = config_differences(marker.get("config", {}), _plain(stage.config))
+                why = ("config differs: " + "; ".join(differences[:8])) if differences else \
+                    f"its inputs changed ({', '.join(stage.inputs)} were redone or made with another config)"
+                raise StageError(f"{stage.folder}: finished with a different setup ({why}); delete it "
+                                 f"(and the later stages) or use another --workdir")
+            log(f"{prefix} reusing {stage.folder} (finished {marker.get('finished', '?')}, "
+                f"{marker.get('seconds', 0):.0f} s)")
+            records[stage.name] = marker
+            continue
+        if stage.folder.exists() and not stage.resumable:
+            log(f"{prefix} removing the unfinished {stage.folder}")
+            shutil.rmtree(stage.folder)
+        log(f"{prefix} running → {stage.folder}  (job elapsed {time.perf_counter() - start:.0f} s)")
+        tick = time.perf_counter()
+        summary = stage.run(stage.folder)
+        seconds = time.perf_counter() - tick
+        record = {"stage": stage.name, "key": key, "config": _plain(stage.config), "inputs": list(stage.inputs),
+                  "finished": time.strftime("%Y-%m-%d %H:%M:%S"), "seconds": seconds,
+                  "summary": _plain(summary)}
+        stage.folder.mkdir(parents=True, exist_ok=True)
+        _write_marker(stage.folder, record)
+        log(f"{prefix} done in {seconds:.0f} s")
+        records[stage.name] = record
+    return records
+
+
+def _require(path: pathlib.Path, what: str, stage: str) -> pathlib.Path:
+    if not path.exists():
+        raise StageError(f"{path}: missing {what}, needed by stage '{stage}' (was the earlier stage finished?)")
+    return path
+
+
+def _train_config(base: ml_collections.ConfigDict, data: pathlib.Path, pairs: pathlib.Path,
+                  cache: pathlib.Path, **train_overrides) -> ml_collections.ConfigDict:
+    config = base.copy_and_resolve_references()
+    config.data_dir, config.pairs_dir, config.cache_dir = str(data), str(pairs), str(cache)
+    for field, value in train_overrides.items():
+        config.train[field] = value
+    return config
+
+
+def _train(config: ml_collections.ConfigDict, folder: pathlib.Path, stage: str) -> dict:
+    from selfsup_jax.training.checkpoints import CONFIG_FILE, read_config
+    from selfsup_jax.training.train import train_and_evaluate
+
+    _require(pathlib.Path(config.pairs_dir) / "pairs_train.csv", "training pairs", stage)
+    if (folder / CONFIG_FILE).is_file():
+        differences = config_differences(read_config(folder).model, config.model, "model.")
+        if differences:
+            raise StageError(f"{folder / CONFIG_FILE}: the unfinished training used another model config "
+                             f"({'; '.join(differences)}); delete {folder} or use another --workdir")
+    return train_and_evaluate(config, folder)
+
+
+def _ground_truth_pairs(config: ml_collections.ConfigDict, data: pathlib.Path, folder: pathlib.Path) -> dict:
+    """Manifests sampled with ground truth (the ablation's pairs), written like stage 1's."""
+    from selfsup_jax.data import load_dataset
+    from selfsup_jax.data.pairs import TRAIN_FILE, VAL_FILE, ground_truth_pairs, write_pairs
+
+    dataset = load_dataset(data)
+    folder.mkdir(parents=True, exist_ok=True)
+    c = config.ablation_gt_pairs
+    train = ground_truth_pairs(dataset, int(c.num_train), seed=int(c.seed), max_distance=float(c.max_distance))
+    val = ground_truth_pairs(dataset, int(c.num_val), seed=int(c.seed) + 1, max_distance=float(c.max_distance))
+    write_pairs(folder / TRAIN_FILE, train, overwrite=True)
+    write_pairs(folder / VAL_FILE, val, overwrite=True)
+    return {"train": len(train), "val": len(val)}
+
+
+def run_main_job(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dict:
+    """Runs (or reuses) every stage in WORKDIR and returns the evaluation report."""
+    from selfsup_jax.data import load_dataset
+    from selfsup_jax.localization import evaluate as evaluate_lib
+    from selfsup_jax.place_recognition.pipeline import build_pairs
+    from selfsup_jax.world import generate_world
+
+    workdir = pathlib.Path(workdir).absolute()
+    workdir.mkdir(parents=True, exist_ok=True)
+    world, pairs, train, evaluation = (workdir / n for n in ("world", "pairs", "train", "eval"))
+    cache = workdir / "cache"
+    pairs_config = config.pairs.copy_and_resolve_references()
+    pairs_config.cache_dir = str(cache)
+    main_train = _train_config(config.train, world, pairs, cache)
+
+    def make_world(folder):
+        return generate_world(config.world, folder)
+
+    def make_pairs(folder):
+        _require(world / "dataset.json", "dataset", "pairs")
+        report = build_pairs(pairs_config, world, folder)
+        return {"sampling": report.get("sampling")}
+
+    stages = [
+        Stage("world", world, config.world, (), make_world),
+        Stage("pairs", pairs, pairs_config, ("world",), make_pairs),
+        Stage("train", train, main_train, ("pairs",), lambda f: _train(main_train, f, "train"), resumable=True),
+    ]
+    learned_runs = {"learned": train}
+    if config.ablations:
+        supervised = _train_config(config.train, world, pairs, cache, loss="supervised")
+        supervised_dir = workdir / "ablations" / "supervised"
+        gt_pairs_dir = workdir / "ablations" / "gt_pairs_manifest"
+        gt_train = _train_config(config.train, world, gt_pairs_dir, cache)
+        gt_train_dir = workdir / "ablations" / "gt_pairs"
+        stages += [
+            Stage("ablation_supervised", supervised_dir, supervised, ("pairs",),
+                  lambda f: _train(supervised, f, "ablation_supervised"), resumable=True),
+            Stage("ablation_gt_pairs_manifest", gt_pairs_dir, config.ablation_gt_pairs, ("world",),
+                  lambda f: _ground_truth_pairs(config, world, f)),
+            Stage("ablation_gt_pairs", gt_train_dir, gt_train, ("ablation_gt_pairs_manifest",),
+                  lambda f: _train(gt_train, f, "ablation_gt_pairs"), resumable=True),
+        ]
+        learned_runs.update({"learned_supervised_gt_pose": supervised_dir, "learned_gt_pairs": gt_train_dir})
+
+    eval_config = config.evaluate.copy_and_resolve_references()
+    eval_config.stage1.dir = str(pairs)
+    eval_config.train_pairs = str(pairs / "pairs_train.csv")
+    eval_config.cache_dir = str(cache)
+
+    def run_eval(folder):
+        dataset = load_dataset(_require(world / "dataset.json", "dataset", "eval").parent)
+        learned = {}
+        checkpoints = {}
+        for name, run_dir in learned_runs.items():
+            trained = evaluate_lib.load_learned(run_dir, eval_config.checkpoint, main_train.model)
+            if eval_config.export:
+                evaluate_lib.export_next_to(trained)
+            learned[name] = (trained.params, trained.config.model)
+            checkpoints[name] = str(trained.path)
+        report, frames = evaluate_lib.run_evaluation(
+            eval_config, dataset, learned, stage1_dir=pairs, train_pairs=eval_config.train_pairs,
+            cache_root=cache, checkpoint=checkpoints["learned"], data_label=str(world))
+        report["checkpoints"] = checkpoints
+        evaluate_lib.write_outputs(folder, report, frames, int(eval_config.localization.min_inliers),
+                                   bool(eval_config.plots), overwrite=True)
+        return {"report": str(folder / evaluate_lib.REPORT_MD)}
+
+    eval_inputs = ("train",) + (("ablation_supervised", "ablation_gt_pairs") if config.ablations else ())
+    stages.append(Stage("eval", evaluation, eval_config, eval_inputs, run_eval))
+    try:
+        records = run_stages(stages)
+    except (EvaluationError, FileNotFoundError) as e:
+        raise StageError(str(e)) from e
+    report = json.loads((evaluation / evaluate_lib.REPORT_JSON).read_text())
+    for association in report["associations"]:
+        print(f"\nTeach & repeat, association '{association}' (all frames):\n")
+        print(evaluate_lib.format_tables(report, association, "all"))
+    total = sum(r.get("seconds", 0.0) for r in records.values())
+    print("stage times: " + ", ".join(f"{n} {r.get('seconds', 0):.0f} s" for n, r in records.items())
+          + f" (sum {total:.0f} s)")
+    print(f"report: {evaluation / evaluate_lib.REPORT_MD}")
+    return report
