@@ -139,12 +139,14 @@ def test_patch_normalize_zero_mean_unit_std():
     np.testing.assert_allclose(patches.std(axis=(2, 4)), 1.0, atol=1e-5)
 
 
-@pytest.mark.parametrize("block_size", [1, 4, 64])
-def test_difference_matrix_matches_numpy(block_size):
+@pytest.mark.parametrize(
+    "block_size,query_tile,image_shape", [(1, 1024, (32, 64)), (4, 4, (32, 64)), (64, 2, (10, 10)), (5, 9, (6,))])
+def test_difference_matrix_matches_numpy(block_size, query_tile, image_shape):
     rng = np.random.default_rng(2)
-    ref = rng.normal(size=(13, 32, 64)).astype(np.float32)
-    qry = rng.normal(size=(9, 32, 64)).astype(np.float32)
-    np.testing.assert_allclose(difference_matrix(ref, qry, block_size), np_difference(ref, qry), rtol=1e-5)
+    ref = rng.normal(size=(13, *image_shape)).astype(np.float32)
+    qry = rng.normal(size=(9, *image_shape)).astype(np.float32)
+    out = difference_matrix(ref, qry, block_size, query_tile)
+    np.testing.assert_allclose(out, np_difference(ref, qry), rtol=1e-5)
 
 
 @pytest.mark.parametrize("window,block_size", [(10, 5), (4, 256), (3, 7)])
@@ -306,14 +308,13 @@ class FakeExperience:
         return self.images[k]
 
 
-def test_preprocess_experience_in_chunks():
+def test_preprocess_experience_in_chunks(capsys):
     images = route_images(10, seed=10)
     experience = FakeExperience(images)
-    seen = []
-    out = preprocess_experience(experience, chunk_size=4, progress=lambda done, total: seen.append((done, total)))
+    out = preprocess_experience(experience, chunk_size=4, show_progress=True)
     np.testing.assert_allclose(out, np.asarray(preprocess(images)), atol=1e-6)
     assert experience.reads == list(range(10))
-    assert seen == [(4, 10), (8, 10), (10, 10)]
+    assert "10/10" in capsys.readouterr().err
     images = list(images)
     images[6] = np.zeros((20, 30, 3), np.uint8)
     with pytest.raises(ValueError, match="left image 6 has shape"):

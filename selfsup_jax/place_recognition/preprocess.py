@@ -11,11 +11,13 @@ which differs from OpenCV's ``INTER_AREA`` upscaling.
 """
 
 import functools
-from typing import Callable, Protocol
+from typing import Protocol
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from selfsup_jax.progress import Progress
 
 # ITU-R BT.601 luma weights, the ones OpenCV's RGB2GRAY uses; images are RGB at the API boundary.
 _LUMA_RGB = (0.299, 0.587, 0.114)
@@ -116,7 +118,7 @@ def preprocess_experience(
     size: tuple[int, int] = (64, 32),
     patch_size: int = 8,
     chunk_size: int = 256,
-    progress: Callable[[int, int], None] | None = None,
+    show_progress: bool = False,
 ) -> np.ndarray:
     """Preprocess the left images of an experience in chunks, never holding all of them.
 
@@ -124,7 +126,7 @@ def preprocess_experience(
       frames: an object with ``len(frames)`` and ``frames.left(k) -> (H, W, 3) uint8``.
       size, patch_size: as in :func:`preprocess`.
       chunk_size: frames read and preprocessed at a time.
-      progress: optional ``progress(done, total)`` called after every chunk.
+      show_progress: print progress lines (frames, rate, ETA) to stderr.
     Returns:
       (N, height, width) float32 on the host.
     """
@@ -136,6 +138,7 @@ def preprocess_experience(
     width, height = size
     out = np.empty((total, height, width), np.float32)
     first_shape = None
+    progress = Progress("seqslam preprocess", total, unit="frames") if show_progress else None
     for start in range(0, total, chunk_size):
         chunk = []
         for k in range(start, min(start + chunk_size, total)):
@@ -149,5 +152,7 @@ def preprocess_experience(
             chunk.append(image)
         out[start:start + len(chunk)] = np.asarray(preprocess(np.stack(chunk), size, patch_size))
         if progress is not None:
-            progress(start + len(chunk), total)
+            progress.update(len(chunk))
+    if progress is not None:
+        progress.close()
     return out

@@ -49,6 +49,10 @@ _FLAT_ABSOLUTE_STD = 1e-30
 # v * k is computed in binary floating point; this nudge makes exact decimal halves (0.9 * 5 = 4.5)
 # round away from zero whichever way the product's last bit fell.
 _HALF_NUDGE = 1e-9
+# Pixels per step of the difference matrix (one 8x8 patch), and its reference rows per block
+# inside seqslam (see difference_matrix).
+_PIXEL_CHUNK = 64
+_DIFFERENCE_BLOCK = 64
 
 
 class SeqSLAMResult(NamedTuple):
@@ -108,17 +112,26 @@ def _take_rows(x: jax.Array, start, count: int) -> tuple[jax.Array, jax.Array]:
     return jnp.take(x, jnp.clip(idx, 0, x.shape[0] - 1), axis=0), valid
 
 
-def _fill_rows(n_rows: int, n_cols: int, block: int, rows_fn) -> jax.Array:
-    """(n_rows, n_cols) float32 built from ``rows_fn(start) -> (block, n_cols)`` (rows start..).
+def _fill_blocks(shape: tuple[int, int], block_shape: tuple[int, int], block_fn) -> jax.Array:
+    """(rows, cols) float32 built from ``block_fn(r0, c0) -> block_shape`` (the block at r0, c0).
 
-    The last block is moved back to end at ``n_rows`` (recomputing a few rows) rather than padded,
-    so the only full-size buffer is the output, updated in place.
+    Last blocks are moved back to end at the matrix edge (recomputing a few entries) rather than
+    padded, so the only full-size buffer is the output, updated in place.
     """
-    def body(b, out):
-        start = jnp.minimum(b * block, n_rows - block)
-        return lax.dynamic_update_slice(out, rows_fn(start), (start, 0))
+    (n_rows, n_cols), (block, tile) = shape, block_shape
+    n_tiles = -(-n_cols // tile)
 
-    return lax.fori_loop(0, -(-n_rows // block), body, jnp.zeros((n_rows, n_cols), jnp.float32))
+    def body(b, out):
+        r0 = jnp.minimum((b // n_tiles) * block, n_rows - block)
+        c0 = jnp.minimum((b % n_tiles) * tile, n_cols - tile)
+        return lax.dynamic_update_slice(out, block_fn(r0, c0), (r0, c0))
+
+    return lax.fori_loop(0, -(-n_rows // block) * n_tiles, body, jnp.zeros(shape, jnp.float32))
+
+
+def _fill_rows(n_rows: int, n_cols: int, block: int, rows_fn) -> jax.Array:
+    """(n_rows, n_cols) float32 from ``rows_fn(start) -> (block, n_cols)``, rows start .. start + block - 1."""
+    return _fill_blocks((n_rows, n_cols), (block, n_cols), lambda r0, c0: rows_fn(r0))
 
 
 def _blocked_min(n_rows: int, block: int, rows_fn) -> jax.Array:
@@ -129,29 +142,49 @@ def _blocked_min(n_rows: int, block: int, rows_fn) -> jax.Array:
     return lax.fori_loop(0, -(-n_rows // block), body, jnp.float32(jnp.inf))
 
 
-@functools.partial(jax.jit, static_argnames=("block_size",))
-def difference_matrix(reference: jax.Array, query: jax.Array, block_size: int = 256) -> jax.Array:
+@functools.partial(jax.jit, static_argnames=("block_size", "query_tile"))
+def difference_matrix(
+    reference: jax.Array, query: jax.Array, block_size: int = 64, query_tile: int = 1024
+) -> jax.Array:
     """Mean absolute difference between every reference and query image.
 
     Args:
       reference: (Nr, H, W) or (Nr, P) float, preprocessed images.
       query: (Nq, H, W) or (Nq, P) float, same image size as ``reference``.
-      block_size: reference rows per block (the temporaries are O(block_size * Nq)).
+      block_size: reference rows per block.
+      query_tile: query columns per block; each (block_size x query_tile) piece is computed 64
+        pixels at a time, so for the defaults a 64-pixel slice of the tile's queries and the
+        running sums (256 KiB each) stay in L2 cache.
     Returns:
       (Nr, Nq) float32, ``D[i, j] = mean_p |reference[i, p] - query[j, p]|``.
     """
     _check_pair(reference, query)
     _check_positive("block_size", block_size)
+    _check_positive("query_tile", query_tile)
     n_ref, n_query = reference.shape[0], query.shape[0]
     ref = reference.reshape(n_ref, -1).astype(jnp.float32)
-    qry = query.reshape(n_query, -1).astype(jnp.float32)
-    block = min(block_size, n_ref)
+    n_pixels = ref.shape[1]
+    chunk = min(_PIXEL_CHUNK, n_pixels)
+    # Zero pixels appended to both sides add |0 - 0| = 0 to every sum.
+    pad = -n_pixels % chunk
+    ref = jnp.pad(ref, ((0, 0), (0, pad)))
+    query_t = jnp.pad(query.reshape(n_query, -1).astype(jnp.float32), ((0, 0), (0, pad))).T
+    block, tile = min(block_size, n_ref), min(query_tile, n_query)
 
-    def rows(start):
-        ref_block = lax.dynamic_slice_in_dim(ref, start, block)
-        return jax.vmap(lambda r: jnp.mean(jnp.abs(qry - r), axis=-1))(ref_block)
+    def tile_values(r0, c0):
+        def one_reference(r):
+            def step(c, total):
+                r_chunk = lax.dynamic_slice_in_dim(r, c * chunk, chunk)
+                q_chunk = lax.dynamic_slice(query_t, (c * chunk, c0), (chunk, tile))
+                # A sum of broadcast rows, not a reduce over pixels: this elementwise fusion
+                # vectorises over the contiguous query axis, a float reduce on CPU does not.
+                return total + sum(jnp.abs(q_chunk[k] - r_chunk[k]) for k in range(chunk))
 
-    return _fill_rows(n_ref, n_query, block, rows)
+            return lax.fori_loop(0, ref.shape[1] // chunk, step, jnp.zeros((tile,), jnp.float32)) / n_pixels
+
+        return jax.vmap(one_reference)(lax.dynamic_slice_in_dim(ref, r0, block))
+
+    return _fill_blocks((n_ref, n_query), (block, tile), tile_values)
 
 
 def _window_zscore(d_rows: jax.Array, valid: jax.Array, half: int) -> jax.Array:
@@ -354,7 +387,7 @@ def select_matches(scores: jax.Array, rwindow: int = 10, block_size: int = 256) 
 @functools.partial(
     jax.jit, static_argnames=("offsets", "half_window", "rwindow", "block_size", "return_enhanced"))
 def _seqslam(reference, query, offsets, half_window, rwindow, block_size, return_enhanced):
-    difference = difference_matrix(reference, query, block_size)
+    difference = difference_matrix(reference, query, min(block_size, _DIFFERENCE_BLOCK))
     n_ref, n_query = difference.shape
     half = (len(offsets[0]) - 1) // 2
     margin = max(abs(o) for row in offsets for o in row)
