@@ -1,0 +1,30 @@
+"""A configuration that trains on 2 CPU cores: width 0.25 at 128x256 (the synthetic world's default
+camera), lighter decoders, matching on a 2-pixel target grid.
+
+Run:
+  python -m experiments.train --config=experiments/configs/cpu.py --workdir=DIR
+"""
+
+from experiments.configs import paper
+
+
+def get_config(arg=None):
+    if arg:
+        raise ValueError(f"cpu config takes no option, got {arg!r}")
+    config = paper.get_config()
+    config.data_dir = "/tmp/selfsup_jax/world"  # synthetic world (SPEC §3) in the folder format
+    config.pairs_dir = "/tmp/selfsup_jax/pairs"  # pair manifests sampled from that world
+
+    config.model.width = 0.25  # 16-32-64-128-128 encoder channels; 240-channel descriptors
+    config.model.decoder_width = 0.5  # the decoders are most of the FLOPs at full width
+    config.model.image_height = 128  # synthetic camera rows
+    config.model.image_width = 256  # synthetic camera columns
+    config.model.match_chunk_size = 2048  # target points per scan step
+    config.model.match_stride = 2  # 64x128 target grid: a quarter of the matching cost
+
+    config.train.batch_size = 1  # image pairs per step
+    config.train.num_steps = 3_000  # optimiser steps
+    config.train.log_every = 20  # steps between metric log lines
+    config.train.eval_every = 500  # steps between validation runs
+    config.train.checkpoint_every = 500  # steps between checkpoints
+    return config

@@ -1,0 +1,62 @@
+"""The paper's setting: full-width VGG16 U-Net at 384x512, soft matching over every target pixel,
+Adam with learning rate 1e-5 (Chen & Barfoot, RA-L 2023, §III-B and §IV-C).
+
+Run:
+  python -m experiments.train --config=experiments/configs/paper.py --workdir=DIR \
+      --config.data_dir=DATASET --config.pairs_dir=PAIRS
+"""
+
+import ml_collections
+
+
+def get_config(arg=None):
+    if arg:
+        raise ValueError(f"paper config takes no option, got {arg!r}")
+    config = ml_collections.ConfigDict()
+    config.data_dir = ""  # dataset root (SPEC §2 formats); no default for real data: pass --config.data_dir
+    config.pairs_dir = ""  # training/validation pair manifests from place recognition (stage 1)
+    config.cache_dir = ""  # disparity cache root ('' = $SELFSUP_JAX_CACHE or ~/.cache/selfsup_jax)
+    config.num_steps = ml_collections.FieldReference(100_000)  # optimiser steps; train.num_steps is this
+
+    config.model = ml_collections.ConfigDict()
+    config.model.width = 1.0  # channel multiplier; 1.0 = VGG16 (needed for pretrained weights)
+    config.model.decoder_width = 1.0  # decoder channels relative to the encoder skip they join
+    config.model.dtype = "float32"  # compute dtype of the convolutions ("bfloat16" on accelerators)
+    config.model.imagenet_normalize = True  # standardise RGB input with ImageNet mean/std inside the net
+    config.model.pretrained_weights = ""  # local .npz of VGG16 conv weights ('' = random init)
+    config.model.image_height = 384  # network input rows (multiple of 16); UTIAS images are 384x512
+    config.model.image_width = 512  # network input columns (multiple of 16)
+    config.model.cell_size = 16  # keypoint cell side in pixels: one keypoint per cell
+    config.model.softmax_temperature = 1.0  # spatial-softmax temperature inside a cell
+    config.model.matching_temperature = 0.01  # tau in softmax(zncc / tau) of the soft assignment
+    config.model.match_chunk_size = 4096  # target pixels per scan step (memory ~ keypoints x chunk)
+    config.model.match_stride = 1  # target grid stride of the soft assignment; 1 = every pixel
+    config.model.descriptor_eps = 1e-6  # variance guard of the per-pixel descriptor normalisation
+
+    config.train = ml_collections.ConfigDict()
+    config.train.lr = 1e-5  # Adam learning rate (paper)
+    config.train.batch_size = 4  # image pairs per step (not stated in the paper)
+    config.train.num_steps = config.get_ref("num_steps")  # alias of the top-level num_steps (paper: 50 epochs)
+    config.train.seed = 0  # PRNG seed for initialisation, pair order and RANSAC
+    config.train.log_every = 50  # steps between metric log lines
+    config.train.eval_every = 2_000  # steps between validation runs
+    config.train.checkpoint_every = 2_000  # steps between checkpoints
+    config.train.grad_clip_norm = 0.0  # clip gradients to this global norm (0 = off)
+    config.train.num_devices = 0  # data-parallel devices (0 = all); batch_size must divide evenly
+    config.train.num_val_pairs = 256  # validation pairs evaluated at each eval (0 = all of pairs_val)
+    config.train.loss = "selfsup"  # 'selfsup' (EM keypoint loss) or 'supervised' (ground-truth pose, ablation)
+    config.train.svd_gradient = False  # ablation: differentiate through the weighted-SVD refit of T_ts
+    config.train.weighted_loss = False  # ablation: weight the keypoint loss by the normalised w_i
+    config.train.loss_cap = 1.0  # squared 3-D errors capped at loss_cap^2 (m; 0 = no cap)
+    config.train.ransac_hypotheses = 256  # minimal 3-point sets per pair in the E-step
+    config.train.ransac_chunk_size = 64  # hypotheses scored at once
+    config.train.ransac_threshold = 2.0  # E-step inlier threshold (pixels in (u, v, d) for 'stereo')
+    config.train.ransac_threshold_space = "stereo"  # 'stereo' (u, v, d) or 'metric' (3-D, metres)
+    config.train.min_inliers = 6  # fewer RANSAC inliers: the pair is left out of the loss
+    config.train.min_depth = 0.1  # valid depth range of 3-D points (m)
+    config.train.max_depth = 400.0
+    config.train.supervised_inlier_threshold = 1.0  # supervised: inliers within this of T_gt p_s (m)
+    config.train.supervised_keypoint_weight = 1.0  # supervised: keypoint loss against T_gt
+    config.train.supervised_rotation_weight = 10.0  # supervised: mean (C_est^T C_gt - I)^2 (predecessor: 10)
+    config.train.supervised_translation_weight = 1.0  # supervised: mean (r_est - r_gt)^2 (predecessor: 1)
+    return config

@@ -1,0 +1,194 @@
+"""The feature network: VGG16 encoder, keypoint and score decoders, dense descriptor maps (SPEC §6).
+
+Input: (B, H, W, 3) float in [0, 1], RGB channel order (the order of torchvision's ImageNet VGG16),
+H and W multiples of 16. With `imagenet_normalize` (the default) the network standardises its input
+with the ImageNet mean/std that torchvision's VGG16 was trained with, so pretrained weights
+(`pretrained.load_vgg16_weights`) see the statistics they expect; the same affine map is harmless for
+a randomly initialised network, so the default does not depend on whether weights are loaded.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import flax.struct
+import jax.numpy as jnp
+
+from selfsup_jax.features import sampling
+
+# Output channels of the 13 conv layers of VGG16 up to conv5_3, per block.
+VGG16_BLOCKS: tuple[tuple[int, ...], ...] = (
+    (64, 64),
+    (128, 128),
+    (256, 256, 256),
+    (512, 512, 512),
+    (512, 512, 512),
+)
+# The descriptors concatenate blocks 1-4 (64 + 128 + 256 + 512 = 960 channels at full width).
+NUM_DESCRIPTOR_BLOCKS = 4
+# Four 2x2 pools put the bottleneck at 1/16; the keypoint cells are 16x16 too.
+DOWNSAMPLING = 2 ** (len(VGG16_BLOCKS) - 1)
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def scaled_channels(channels: int, width: float) -> int:
+    """Channel count of a layer under the width multiplier (at least 1)."""
+    return max(1, int(round(channels * width)))
+
+
+def block_channels(width: float = 1.0) -> tuple[int, ...]:
+    """Output channels of the five encoder blocks."""
+    return tuple(scaled_channels(layers[-1], width) for layers in VGG16_BLOCKS)
+
+
+def descriptor_dim(width: float = 1.0) -> int:
+    """Descriptor length C: sum of the channels of encoder blocks 1-4 (960 at width 1)."""
+    return sum(block_channels(width)[:NUM_DESCRIPTOR_BLOCKS])
+
+
+def _conv(features: int, kernel: int, dtype: Any, name: str) -> nn.Conv:
+    # He initialisation: the stack is 13+ ReLU convs deep without normalisation layers.
+    return nn.Conv(
+        features,
+        (kernel, kernel),
+        padding="SAME",
+        dtype=dtype,
+        kernel_init=nn.initializers.he_normal(),
+        name=name,
+    )
+
+
+@flax.struct.dataclass
+class NetOutput:
+    """Network outputs for a batch.
+
+    Attributes:
+      keypoint_logits: (B, H, W) float32, input to the per-cell spatial softmax.
+      scores: (B, H, W) float32 in (0, 1), sigmoid of the score decoder.
+      descriptor_maps: tuple of the outputs of encoder blocks 1-4, (B, H / 2^b, W / 2^b, C_b) for
+        b = 0..3, in the network's compute dtype, before resizing and normalisation; turn them into
+        descriptors with `descriptors.sample_descriptors` / `dense_descriptors` or match them with
+        `matching.soft_assign_maps`.
+    """
+
+    keypoint_logits: jnp.ndarray
+    scores: jnp.ndarray
+    descriptor_maps: tuple[jnp.ndarray, ...]
+
+
+class VGG16Encoder(nn.Module):
+    """VGG16 convolutions conv1_1 ... conv5_3 (3x3, ReLU), 2x2 max-pool between the five blocks.
+
+    Layer names `conv{block}_{layer}` match the pretrained-weights file layout.
+    """
+
+    width: float = 1.0
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x: jnp.ndarray) -> tuple[jnp.ndarray, ...]:
+        """(B, H, W, 3) -> five block outputs (B, H / 2^b, W / 2^b, C_b), b = 0..4."""
+        outputs = []
+        for b, layers in enumerate(VGG16_BLOCKS, start=1):
+            if b > 1:
+                x = nn.max_pool(x, (2, 2), strides=(2, 2))
+            for layer, channels in enumerate(layers, start=1):
+                conv = _conv(scaled_channels(channels, self.width), 3, self.dtype, f"conv{b}_{layer}")
+                x = nn.relu(conv(x))
+            outputs.append(x)
+        return tuple(outputs)
+
+
+class UNetDecoder(nn.Module):
+    """U-Net decoder from the 1/16 bottleneck back to full resolution, one output channel.
+
+    At each level: bilinear x2 upsampling, 3x3 conv + ReLU, concatenation with the skip (the output
+    of the encoder block at that resolution), two 3x3 conv + ReLU; a final 1x1 conv gives the map.
+    The convs of a level have `decoder_width` x the skip's channel count (1.0 = the U-Net pattern;
+    the decoders cost about twice the encoder's FLOPs then, so small CPU configs use less). Layer
+    names carry the index of the encoder block whose skip they use.
+    """
+
+    decoder_width: float = 1.0
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, blocks: tuple[jnp.ndarray, ...]) -> jnp.ndarray:
+        """Five encoder block outputs -> (B, H, W) float32 map."""
+        x = blocks[-1]
+        for b in range(len(blocks) - 1, 0, -1):
+            skip = blocks[b - 1]
+            channels = scaled_channels(skip.shape[-1], self.decoder_width)
+            x = sampling.resize_bilinear(x, skip.shape[-3:-1])
+            x = nn.relu(_conv(channels, 3, self.dtype, f"up{b}")(x))
+            x = jnp.concatenate([x, skip], axis=-1)
+            x = nn.relu(_conv(channels, 3, self.dtype, f"conv{b}_1")(x))
+            x = nn.relu(_conv(channels, 3, self.dtype, f"conv{b}_2")(x))
+        return _conv(1, 1, self.dtype, "head")(x)[..., 0].astype(jnp.float32)
+
+
+class FeatureNet(nn.Module):
+    """Keypoint / score / descriptor network of the paper (Fig. 2, §III-B).
+
+    Attributes:
+      width: channel multiplier for every layer (1.0 = VGG16; pretrained weights need 1.0).
+      decoder_width: decoder channels relative to the encoder skip they join (see UNetDecoder).
+      dtype: compute dtype of the convolutions (parameters stay float32); outputs other than the
+        descriptor maps are float32.
+      imagenet_normalize: standardise the input with the ImageNet mean/std (see module docstring).
+    """
+
+    width: float = 1.0
+    decoder_width: float = 1.0
+    dtype: Any = jnp.float32
+    imagenet_normalize: bool = True
+
+    def setup(self):
+        self.encoder = VGG16Encoder(width=self.width, dtype=self.dtype)
+        self.keypoint_decoder = UNetDecoder(decoder_width=self.decoder_width, dtype=self.dtype)
+        self.score_decoder = UNetDecoder(decoder_width=self.decoder_width, dtype=self.dtype)
+
+    def _check_images(self, images: jnp.ndarray) -> None:
+        if images.ndim != 4 or images.shape[-1] != 3:
+            raise ValueError(f"FeatureNet: images must be (B, H, W, 3) NHWC, got shape {images.shape}")
+        if not jnp.issubdtype(images.dtype, jnp.floating):
+            raise ValueError(
+                f"FeatureNet: images must be float in [0, 1], got dtype {images.dtype} "
+                "(convert uint8 images with x / 255)"
+            )
+        height, width = images.shape[1:3]
+        if height % DOWNSAMPLING or width % DOWNSAMPLING:
+            raise ValueError(
+                f"FeatureNet: image height and width must be multiples of {DOWNSAMPLING}, "
+                f"got images of shape {images.shape} (H={height}, W={width})"
+            )
+
+    def encode(self, images: jnp.ndarray) -> tuple[jnp.ndarray, ...]:
+        """Encoder only: (B, H, W, 3) in [0, 1] -> five block outputs (B, H / 2^b, W / 2^b, C_b)."""
+        self._check_images(images)
+        x = images.astype(jnp.float32)
+        if self.imagenet_normalize:
+            x = (x - jnp.asarray(IMAGENET_MEAN)) / jnp.asarray(IMAGENET_STD)
+        return self.encoder(x.astype(self.dtype))
+
+    def __call__(self, images: jnp.ndarray) -> NetOutput:
+        """(B, H, W, 3) float in [0, 1] -> NetOutput."""
+        blocks = self.encode(images)
+        return NetOutput(
+            keypoint_logits=self.keypoint_decoder(blocks),
+            scores=nn.sigmoid(self.score_decoder(blocks)),
+            descriptor_maps=blocks[:NUM_DESCRIPTOR_BLOCKS],
+        )
+
+
+def feature_net_from_config(model_config) -> FeatureNet:
+    """Build the network from a config's `model` sub-dict (keys width, decoder_width, dtype,
+    imagenet_normalize; see experiments/configs/paper.py)."""
+    return FeatureNet(
+        width=model_config.width,
+        decoder_width=model_config.decoder_width,
+        dtype=jnp.dtype(model_config.dtype),
+        imagenet_normalize=model_config.imagenet_normalize,
+    )
