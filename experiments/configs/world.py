@@ -55,7 +55,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.trajectory.max_extra_yaw_deg = 1.5            # on top of the offset's slope
     c.trajectory.yaw_wavelengths = (50.0, 23.0)     # m
     c.trajectory.speed_variation = 0.2              # speed within 0.8–1.2 × the mean
-    c.trajectory.speed_wavelengths = (120.0, 55.0, 30.0)  # m
+    c.trajectory.speed_wavelengths = (260.0, 110.0, 45.0)  # m
     c.trajectory.end_ramp = 12.0                    # offsets and yaw fade to zero at both ends (m)
     c.trajectory.frame_interval = 1.0               # s between frames
 

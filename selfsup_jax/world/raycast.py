@@ -178,7 +178,7 @@ def rectangle_pairs(rects: np.ndarray, width: int) -> tuple[np.ndarray, np.ndarr
     h = np.maximum(rects[:, 3] - rects[:, 2] + 1, 0)
     area = w * h
     hull = np.repeat(np.arange(len(rects)), area)
-    start = np.concatenate([[0], np.cumsum(area)[:-1]])
+    start = np.cumsum(area) - area
     local = np.arange(int(area.sum())) - np.repeat(start, area)
     wr = np.repeat(w, area)
     pixel = (np.repeat(rects[:, 2], area) + local // wr) * width + np.repeat(rects[:, 0], area) + local % wr
@@ -217,7 +217,7 @@ class CasterGrid:
         return point, self.items[start + local]
 
 
-def caster_grid(prims: Primitives, sun_direction: np.ndarray, cell: float = 2.0) -> CasterGrid:
+def caster_grid(prims: Primitives, sun_direction: np.ndarray, cell: float = 0.5) -> CasterGrid:
     """The `CasterGrid` of a sun direction (unit vector towards the sun, z > 0).
 
     A point above the ground can be shadowed by a primitive only if its (x, y) lies in the
@@ -227,6 +227,9 @@ def caster_grid(prims: Primitives, sun_direction: np.ndarray, cell: float = 2.0)
     L = np.asarray(sun_direction, np.float64)
     if L[2] <= 0:
         raise ValueError("caster_grid: the sun must be above the horizon")
+    if len(prims) == 0:
+        return CasterGrid(origin=np.zeros(2), cell=float(cell), shape=(1, 1), offsets=np.zeros(2, np.int64),
+                          items=np.zeros(0, np.int64))
     footprint = prims.corners[:, :4, :2]
     shift = -(prims.z1[:, None, None] / L[2]) * L[None, None, :2]
     swept = np.concatenate([footprint, footprint + shift], axis=1)  # (N, 8, 2)

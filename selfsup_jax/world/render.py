@@ -29,6 +29,8 @@ from selfsup_jax.world.scene import BOX, CYLINDER, GROUND, SKY, World
 _SHADOW_OFFSET = 1e-4
 # Grazing views are filtered as if at this cosine at most (keeps the mip level finite).
 _MIN_COS = 0.05
+# Texture filter width ∝ cos^-_OBLIQUE_EXPONENT (0: across-slope footprint only, 1: along-slope).
+_OBLIQUE_EXPONENT = 0.3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,9 +43,9 @@ class Hits:
       prim: (P,) int32 primitive index, GROUND or SKY.
       face: (P,) int8 face code (see raycast.primitive_hit; 2 for the ground).
       point: (P, 3) world points (zero for the sky).
-      normal: (P, 3) unit outward normals (zero for the sky).
-      uv: (P, 2) surface texture coordinates in metres.
-      footprint: (P,) pixel footprint on the surface in metres (the texture filter width).
+      normal: (P, 3) float32 unit outward normals (zero for the sky).
+      uv: (P, 2) float32 surface texture coordinates in metres.
+      footprint: (P,) float32 pixel footprint on the surface in metres (the texture filter width).
       direction: (P, 3) world ray directions, scaled to unit camera z.
     """
 
@@ -110,21 +112,24 @@ def cast(world: World, T_world_cam: np.ndarray, calib: StereoCalibration) -> Hit
         prim[pix[win]] = j[win]
         face[pix[win]] = f[win]
 
-    point = o + depth[:, None] * direction
-    point[prim == SKY] = 0.0
-    normal = np.zeros_like(point)
-    uv = np.zeros((len(depth), 2))
-    stretch = np.ones(len(depth))
-    ground = prim == GROUND
-    normal[ground, 2] = 1.0
-    uv[ground] = point[ground, :2]
+    sky = prim == SKY
+    point = o + np.where(sky, 0.0, depth)[:, None] * direction
+    point[sky] = 0.0
+    # Shading quantities need no more than float32; points stay float64 for the shadow rays.
+    normal = np.zeros(point.shape, np.float32)
+    normal[:, 2] = prim == GROUND
+    uv = point[:, :2].astype(np.float32)  # the ground's; primitives overwrite theirs
+    stretch = np.ones(len(depth), np.float32)
     hit = np.nonzero(prim >= 0)[0]
     if len(hit):
         normal[hit], uv[hit], stretch[hit] = _surface_frames(world, prim[hit], face[hit], point[hit])
-    ray_len = np.sqrt(np.einsum("ij,ij->i", direction, direction))
-    cos = np.abs(np.einsum("ij,ij->i", normal, direction)) / ray_len
-    footprint = (np.where(np.isfinite(depth), depth, 0.0) * ray_len / calib.fu
-                 / np.sqrt(np.maximum(cos, _MIN_COS)) * stretch)
+    direction32 = direction.astype(np.float32)
+    ray_len = np.sqrt(np.einsum("ij,ij->i", direction32, direction32))
+    cos = np.abs(np.einsum("ij,ij->i", normal, direction32)) / ray_len
+    # The footprint is anisotropic on oblique surfaces (1 across, 1/cos along the slope); a
+    # compromise below the geometric mean keeps oblique ground sharp without visible aliasing.
+    footprint = (np.where(np.isfinite(depth), depth, 0.0).astype(np.float32) * (ray_len / np.float32(calib.fu))
+                 * np.maximum(cos, np.float32(_MIN_COS)) ** np.float32(-_OBLIQUE_EXPONENT) * stretch)
     return Hits(shape=(calib.height, calib.width), depth=depth, prim=prim, face=face, point=point,
                 normal=normal, uv=uv, footprint=footprint, direction=direction)
 

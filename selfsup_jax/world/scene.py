@@ -75,6 +75,18 @@ class Primitives:
     def __len__(self) -> int:
         return len(self.kind)
 
+    @classmethod
+    def from_lists(cls, kind, centre, half, yaw, z0, z1, material, tint=None, uv_offset=None) -> "Primitives":
+        """Primitives from per-primitive sequences (material as names or ids); defaults: no tint, no offset."""
+        n = len(kind)
+        material = [MATERIAL_IDS[m] if isinstance(m, str) else int(m) for m in material]
+        return cls(kind=np.asarray(kind, np.int8).reshape(n), centre=np.asarray(centre, np.float64).reshape(n, 2),
+                   half=np.asarray(half, np.float64).reshape(n, 2), yaw=np.asarray(yaw, np.float64).reshape(n),
+                   z0=np.asarray(z0, np.float64).reshape(n), z1=np.asarray(z1, np.float64).reshape(n),
+                   material=np.asarray(material, np.int32).reshape(n),
+                   tint=np.ones((n, 3), np.float32) if tint is None else np.asarray(tint, np.float32).reshape(n, 3),
+                   uv_offset=np.zeros((n, 2)) if uv_offset is None else np.asarray(uv_offset, np.float64).reshape(n, 2))
+
     @functools.cached_property
     def corners(self) -> np.ndarray:
         """(N, 8, 3) corners of each primitive's bounding box (a cylinder's circumscribed prism)."""
@@ -143,19 +155,19 @@ class World:
         struct = np.nonzero(~ground)[0]
         g = np.nonzero(ground)[0]
         p = prim[struct]
-        coords = np.array(uv, np.float64)
-        coords[struct] += self.primitives.uv_offset[p] + 17.0 * face[struct, None]
+        coords = np.array(uv, np.float32)
+        coords[struct] += self.primitives.uv_offset[p] + np.float32(17.0) * face[struct, None]
 
         # Two low-frequency layers (the second rotated and finer) break the tiles' periodicity.
         macro = atlas.index("macro")
-        c, s = np.cos(MESO_ANGLE), np.sin(MESO_ANGLE)
+        c, s = np.float32(np.cos(MESO_ANGLE)), np.float32(np.sin(MESO_ANGLE))
         layers = atlas.sample(
             macro,
-            np.concatenate([coords[:, 0] / MACRO_TEXEL, (c * coords[:, 0] - s * coords[:, 1]) / MESO_TEXEL]),
-            np.concatenate([coords[:, 1] / MACRO_TEXEL, (s * coords[:, 0] + c * coords[:, 1]) / MESO_TEXEL]),
-            np.concatenate([footprint / MACRO_TEXEL, footprint / MESO_TEXEL]))
+            np.concatenate([coords[:, 0] * (1 / MACRO_TEXEL), (c * coords[:, 0] - s * coords[:, 1]) * (1 / MESO_TEXEL)]),
+            np.concatenate([coords[:, 1] * (1 / MACRO_TEXEL), (s * coords[:, 0] + c * coords[:, 1]) * (1 / MESO_TEXEL)]),
+            np.concatenate([footprint * (1 / MACRO_TEXEL), footprint * (1 / MESO_TEXEL)]))
         big, meso = layers[:n], layers[n:]
-        modulation = (1.0 + 0.35 * big[:, 0]) * (1.0 + 0.3 * meso[:, 2])
+        modulation = (1.0 + 0.35 * big[:, 0]) * (1.0 + meso[:, 2])
 
         material = np.empty(n, np.int64)
         material[struct] = self.primitives.material[p]
@@ -165,8 +177,8 @@ class World:
         verge_edge = self.road_half_width + self.shoulder_width
         band = np.where(d < road_edge, 0, np.where(d < verge_edge, 1, 2))
         material[g] = np.array([MATERIAL_IDS["asphalt"], MATERIAL_IDS["gravel"], MATERIAL_IDS["grass"]])[band]
-        ts = atlas.texel_size[material]
-        out = atlas.sample(material, coords[:, 0] / ts, coords[:, 1] / ts, footprint / ts)
+        inv_ts = (1.0 / atlas.texel_size[material]).astype(np.float32)
+        out = atlas.sample(material, coords[:, 0] * inv_ts, coords[:, 1] * inv_ts, footprint * inv_ts)
 
         # Blend across band edges over ±BAND_BLEND metres.
         to_edge = np.where(np.abs(d - road_edge) < np.abs(d - verge_edge), d - road_edge, d - verge_edge)
@@ -175,8 +187,8 @@ class World:
             other_band = np.where(to_edge[blend] < 0, band[blend] + 1, band[blend] - 1)
             other = np.array([MATERIAL_IDS["asphalt"], MATERIAL_IDS["gravel"], MATERIAL_IDS["grass"]])[other_band]
             gb = g[blend]
-            ts_o = atlas.texel_size[other]
-            second = atlas.sample(other, coords[gb, 0] / ts_o, coords[gb, 1] / ts_o, footprint[gb] / ts_o)
+            inv_o = (1.0 / atlas.texel_size[other]).astype(np.float32)
+            second = atlas.sample(other, coords[gb, 0] * inv_o, coords[gb, 1] * inv_o, footprint[gb] * inv_o)
             w = (0.5 - 0.5 * np.abs(to_edge[blend]) / BAND_BLEND).astype(np.float32)[:, None]
             out[gb] = (1 - w) * out[gb] + w * second
         out[struct] *= self.primitives.tint[p]
@@ -272,12 +284,10 @@ class _Placer:
         return True
 
     def primitives(self) -> Primitives:
-        cols = list(zip(*self.rows))
-        return Primitives(
-            kind=np.array(cols[0], np.int8), centre=np.stack(cols[1]), half=np.stack(cols[2]),
-            yaw=np.array(cols[3], np.float64), z0=np.array(cols[4], np.float64),
-            z1=np.array(cols[5], np.float64), material=np.array(cols[6], np.int32),
-            tint=np.stack(cols[7]), uv_offset=np.stack(cols[8]))
+        if not self.rows:
+            return Primitives.from_lists(*([[]] * 7))
+        kind, centre, half, yaw, z0, z1, material, tint, offset = (list(c) for c in zip(*self.rows))
+        return Primitives.from_lists(kind, centre, half, yaw, z0, z1, material, tint, offset)
 
 
 def _tint(rng, spread=0.15, base=(1.0, 1.0, 1.0)):

@@ -99,32 +99,32 @@ class TextureAtlas:
           (N, 3) float32.
         """
         size = self.size
-        # Reduce by the level-0 period first (a multiple of every level's period), then work in float32.
-        x = np.asarray(x, np.float64)
-        y = np.asarray(y, np.float64)
-        x = (x - np.floor(x * (1.0 / size)) * size).astype(np.float32)
-        y = (y - np.floor(y * (1.0 / size)) * size).astype(np.float32)
+        # Reduce by the level-0 period (a multiple of every level's period); then every level's
+        # coordinate lies within one texel of its tile, which the padding covers: no further wrap.
+        x = np.asarray(x, np.float32)
+        y = np.asarray(y, np.float32)
+        inv = np.float32(1.0 / size)
+        x = x - np.floor(x * inv) * np.float32(size)
+        y = y - np.floor(y * inv) * np.float32(size)
         n = x.shape[0]
-        column = np.broadcast_to(np.asarray(texture, np.int64) * (size + 2), (n,)).astype(np.float32)
         top = self.num_levels - 1
         lod = np.clip(np.log2(np.maximum(np.asarray(footprint, np.float32), np.float32(1e-6))), 0.0, top)
         base = np.minimum(lod.astype(np.int32), max(top - 1, 0))
-        frac = lod - base
-        scales = np.exp2(-np.arange(self.num_levels, dtype=np.float32))
-        level_y = self.level_y.astype(np.float32)
+        frac = (lod - base)[:, None]
+        column = np.float32(0.5) + np.asarray(texture, np.float32) * np.float32(size + 2)
+        scales = np.exp2(-np.arange(self.num_levels + 1, dtype=np.float32))
+        row = self.level_y.astype(np.float32) + np.float32(0.5)
         map_x = np.empty(2 * n, np.float32)
         map_y = np.empty(2 * n, np.float32)
         for half, level in ((slice(0, n), base), (slice(n, 2 * n), np.minimum(base + 1, top))):
+            # Texel centre j of level l sits at level-0 coordinate (j + 0.5) 2^l - 0.5; +1 for the padding.
             scale = scales[level]
-            side = size * scale
-            # Texel centre j of level l sits at level-0 coordinate (j + 0.5) 2^l - 0.5.
-            xl = (x + 0.5) * scale - 0.5
-            yl = (y + 0.5) * scale - 0.5
-            map_x[half] = xl - np.floor(xl / side) * side + 1 + column
-            map_y[half] = yl - np.floor(yl / side) * side + 1 + level_y[level]
+            shift = np.float32(0.5) * scale
+            map_x[half] = x * scale + (shift + column)
+            map_y[half] = y * scale + (shift + row[level])
         values = _remap(self.image, map_x, map_y)
         lo, hi = values[:n], values[n:]
-        return lo + frac[:, None] * (hi - lo)
+        return lo + frac * (hi - lo)
 
 
 def _remap(image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:
@@ -216,9 +216,19 @@ def _scatter_blobs(rng, image, count, radius_range, colour_fn, elongation=(1.0, 
 
 def asphalt_tile(rng: np.random.Generator, size: int) -> np.ndarray:
     grain = fractal_noise(rng, size, base_cells=8, octaves=6, persistence=0.75)
-    tile = _colourise(grain, (0.16, 0.16, 0.17), 0.28)
-    _scatter_blobs(rng, tile, size * size // 90, (0.6, 1.6),
-                   lambda: np.full(3, rng.uniform(0.05, 0.38)), elongation=(0.6, 1.0))
+    tile = _colourise(grain, (0.16, 0.16, 0.17), 0.4)
+    _scatter_blobs(rng, tile, size * size // 60, (0.6, 2.2),
+                   lambda: np.full(3, rng.choice([rng.uniform(0.03, 0.08), rng.uniform(0.3, 0.5)])),
+                   elongation=(0.5, 1.0))
+    for _ in range(size // 24):  # tar-filled cracks
+        points = np.cumsum(rng.normal(0, 4, (12, 2)), axis=0) + rng.uniform(0, size, 2)
+
+        def draw(img, dx, dy, points=points):
+            pts = np.round((points + (dx, dy)) * 16).astype(np.int32).reshape(-1, 1, 2)
+            cv2.polylines(img, [pts], False, (0.04, 0.04, 0.045), 1, cv2.LINE_AA, 4)
+
+        centre = points.mean(axis=0)
+        _wrapped_draw(tile, draw, centre[0], centre[1], float(np.max(np.abs(points - centre))) + 2)
     return np.clip(tile, 0, 1)
 
 
@@ -321,10 +331,16 @@ def paint_tile(rng: np.random.Generator, size: int) -> np.ndarray:
 
 
 def macro_tile(rng: np.random.Generator, size: int) -> np.ndarray:
-    """Three independent low-frequency noise channels in about [-1, 1] (brightness, band edges, dirt)."""
-    channels = [fractal_noise(rng, size, base_cells=4, octaves=5, persistence=0.55) / 2.5
-                for _ in range(3)]
-    return np.clip(np.stack(channels, axis=-1), -1, 1).astype(np.float32)
+    """Modulation layers in about [-1, 1]: two smooth noise channels (brightness, band edges) and a
+    third of sharp-edged spots (stains, patches, pebbles) on faint noise, which gives every surface
+    salient, non-repeating detail."""
+    smooth = [fractal_noise(rng, size, base_cells=4, octaves=5, persistence=0.55) / 2.5 for _ in range(2)]
+    spots = (0.12 * fractal_noise(rng, size, base_cells=8, octaves=5, persistence=0.6))[:, :, None]
+    spots = np.repeat(spots, 3, axis=2).astype(np.float32)
+    _scatter_blobs(rng, spots, size * size // 60, (1.2, 6.0),
+                   lambda: np.full(3, rng.choice([-1.0, 1.0]) * rng.uniform(0.25, 0.6)),
+                   elongation=(0.4, 1.0))
+    return np.clip(np.stack(smooth + [spots[:, :, 0]], axis=-1), -1, 1).astype(np.float32)
 
 
 TILE_GENERATORS: dict[str, Callable[[np.random.Generator, int], np.ndarray]] = {

@@ -40,14 +40,22 @@ class Drive:
     times: np.ndarray
 
 
-def end_taper(s: np.ndarray, length: float, ramp: float) -> np.ndarray:
-    """Smooth window: 0 at s = 0 and s = length, 1 farther than `ramp` from both ends."""
-    def smooth(x):
-        t = np.clip(x / ramp, 0.0, 1.0)
-        return t * t * (3 - 2 * t)
+def _smooth(x: np.ndarray, ramp: float) -> tuple[np.ndarray, np.ndarray]:
+    """Smoothstep of x / ramp clipped to [0, 1], and its derivative with respect to x."""
+    t = np.clip(x / ramp, 0.0, 1.0)
+    inside = (x > 0) & (x < ramp)
+    return t * t * (3 - 2 * t), np.where(inside, 6 * t * (1 - t) / ramp, 0.0)
 
+
+def end_taper(s: np.ndarray, length: float, ramp: float) -> tuple[np.ndarray, np.ndarray]:
+    """Smooth window w(s): 0 at s = 0 and s = length, 1 farther than `ramp` from both ends.
+
+    Returns w and dw/ds, each shaped like s.
+    """
     s = np.asarray(s, np.float64)
-    return smooth(s) * smooth(length - s)
+    a, da = _smooth(s, ramp)
+    b, db = _smooth(length - s, ramp)
+    return a * b, da * b - a * db
 
 
 class SmoothSignal:
@@ -107,11 +115,9 @@ def make_drive(route: Route, rng: np.random.Generator, num_frames: int, T_sv: np
     s = np.interp(np.linspace(0.0, elapsed[-1], num_frames), elapsed, fine)
 
     max_offset = float(config["max_lateral_offset"])
-    window = end_taper(s, length, ramp)
+    window, dwindow = end_taper(s, length, ramp)
     offset = max_offset * window * offset_signal(s)
-    h = 1e-3
-    slope = max_offset * (end_taper(s + h, length, ramp) * offset_signal(s + h)
-                          - end_taper(s - h, length, ramp) * offset_signal(s - h)) / (2 * h)
+    slope = max_offset * (dwindow * offset_signal(s) + window * offset_signal.derivative(s))
     kappa = route.curvature_at(s)
     extra_yaw = math.radians(float(config["max_extra_yaw_deg"])) * window * yaw_signal(s)
     # Moving along the offset curve: its direction turns by atan(o' / (1 − κ o)) from the centreline.
