@@ -1,0 +1,195 @@
+"""Training batches from a dataset and a pair manifest: images, cached disparity, deterministic order.
+
+The order is a function of the step only: sample position p = step · B + j lies in epoch
+e = p // P (P pairs), which visits the pairs in the permutation drawn from (seed, e). A resumed run
+therefore sees exactly the batches an uninterrupted one would.
+
+Disparity comes from `DisparityCache` (computed once per frame, then read from disk). NaN (invalid)
+is replaced by 0 plus a validity mask here, before anything reaches the device.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+from collections.abc import Sequence
+
+import numpy as np
+
+from selfsup_jax import geometry
+from selfsup_jax.data import DataError, Dataset
+from selfsup_jax.data.disparity import DisparityCache
+from selfsup_jax.data.pairs import Pairs
+from selfsup_jax.data.transforms import invert
+from selfsup_jax.training.step import Batch
+
+_INTRINSICS = geometry.StereoCamera._fields
+
+
+def train_indices(step: int, batch_size: int, num_pairs: int, seed: int) -> np.ndarray:
+    """(B,) int64 manifest rows of the batch taken at `step` (0-based: the state's step before it)."""
+    positions = step * batch_size + np.arange(batch_size)
+    epochs, offsets = np.divmod(positions, num_pairs)
+    out = np.empty(batch_size, np.int64)
+    for epoch in np.unique(epochs):
+        order = np.random.default_rng([seed, int(epoch)]).permutation(num_pairs)
+        sel = epochs == epoch
+        out[sel] = order[offsets[sel]]
+    return out
+
+
+def relative_ground_truth(dataset: Dataset, pairs: Pairs, index: Sequence[int]) -> np.ndarray:
+    """(K, 4, 4) float64 T_ts = T_world_t⁻¹ T_world_s of the given manifest rows.
+
+    Reads ground truth: for validation monitoring and the supervised ablation only.
+    """
+    poses = {}
+
+    def pose(name: str, frame: int) -> np.ndarray:
+        if name not in poses:
+            poses[name] = dataset[name].ground_truth()
+        return poses[name][frame]
+
+    return np.stack([
+        invert(pose(str(pairs.target_experience[i]), int(pairs.target_frame[i])))
+        @ pose(str(pairs.source_experience[i]), int(pairs.source_frame[i]))
+        for i in index
+    ])
+
+
+def make_batch(source_image: np.ndarray, target_image: np.ndarray, source_disparity: np.ndarray,
+               target_disparity: np.ndarray, intrinsics: np.ndarray,
+               T_ts_gt: np.ndarray | None = None) -> Batch:
+    """Host `Batch` from images and NaN-marked disparity; NaN never leaves this function.
+
+    Args:
+      source_image, target_image: (B, H, W, 3) uint8, or float in [0, 1].
+      source_disparity, target_disparity: (B, H, W) float pixels, NaN (or inf) where invalid.
+      intrinsics: (B, 5) float (fu, fv, cu, cv, baseline) of each pair's camera.
+      T_ts_gt: optional (B, 4, 4) ground truth (supervised ablation only).
+    """
+    def image(x):
+        x = np.asarray(x)
+        return x.astype(np.float32) / 255.0 if x.dtype == np.uint8 else x.astype(np.float32)
+
+    def disparity(d):
+        d = np.asarray(d, np.float32)
+        valid = np.isfinite(d)
+        return np.where(valid, d, 0).astype(np.float32), valid
+
+    src_d, src_v = disparity(source_disparity)
+    trg_d, trg_v = disparity(target_disparity)
+    intrinsics = np.asarray(intrinsics, np.float32)
+    return Batch(
+        source_image=image(source_image), target_image=image(target_image),
+        source_disparity=src_d, target_disparity=trg_d, source_valid=src_v, target_valid=trg_v,
+        camera=geometry.StereoCamera(*intrinsics.T),
+        T_ts_gt=None if T_ts_gt is None else np.asarray(T_ts_gt, np.float32),
+    )
+
+
+def intrinsics_of(calibration) -> list[float]:
+    """[fu, fv, cu, cv, baseline] of a calibration."""
+    return [float(getattr(calibration, n)) for n in _INTRINSICS]
+
+
+class PairLoader:
+    """Loads manifest rows as host `Batch`es (NumPy arrays).
+
+    Args:
+      dataset: the dataset the manifest refers to (checked here).
+      pairs: manifest.
+      cache: disparity cache.
+      with_ground_truth: attach T_ts_gt (the supervised ablation only).
+      source: name used in error messages (the manifest file).
+    """
+
+    def __init__(self, dataset: Dataset, pairs: Pairs, cache: DisparityCache,
+                 with_ground_truth: bool = False, source: str = "pairs"):
+        pairs.validate(dataset, source)
+        self.dataset, self.pairs, self.cache = dataset, pairs, cache
+        self.with_ground_truth = with_ground_truth
+        self.source = source
+        shapes = {dataset[str(n)].calibration.image_shape
+                  for n in set(pairs.source_experience.tolist()) | set(pairs.target_experience.tolist())}
+        if len(shapes) != 1:
+            raise DataError(f"{source}: the pairs mix image sizes {sorted(shapes)}; training needs one size")
+        self.image_shape: tuple[int, int] = shapes.pop()
+
+    def __len__(self) -> int:
+        return len(self.pairs)
+
+    def _frame(self, name: str, k: int):
+        experience = self.dataset[name]
+        left, right = experience.stereo(k)
+        disparity = self.cache.get(left, right, calibration=experience.calibration)
+        return left, disparity, experience.calibration
+
+    def load(self, index: Sequence[int]) -> Batch:
+        """Host batch of the given manifest rows (float32 images in [0, 1], NaN-free disparity)."""
+        fields = {k: [] for k in ("source_image", "target_image", "source_disparity", "target_disparity")}
+        cameras = []
+        for i in index:
+            src_name, trg_name = str(self.pairs.source_experience[i]), str(self.pairs.target_experience[i])
+            src = self._frame(src_name, int(self.pairs.source_frame[i]))
+            trg = self._frame(trg_name, int(self.pairs.target_frame[i]))
+            a, b = intrinsics_of(src[2]), intrinsics_of(trg[2])
+            if not np.allclose(a, b, rtol=1e-6):
+                raise DataError(f"{self.source}: row {int(i) + 2} pairs experiences '{src_name}' and "
+                                f"'{trg_name}' with different intrinsics {a} vs {b}")
+            cameras.append(a)
+            for side, (image, disparity, _) in (("source", src), ("target", trg)):
+                fields[f"{side}_image"].append(image)
+                fields[f"{side}_disparity"].append(disparity)
+        return make_batch(
+            **{k: np.stack(v) for k, v in fields.items()}, intrinsics=np.asarray(cameras),
+            T_ts_gt=(relative_ground_truth(self.dataset, self.pairs, index)
+                     if self.with_ground_truth else None),
+        )
+
+
+class Prefetcher:
+    """Loads the batches of consecutive steps in a background thread, `depth` ahead.
+
+        prefetch = Prefetcher(lambda step: loader.load(train_indices(step, ...)), start, stop)
+        batch = prefetch.get(step)   # steps must be asked for in order
+    """
+
+    def __init__(self, load_fn, start: int, stop: int, depth: int = 2):
+        self._queue: queue.Queue = queue.Queue(maxsize=depth)
+        self._next = start
+        self._stop = threading.Event()
+
+        def work():
+            for step in range(start, stop):
+                if self._stop.is_set():
+                    return
+                try:
+                    item = (step, load_fn(step), None)
+                except BaseException as e:  # handed to the consumer, which re-raises it
+                    item = (step, None, e)
+                while not self._stop.is_set():
+                    try:
+                        self._queue.put(item, timeout=0.1)
+                        break
+                    except queue.Full:
+                        continue
+                if item[2] is not None:
+                    return
+
+        self._thread = threading.Thread(target=work, daemon=True, name="batch-prefetch")
+        self._thread.start()
+
+    def get(self, step: int):
+        if step != self._next:
+            raise RuntimeError(f"Prefetcher: asked for step {step}, expected {self._next}")
+        got, batch, error = self._queue.get()
+        if error is not None:
+            raise error
+        assert got == step
+        self._next += 1
+        return batch
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)

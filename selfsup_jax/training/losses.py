@@ -1,0 +1,291 @@
+"""The EM objective for one image pair (SPEC §6, paper §III-B): correspondences, E-step, M-step losses.
+
+Per pair:
+  correspondences  source keypoints (one per 16x16 cell), their descriptors and scores; soft
+                   assignment over all target pixels -> q̂_t, target descriptor and score there; 3-D
+                   points from the disparity; weights w = ½ (zncc(d_s, d̂_t) + 1) s_s ŝ_t (0 if invalid).
+  E-step           RANSAC + weighted SVD on the inliers -> T̂_ts (under stop-gradient unless the
+                   `svd_gradient` ablation lets the gradient through the SVD refit).
+  M-step           keypoint loss  mean_i∈inliers min(‖T̂_ts p_s − p̂_t‖², cap²), T̂_ts held fixed;
+                   optionally weighted by the normalised w (the `weighted_loss` ablation).
+The supervised predecessor's losses (ground-truth pose; upper-reference ablation only) are here too.
+
+Everything handles one pair; the step vmaps it over the batch. Disparity enters as finite values plus
+a validity mask (invalid pixels hold 0), so no NaN is ever part of the graph.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+
+from selfsup_jax import geometry
+from selfsup_jax.features import descriptors as descriptors_lib
+from selfsup_jax.features import keypoints as keypoints_lib
+from selfsup_jax.features import matching, sampling
+
+LOSSES = ("selfsup", "supervised")
+
+
+@dataclasses.dataclass(frozen=True)
+class LossSettings:
+    """Static (hashable) settings of the correspondence, E-step and loss computations.
+
+    Attributes:
+      cell_size: keypoint cell side in pixels (one keypoint per cell).
+      keypoint_temperature: temperature of the per-cell spatial softmax.
+      match_temperature: tau of the soft assignment softmax(zncc / tau).
+      match_chunk_size: target pixels per soft-assignment scan step (memory bound).
+      match_stride: target grid stride of the soft assignment (1 = every pixel, the paper).
+      descriptor_eps: variance guard of the descriptor normalisation.
+      min_depth, max_depth: valid depth range in metres for 3-D points.
+      ransac_hypotheses, ransac_chunk_size: RANSAC minimal sets, and how many are scored at once.
+      ransac_threshold: inlier threshold (metres for 'metric', pixels for 'stereo').
+      ransac_threshold_space: 'metric' (3-D distance) or 'stereo' ((u, v, d) distance).
+      min_inliers: a pair contributes to the loss only when RANSAC finds at least this many inliers.
+      loss: 'selfsup' (EM keypoint loss, no ground truth) or 'supervised' (ground-truth pose).
+      svd_gradient: let the gradient flow through the weighted-SVD refit of T̂_ts.
+      weighted_loss: weight each inlier's squared error by its normalised weight w.
+      loss_cap: squared errors are capped at loss_cap² (metres; 0 = no cap).
+      supervised_inlier_threshold: ground-truth outlier rejection, ‖T_gt p_s − p̂_t‖ < threshold (m).
+      supervised_keypoint_weight, supervised_rotation_weight, supervised_translation_weight: weights
+        of the predecessor's keypoint loss and pose loss terms.
+    """
+
+    cell_size: int = 16
+    keypoint_temperature: float = 1.0
+    match_temperature: float = 0.01
+    match_chunk_size: int = 4096
+    match_stride: int = 1
+    descriptor_eps: float = 1e-6
+    min_depth: float = 0.1
+    max_depth: float = 400.0
+    ransac_hypotheses: int = 256
+    ransac_chunk_size: int = 64
+    ransac_threshold: float = 0.2
+    ransac_threshold_space: str = "metric"
+    min_inliers: int = 6
+    loss: str = "selfsup"
+    svd_gradient: bool = False
+    weighted_loss: bool = False
+    loss_cap: float = 1.0
+    supervised_inlier_threshold: float = 1.0
+    supervised_keypoint_weight: float = 1.0
+    supervised_rotation_weight: float = 10.0
+    supervised_translation_weight: float = 1.0
+
+    def __post_init__(self):
+        if self.loss not in LOSSES:
+            raise ValueError(f"config field 'train.loss' must be one of {LOSSES}, got {self.loss!r}")
+        if self.ransac_threshold_space not in geometry.DEFAULT_THRESHOLDS:
+            raise ValueError(
+                f"config field 'train.ransac_threshold_space' must be one of "
+                f"{sorted(geometry.DEFAULT_THRESHOLDS)}, got {self.ransac_threshold_space!r}"
+            )
+        for name in ("match_temperature", "ransac_threshold", "supervised_inlier_threshold"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"loss setting '{name}' must be positive, got {getattr(self, name)}")
+        if self.loss_cap < 0:
+            raise ValueError(f"config field 'train.loss_cap' must be >= 0 (0 = off), got {self.loss_cap}")
+
+
+@flax.struct.dataclass
+class Correspondences:
+    """Soft correspondences of one pair, N = number of keypoint cells.
+
+    Attributes:
+      uv_src: (N, 2) float32 source keypoints, (u, v) pixels.
+      uv_trg: (N, 2) float32 soft-assigned target points q̂_t, (u, v) pixels.
+      p_src: (N, 3) float32 source camera-frame points (metres), 0 where invalid.
+      p_trg: (N, 3) float32 target camera-frame points p̂_t (metres), 0 where invalid.
+      weights: (N,) float32 w in [0, 1], 0 where invalid.
+      valid: (N,) bool, both points have valid disparity and depth.
+    """
+
+    uv_src: jax.Array
+    uv_trg: jax.Array
+    p_src: jax.Array
+    p_trg: jax.Array
+    weights: jax.Array
+    valid: jax.Array
+
+
+def sample_disparity(disparity: jax.Array, valid: jax.Array, uv: jax.Array):
+    """Bilinear disparity at sub-pixel points, valid only where every pixel it mixes is valid.
+
+    Args:
+      disparity: (H, W) float32, finite (0 at invalid pixels).
+      valid: (H, W) bool.
+      uv: (N, 2) float, (u, v) pixels.
+
+    Returns:
+      values: (N,) float32 (0 where invalid); ok: (N,) bool.
+    """
+    height, width = disparity.shape
+    # The interpolated mask is 1 exactly when every pixel with non-zero interpolation weight is valid.
+    coverage = sampling.bilinear_sample(valid.astype(jnp.float32), uv)
+    ok = sampling.inside_image(uv, height, width) & (coverage > 1.0 - 1e-6)
+    values = sampling.bilinear_sample(jnp.where(valid, disparity, 0.0), uv)
+    return jnp.where(ok, values, 0.0), ok
+
+
+def correspondences(
+    src_logits: jax.Array,
+    src_scores: jax.Array,
+    src_maps,
+    trg_scores: jax.Array,
+    trg_maps,
+    src_disparity: jax.Array,
+    src_valid: jax.Array,
+    trg_disparity: jax.Array,
+    trg_valid: jax.Array,
+    camera: geometry.StereoCamera,
+    settings: LossSettings,
+) -> Correspondences:
+    """Differentiable soft correspondences of one image pair.
+
+    Args:
+      src_logits: (H, W) source keypoint logits; src_scores, trg_scores: (H, W) scores in (0, 1).
+      src_maps, trg_maps: descriptor block maps of each image (`NetOutput.descriptor_maps`, no batch).
+      src_disparity, trg_disparity: (H, W) float32, 0 where invalid; src_valid, trg_valid: (H, W) bool.
+      camera: stereo intrinsics (scalar fields).
+      settings: static settings.
+    """
+    uv_src = keypoints_lib.spatial_softmax_keypoints(
+        src_logits, settings.cell_size, settings.keypoint_temperature
+    )
+    desc_src = descriptors_lib.sample_descriptors(src_maps, uv_src, settings.descriptor_eps)
+    score_src = sampling.bilinear_sample(src_scores, uv_src)
+    match = matching.soft_match(
+        desc_src, trg_maps, trg_scores, settings.match_temperature, settings.match_chunk_size,
+        settings.match_stride, settings.descriptor_eps,
+    )
+    d_src, ok_src = sample_disparity(src_disparity, src_valid, uv_src)
+    d_trg, ok_trg = sample_disparity(trg_disparity, trg_valid, match.uv)
+    depth = dict(min_depth=settings.min_depth, max_depth=settings.max_depth)
+    p_src, in_src = geometry.stereo_to_points(jnp.concatenate([uv_src, d_src[:, None]], -1), camera, **depth)
+    p_trg, in_trg = geometry.stereo_to_points(jnp.concatenate([match.uv, d_trg[:, None]], -1), camera, **depth)
+    valid = ok_src & ok_trg & in_src & in_trg
+    weights = 0.5 * (matching.zncc(desc_src, match.descriptors) + 1.0) * score_src * match.scores
+    return Correspondences(
+        uv_src=uv_src, uv_trg=match.uv, p_src=p_src, p_trg=p_trg,
+        weights=jnp.where(valid, weights, 0.0), valid=valid,
+    )
+
+
+def e_step(corr: Correspondences, key: jax.Array, camera: geometry.StereoCamera,
+           settings: LossSettings) -> geometry.PoseEstimate:
+    """RANSAC + weighted SVD on the inliers.
+
+    The hypothesis search never carries gradients; the refit does, and `ransac_pose` returns it with
+    its gradient intact, so the caller decides whether T̂_ts is held fixed (EM) or differentiated.
+    """
+    return geometry.ransac_pose(
+        corr.p_src, corr.p_trg, corr.weights, corr.valid, key,
+        num_hypotheses=settings.ransac_hypotheses, chunk_size=settings.ransac_chunk_size,
+        threshold=settings.ransac_threshold, threshold_space=settings.ransac_threshold_space,
+        calib=camera, min_inliers=settings.min_inliers, refit=True,
+    )
+
+
+def keypoint_loss(T_ts: jax.Array, p_src: jax.Array, p_trg: jax.Array, mask: jax.Array,
+                  weights: jax.Array | None = None, cap: float = 0.0) -> jax.Array:
+    """Mean capped squared 3-D error ‖T_ts p_src − p_trg‖² over the masked points.
+
+    Args:
+      T_ts: (4, 4) source → target; p_src, p_trg: (N, 3) metres; mask: (N,) bool.
+      weights: optional (N,) non-negative weights; the mean is then weighted by them (normalised to sum
+        to one over the mask), otherwise every masked point counts once.
+      cap: squared errors are capped at cap² (0 = no cap); a capped point has no gradient.
+
+    Returns:
+      () float32; 0 when the mask is empty (or its weights sum to 0).
+    """
+    residual = geometry.transform_points(T_ts, p_src) - p_trg
+    error = jnp.sum(residual * residual, axis=-1)
+    if cap > 0:
+        error = jnp.minimum(error, cap * cap)
+    w = mask.astype(error.dtype) if weights is None else jnp.where(mask, weights, 0.0)
+    total = jnp.sum(w)
+    return jnp.sum(w * error) / jnp.where(total > 0, total, 1.0)
+
+
+def pose_loss(T_est: jax.Array, T_gt: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The supervised predecessor's pose loss terms.
+
+    Returns:
+      rotation: mean over the 9 entries of (C_estᵀ C_gt − I)²; translation: mean of (r_est − r_gt)².
+    """
+    C_err = jnp.swapaxes(T_est[:3, :3], -1, -2) @ T_gt[:3, :3] - jnp.eye(3, dtype=T_est.dtype)
+    return jnp.mean(C_err * C_err), jnp.mean(jnp.square(T_est[:3, 3] - T_gt[:3, 3]))
+
+
+def pair_loss(corr: Correspondences, estimate: geometry.PoseEstimate, settings: LossSettings,
+              T_ts_gt: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+    """Training loss of one pair and whether the pair counts.
+
+    Args:
+      corr: the pair's correspondences (differentiable).
+      estimate: `e_step` result (its T_ts still differentiable through the refit).
+      settings: static settings.
+      T_ts_gt: (4, 4) ground truth, only for settings.loss == 'supervised'.
+
+    Returns:
+      loss: () float32; counts: () bool — False when the pair has no usable estimate (the loss is
+      then 0 and the pair is left out of the batch mean).
+    """
+    if settings.loss == "selfsup":
+        T_ts = estimate.T_ts if settings.svd_gradient else jax.lax.stop_gradient(estimate.T_ts)
+        mask = estimate.inliers & corr.valid
+        weights = corr.weights if settings.weighted_loss else None
+        loss = keypoint_loss(T_ts, corr.p_src, corr.p_trg, mask, weights, settings.loss_cap)
+        return jnp.where(estimate.success, loss, 0.0), estimate.success
+    if T_ts_gt is None:
+        raise ValueError("the supervised loss needs the ground-truth pose T_ts_gt in the batch")
+    # The predecessor: inliers by the ground-truth pose, pose by weighted SVD on them (the gradient
+    # flows through the SVD), keypoint loss against the ground truth plus the pose loss.
+    T_gt = jax.lax.stop_gradient(T_ts_gt.astype(corr.p_src.dtype))
+    residual = geometry.transform_points(T_gt, corr.p_src) - corr.p_trg
+    inliers = corr.valid & (jnp.sum(residual * residual, -1) < settings.supervised_inlier_threshold ** 2)
+    counts = jnp.sum(inliers) >= max(settings.min_inliers, 3)
+    weights = corr.weights if settings.weighted_loss else None
+    kp = keypoint_loss(T_gt, corr.p_src, corr.p_trg, inliers, weights, settings.loss_cap)
+    svd_weights = jnp.where(inliers, corr.weights, 0.0)
+    T_est = geometry.weighted_kabsch(corr.p_src, corr.p_trg, svd_weights)
+    T_est = jnp.where(jnp.sum(svd_weights) > geometry.MIN_TOTAL_WEIGHT, T_est, jnp.eye(4, dtype=T_est.dtype))
+    rot, trans = pose_loss(T_est, T_gt)
+    loss = (settings.supervised_keypoint_weight * kp + settings.supervised_rotation_weight * rot
+            + settings.supervised_translation_weight * trans)
+    return jnp.where(counts, loss, 0.0), counts
+
+
+def settings_from_config(config: Any) -> LossSettings:
+    """LossSettings from a training config (`model` and `train` sub-dicts)."""
+    model, train = config.model, config.train
+    return LossSettings(
+        cell_size=int(model.cell_size),
+        keypoint_temperature=float(model.softmax_temperature),
+        match_temperature=float(model.matching_temperature),
+        match_chunk_size=int(model.match_chunk_size),
+        match_stride=int(model.match_stride),
+        descriptor_eps=float(model.descriptor_eps),
+        min_depth=float(train.min_depth),
+        max_depth=float(train.max_depth),
+        ransac_hypotheses=int(train.ransac_hypotheses),
+        ransac_chunk_size=int(train.ransac_chunk_size),
+        ransac_threshold=float(train.ransac_threshold),
+        ransac_threshold_space=str(train.ransac_threshold_space),
+        min_inliers=int(train.min_inliers),
+        loss=str(train.loss),
+        svd_gradient=bool(train.svd_gradient),
+        weighted_loss=bool(train.weighted_loss),
+        loss_cap=float(train.loss_cap),
+        supervised_inlier_threshold=float(train.supervised_inlier_threshold),
+        supervised_keypoint_weight=float(train.supervised_keypoint_weight),
+        supervised_rotation_weight=float(train.supervised_rotation_weight),
+        supervised_translation_weight=float(train.supervised_translation_weight),
+    )

@@ -1,0 +1,55 @@
+"""Training state, optimiser and model construction from a config (SPEC §6)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+
+@flax.struct.dataclass
+class TrainState:
+    """Everything a training step reads and writes; a pytree, saved whole by the checkpointer.
+
+    Attributes:
+      step: () int32, number of steps taken (skipped ones included), so that the data order and the
+        step's PRNG key are functions of it.
+      params: the 'params' collection of `FeatureNet`.
+      opt_state: optax state of the optimiser.
+      skipped_steps: () int32, steps whose update was dropped because the loss or a gradient was not
+        finite.
+    """
+
+    step: jax.Array
+    params: Any
+    opt_state: Any
+    skipped_steps: jax.Array
+
+
+def create_optimizer(train_config) -> optax.GradientTransformation:
+    """Adam with the configured learning rate, after optional global-norm clipping.
+
+    Args:
+      train_config: the config's `train` sub-dict (`lr`, `grad_clip_norm`: 0 = off).
+    """
+    lr = float(train_config.lr)
+    if not lr > 0:
+        raise ValueError(f"config field 'train.lr' must be positive, got {lr}")
+    clip = float(train_config.grad_clip_norm)
+    if clip < 0:
+        raise ValueError(f"config field 'train.grad_clip_norm' must be >= 0 (0 = off), got {clip}")
+    adam = optax.adam(lr)
+    return optax.chain(optax.clip_by_global_norm(clip), adam) if clip > 0 else adam
+
+
+def create_train_state(params: Any, tx: optax.GradientTransformation) -> TrainState:
+    """Step 0 state for `params` (float32 parameters) and the optimiser `tx`."""
+    return TrainState(
+        step=jnp.zeros((), jnp.int32),
+        params=params,
+        opt_state=tx.init(params),
+        skipped_steps=jnp.zeros((), jnp.int32),
+    )

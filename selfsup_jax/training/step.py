@@ -1,0 +1,173 @@
+"""One jitted EM training step and the matching evaluation step (SPEC §6).
+
+    train_step = make_train_step(model, tx, settings, mesh)
+    state, metrics = train_step(state, batch, key)
+
+The batch is sharded over the mesh's 'data' axis and the state is replicated; the step is written for
+the global batch (GSPMD partitions it), so each pair's RANSAC key is `fold_in(key, pair index in the
+global batch)` whatever the device count.
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import flax.linen as nn
+import flax.struct
+import jax
+import jax.numpy as jnp
+import optax
+
+from selfsup_jax import geometry
+from selfsup_jax.training import losses
+from selfsup_jax.training.parallel import batch_sharding, replicated
+from selfsup_jax.training.state import TrainState
+
+
+@flax.struct.dataclass
+class Batch:
+    """A batch of B image pairs, ready for the device.
+
+    Attributes:
+      source_image, target_image: (B, H, W, 3) float32 in [0, 1], left images.
+      source_disparity, target_disparity: (B, H, W) float32 pixels, 0 where invalid.
+      source_valid, target_valid: (B, H, W) bool, valid disparity.
+      camera: `StereoCamera` with (B,) float32 fields (the pair's rectified intrinsics).
+      T_ts_gt: (B, 4, 4) float32 ground-truth source → target pose, or None. Only the supervised
+        ablation carries it; the self-supervised data path never reads ground truth.
+    """
+
+    source_image: jax.Array
+    target_image: jax.Array
+    source_disparity: jax.Array
+    target_disparity: jax.Array
+    source_valid: jax.Array
+    target_valid: jax.Array
+    camera: geometry.StereoCamera
+    T_ts_gt: jax.Array | None = None
+
+    @property
+    def size(self) -> int:
+        return self.source_image.shape[0]
+
+
+def pair_keys(key: jax.Array, batch_size: int) -> jax.Array:
+    """(B,) keys, one per pair: fold_in(key, global pair index)."""
+    return jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(batch_size))
+
+
+def _forward(model: nn.Module, params: Any, batch: Batch, keys: jax.Array,
+             settings: losses.LossSettings):
+    """Network on both images, then per-pair correspondences and E-step."""
+    b = batch.size
+    # Source and target of a pair stay next to each other, so a batch shard holds whole pairs.
+    images = jnp.stack([batch.source_image, batch.target_image], axis=1)
+    out = model.apply({"params": params}, images.reshape((2 * b,) + images.shape[2:]))
+    split = lambda x: x.reshape((b, 2) + x.shape[1:])
+    logits, scores = split(out.keypoint_logits), split(out.scores)
+    maps = tuple(split(m) for m in out.descriptor_maps)
+
+    def per_pair(logits, scores, maps, src_disp, src_valid, trg_disp, trg_valid, camera, key):
+        corr = losses.correspondences(
+            logits[0], scores[0], tuple(m[0] for m in maps), scores[1], tuple(m[1] for m in maps),
+            src_disp, src_valid, trg_disp, trg_valid, camera, settings,
+        )
+        return corr, losses.e_step(corr, key, camera, settings)
+
+    return jax.vmap(per_pair)(
+        logits, scores, maps, batch.source_disparity, batch.source_valid, batch.target_disparity,
+        batch.target_valid, batch.camera, keys,
+    )
+
+
+def _loss_fn(params, model, batch: Batch, key, settings: losses.LossSettings):
+    keys = pair_keys(key, batch.size)
+    corr, estimate = _forward(model, params, batch, keys, settings)
+    T_gt = batch.T_ts_gt
+    if settings.loss == "supervised" and T_gt is None:
+        raise ValueError("train.loss='supervised' needs a batch with T_ts_gt (ground-truth poses)")
+    pair_losses, counts = jax.vmap(
+        lambda c, e, t: losses.pair_loss(c, e, settings, t), in_axes=(0, 0, None if T_gt is None else 0)
+    )(corr, estimate, T_gt)
+    num_counted = jnp.sum(counts)
+    loss = jnp.sum(pair_losses) / jnp.maximum(num_counted, 1)
+    num_valid = jnp.sum(corr.valid, axis=-1)
+    aux = {
+        "num_inliers": jnp.mean(estimate.num_inliers.astype(jnp.float32)),
+        "inlier_ratio": jnp.mean(estimate.num_inliers / jnp.maximum(num_valid, 1)),
+        "num_valid": jnp.mean(num_valid.astype(jnp.float32)),
+        "mean_weight": jnp.sum(corr.weights) / jnp.maximum(jnp.sum(num_valid), 1),
+        "success_rate": jnp.mean(estimate.success.astype(jnp.float32)),
+        "pairs_in_loss": num_counted.astype(jnp.float32),
+    }
+    return loss, aux
+
+
+def train_step(state: TrainState, batch: Batch, key: jax.Array, *, model: nn.Module,
+               tx: optax.GradientTransformation, settings: losses.LossSettings):
+    """One EM step: E-step (RANSAC + SVD) and an optimiser step on the M-step loss.
+
+    A non-finite loss or gradient leaves params and optimiser state exactly as they were; the step
+    counter still advances and `skipped_steps` counts the event.
+
+    Returns:
+      (new state, metrics): metrics are () float32 scalars: loss, grad_norm, num_inliers,
+      inlier_ratio, num_valid, mean_weight, success_rate, pairs_in_loss, skipped (0 or 1) and
+      skipped_steps (running total).
+    """
+    (loss, aux), grads = jax.value_and_grad(_loss_fn, has_aux=True)(
+        state.params, model, batch, key, settings
+    )
+    grad_norm = optax.tree.norm(grads)
+    finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)
+    skipped = jnp.logical_not(finite).astype(jnp.int32)
+    new_state = TrainState(
+        step=state.step + 1,
+        params=keep(params, state.params),
+        opt_state=keep(opt_state, state.opt_state),
+        skipped_steps=state.skipped_steps + skipped,
+    )
+    metrics = dict(aux, loss=loss, grad_norm=grad_norm, skipped=skipped.astype(jnp.float32),
+                   skipped_steps=new_state.skipped_steps.astype(jnp.float32))
+    return new_state, metrics
+
+
+def eval_step(params: Any, batch: Batch, key: jax.Array, *, model: nn.Module,
+              settings: losses.LossSettings):
+    """Pose estimates of a batch without gradients (validation).
+
+    Returns:
+      dict of per-pair arrays: T_ts (B, 4, 4), num_inliers (B,) int32, num_valid (B,) int32,
+      success (B,) bool.
+    """
+    corr, estimate = _forward(model, params, batch, pair_keys(key, batch.size), settings)
+    return {
+        "T_ts": estimate.T_ts,
+        "num_inliers": estimate.num_inliers,
+        "num_valid": jnp.sum(corr.valid, axis=-1).astype(jnp.int32),
+        "success": estimate.success,
+    }
+
+
+def make_train_step(model: nn.Module, tx: optax.GradientTransformation,
+                    settings: losses.LossSettings, mesh: jax.sharding.Mesh):
+    """Jitted `train_step(state, batch, key) -> (state, metrics)` over `mesh`.
+
+    The batch must be placed with `parallel.shard_batch` (or be host arrays: jit then places them);
+    the state and the metrics are replicated.
+    """
+    fn = functools.partial(train_step, model=model, tx=tx, settings=settings)
+    rep = replicated(mesh)
+    return jax.jit(fn, in_shardings=(rep, batch_sharding(mesh), rep), out_shardings=(rep, rep),
+                   donate_argnums=(0,))
+
+
+def make_eval_step(model: nn.Module, settings: losses.LossSettings, mesh: jax.sharding.Mesh):
+    """Jitted `eval_step(params, batch, key) -> per-pair dict`, outputs sharded like the batch."""
+    fn = functools.partial(eval_step, model=model, settings=settings)
+    rep = replicated(mesh)
+    return jax.jit(fn, in_shardings=(rep, batch_sharding(mesh), rep), out_shardings=batch_sharding(mesh))

@@ -1,0 +1,309 @@
+"""The training loop: `train_and_evaluate(config, workdir)` (SPEC §6).
+
+    python -m experiments.train --config=experiments/configs/cpu.py --workdir=/tmp/train \
+        --config.data_dir=/tmp/world_default --config.pairs_dir=/tmp/pairs_default
+
+WORKDIR gets config.json, checkpoints/ (latest + best by validation median inliers, see
+`checkpoints.py`), metrics.jsonl and curves (loss.png, val_inliers.png, val_pose_error.png).
+
+metrics.jsonl has one JSON object per line: training lines {"step", "split": "train", "loss", ...}
+every `train.log_every` steps, validation lines {"step", "split": "val", "median_inliers", ...} at
+step 0 (the untrained network) and every `train.eval_every` steps. Wall-clock figures live only under
+the key "time", so two runs of the same config produce identical lines apart from it.
+
+Resuming: a run restarts from the latest checkpoint of WORKDIR, drops metrics lines beyond that step,
+and continues; the batch order and the PRNG key of every step are functions of the step, so a run
+killed and restarted ends with the same parameters and metrics lines as an uninterrupted one.
+Validation pose errors use ground truth when the dataset has it; they are monitoring only and never
+feed the training path.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from selfsup_jax import plotting
+from selfsup_jax.data import load_dataset
+from selfsup_jax.data.disparity import DisparityCache
+from selfsup_jax.data.pairs import TRAIN_FILE, VAL_FILE, read_pairs
+from selfsup_jax.features import pretrained
+from selfsup_jax.features.unet import feature_net_from_config
+from selfsup_jax.progress import Progress
+from selfsup_jax.training import checkpoints, losses, parallel
+from selfsup_jax.training import data as data_lib
+from selfsup_jax.training import state as state_lib
+from selfsup_jax.training import step as step_lib
+
+METRICS_FILE = "metrics.jsonl"
+TIME_KEY = "time"
+# Validation RANSAC keys do not depend on the step, so the curves show the network's progress alone.
+_VAL_KEY_FOLD = 0x7A11D
+
+
+class MetricsLog:
+    """Append-only JSON-lines file of metrics, truncated to a step on resume."""
+
+    def __init__(self, path: pathlib.Path):
+        self.path = path
+
+    def read(self) -> list[dict]:
+        """Every complete line (a line cut short by a kill is dropped)."""
+        if not self.path.is_file():
+            return []
+        records = []
+        for line in self.path.read_text().splitlines():
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError:
+                break
+        return records
+
+    def truncate(self, last_step: int | None) -> None:
+        """Keeps the lines with step <= last_step (none for None), rewriting the file atomically."""
+        kept = [] if last_step is None else [r for r in self.read() if r.get("step", -1) <= last_step]
+        tmp = self.path.with_name(f".{self.path.name}.tmp")
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in kept))
+        os.replace(tmp, self.path)
+
+    def write(self, record: dict) -> None:
+        with self.path.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+            f.flush()
+
+
+def _init_params(config: ml_collections.ConfigDict, key: jax.Array) -> Any:
+    model = feature_net_from_config(config.model)
+    height, width = int(config.model.image_height), int(config.model.image_width)
+    # One compiled init instead of op-by-op dispatch of every layer's initialiser.
+    params = jax.jit(model.init)(key, jnp.zeros((1, height, width, 3), jnp.float32))["params"]
+    if config.model.pretrained_weights:
+        params = pretrained.load_vgg16_weights(config.model.pretrained_weights, params)
+    return params
+
+
+def create_state(config: ml_collections.ConfigDict, key: jax.Array):
+    """(TrainState at step 0, model, optimiser) described by a training config."""
+    tx = state_lib.create_optimizer(config.train)
+    return (state_lib.create_train_state(_init_params(config, key), tx), feature_net_from_config(config.model),
+            tx)
+
+
+def _check_resumable(workdir: pathlib.Path, config: ml_collections.ConfigDict) -> None:
+    """A work directory holds one model: refuse to resume it with a different network or loss."""
+    path = workdir / checkpoints.CONFIG_FILE
+    if not path.is_file():
+        return
+    old = checkpoints.read_config(workdir)
+    for section in ("model",):
+        if old[section].to_dict() != config[section].to_dict():
+            raise ValueError(f"{path}: the work directory was trained with a different '{section}' config "
+                             f"({old[section].to_dict()} vs {config[section].to_dict()}); use a new workdir")
+
+
+def _check_image_size(config: ml_collections.ConfigDict, image_shape: tuple[int, int], where: str) -> None:
+    expected = (int(config.model.image_height), int(config.model.image_width))
+    if tuple(image_shape) != expected:
+        raise ValueError(f"{where}: images are {image_shape[1]}x{image_shape[0]} (WxH) but config fields "
+                         f"model.image_width x model.image_height are {expected[1]}x{expected[0]}")
+
+
+class Validator:
+    """Pose estimates on a fixed subset of the validation pairs, summarised for the log."""
+
+    def __init__(self, loader: data_lib.PairLoader, rows: np.ndarray, batch_size: int, eval_step,
+                 mesh, key: jax.Array, ground_truth: np.ndarray | None):
+        self.loader, self.rows, self.batch_size = loader, rows, batch_size
+        self.eval_step, self.mesh, self.key = eval_step, mesh, key
+        self.ground_truth = ground_truth
+        self._batches = None
+
+    def _host_batches(self):
+        # Validation pairs are few; their images and disparity are loaded once and kept.
+        if self._batches is None:
+            self._batches = []
+            for start in range(0, len(self.rows), self.batch_size):
+                chunk = self.rows[start:start + self.batch_size]
+                padded = np.concatenate([chunk, np.repeat(chunk[-1:], self.batch_size - len(chunk))])
+                self._batches.append((len(chunk), self.loader.load(padded)))
+        return self._batches
+
+    def __call__(self, params) -> dict:
+        inliers, success, poses = [], [], []
+        for b, (count, batch) in enumerate(self._host_batches()):
+            out = jax.device_get(self.eval_step(params, parallel.shard_batch(batch, self.mesh),
+                                                jax.random.fold_in(self.key, b)))
+            inliers.append(out["num_inliers"][:count])
+            success.append(out["success"][:count])
+            poses.append(out["T_ts"][:count])
+        inliers, success = np.concatenate(inliers), np.concatenate(success)
+        result = {
+            "median_inliers": float(np.median(inliers)),
+            "mean_inliers": float(np.mean(inliers)),
+            "success_rate": float(np.mean(success)),
+            "num_pairs": int(len(inliers)),
+        }
+        if self.ground_truth is not None:
+            T_err = np.linalg.inv(self.ground_truth) @ np.concatenate(poses).astype(np.float64)
+            translation = np.linalg.norm(T_err[:, :3, 3], axis=-1)
+            cos = np.clip((np.trace(T_err[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
+            rotation = np.degrees(np.arccos(cos))
+            result.update({
+                "median_translation_error_m": float(np.median(translation)),
+                "median_rotation_error_deg": float(np.median(rotation)),
+            })
+        return result
+
+
+def _scalars(metrics: dict) -> dict:
+    return {k: float(v) for k, v in sorted(metrics.items())}
+
+
+def write_curves(workdir: pathlib.Path, records: list[dict]) -> list[pathlib.Path]:
+    """loss.png, val_inliers.png and val_pose_error.png from the metrics lines."""
+    train = [r for r in records if r.get("split") == "train"]
+    val = [r for r in records if r.get("split") == "val"]
+    paths = []
+    if train:
+        steps = np.array([r["step"] for r in train], float)
+        loss = np.array([r["loss"] for r in train], float)
+        window = max(1, len(loss) // 20)
+        smooth = np.convolve(loss, np.ones(window) / window, mode="same") if window > 1 else loss
+        image = plotting.line_plot({"loss": (steps, loss), f"moving mean ({window})": (steps, smooth)},
+                                   title="training loss (keypoint loss, m^2)", xlabel="step", ylabel="loss")
+        paths.append(plotting.save_png(workdir / "loss.png", image))
+    if val:
+        steps = np.array([r["step"] for r in val], float)
+        image = plotting.line_plot(
+            {"median inliers": (steps, np.array([r["median_inliers"] for r in val], float)),
+             "mean inliers": (steps, np.array([r["mean_inliers"] for r in val], float))},
+            title="validation RANSAC inliers", xlabel="step", ylabel="inliers", markers=True)
+        paths.append(plotting.save_png(workdir / "val_inliers.png", image))
+        if "median_translation_error_m" in val[0]:
+            image = plotting.line_plot(
+                {"translation (m)": (steps, np.array([r["median_translation_error_m"] for r in val], float)),
+                 "rotation (deg)": (steps, np.array([r["median_rotation_error_deg"] for r in val], float))},
+                title="validation median pose error", xlabel="step", ylabel="error", markers=True)
+            paths.append(plotting.save_png(workdir / "val_pose_error.png", image))
+    return paths
+
+
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dict:
+    """Trains (or resumes) the network described by `config` in `workdir`.
+
+    Config fields read: data_dir, pairs_dir, cache_dir, num_steps, model.*, train.* (see
+    experiments/configs/cpu.py).
+
+    Returns:
+      Final metrics: step, the last training metrics (train_*), the last validation metrics (val_*),
+      skipped_steps, best_step and the work directory.
+    """
+    workdir = pathlib.Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    if not config.data_dir or not config.pairs_dir:
+        raise ValueError("config fields 'data_dir' and 'pairs_dir' must name the dataset and the folder with "
+                         f"{TRAIN_FILE} / {VAL_FILE} (e.g. --config.data_dir=... --config.pairs_dir=...)")
+    num_steps = int(config.num_steps)
+    train_cfg = config.train
+    settings = losses.settings_from_config(config)
+    mesh = parallel.make_mesh(int(train_cfg.num_devices))
+    parallel.check_batch_size(int(train_cfg.batch_size), mesh)
+
+    dataset = load_dataset(config.data_dir)
+    pairs_dir = pathlib.Path(config.pairs_dir)
+    cache = DisparityCache(pathlib.Path(config.cache_dir) / "disparity" if config.cache_dir else None)
+    supervised = settings.loss == "supervised"
+    train_loader = data_lib.PairLoader(dataset, read_pairs(pairs_dir / TRAIN_FILE), cache,
+                                       with_ground_truth=supervised, source=str(pairs_dir / TRAIN_FILE))
+    val_pairs = read_pairs(pairs_dir / VAL_FILE)
+    val_loader = data_lib.PairLoader(dataset, val_pairs, cache, with_ground_truth=supervised,
+                                     source=str(pairs_dir / VAL_FILE))
+    _check_image_size(config, train_loader.image_shape, str(pairs_dir / TRAIN_FILE))
+    _check_image_size(config, val_loader.image_shape, str(pairs_dir / VAL_FILE))
+
+    _check_resumable(workdir, config)
+    checkpoints.write_config(workdir, config)
+    seed = int(train_cfg.seed)
+    root_key = jax.random.key(seed)
+    state, model, tx = create_state(config, jax.random.fold_in(root_key, 0))
+    state = parallel.replicate(state, mesh)
+    manager = checkpoints.checkpoint_manager(workdir)
+    start = manager.latest_step()
+    if start is not None:
+        state = checkpoints.restore(manager, start, state)
+        print(f"resuming {workdir} from step {start}", flush=True)
+    log = MetricsLog(workdir / METRICS_FILE)
+    log.truncate(start)
+    start = start or 0
+
+    batch_size = int(train_cfg.batch_size)
+    train_step = step_lib.make_train_step(model, tx, settings, mesh)
+    eval_step = step_lib.make_eval_step(model, settings, mesh)
+    val_rows = np.arange(len(val_pairs))[: int(train_cfg.num_val_pairs) or None]
+    names = set(val_pairs.source_experience[val_rows].tolist()) | set(val_pairs.target_experience[val_rows].tolist())
+    with_gt = all(dataset[n].has_ground_truth for n in names)
+    validator = Validator(val_loader, val_rows, batch_size, eval_step, mesh,
+                          jax.random.fold_in(root_key, _VAL_KEY_FOLD),
+                          data_lib.relative_ground_truth(dataset, val_pairs, val_rows) if with_gt else None)
+
+    t0 = time.time()
+    last_val: dict = {}
+
+    def run_validation(step: int) -> dict:
+        t = time.perf_counter()
+        result = validator(state.params)
+        log.write({"step": step, "split": "val", **result,
+                   TIME_KEY: {"wall": time.time(), "seconds": time.perf_counter() - t}})
+        return result
+
+    if start == 0:
+        last_val = run_validation(0)
+        print(f"step 0 validation (untrained): {last_val}", flush=True)
+
+    eval_every, log_every = int(train_cfg.eval_every), int(train_cfg.log_every)
+    ckpt_every = int(train_cfg.checkpoint_every)
+    prefetch = data_lib.Prefetcher(
+        lambda s: train_loader.load(data_lib.train_indices(s, batch_size, len(train_loader), seed)),
+        start, num_steps)
+    progress = Progress("train", total=num_steps - start, unit="steps", interval=10.0)
+    last_train: dict = {}
+    try:
+        for step in range(start + 1, num_steps + 1):
+            batch = parallel.shard_batch(prefetch.get(step - 1), mesh)
+            state, metrics = train_step(state, batch, jax.random.fold_in(root_key, step))
+            if step % log_every == 0 or step == num_steps:
+                last_train = _scalars(jax.device_get(metrics))
+                log.write({"step": step, "split": "train", **last_train,
+                           TIME_KEY: {"wall": time.time(), "elapsed": time.time() - t0}})
+            validated = step % eval_every == 0 or step == num_steps
+            if validated:
+                last_val = run_validation(step)
+            if validated or step % ckpt_every == 0:
+                checkpoints.save(manager, step, state,
+                                 {checkpoints.BEST_METRIC: last_val["median_inliers"]} if validated else None)
+            progress.update(extra=(f"loss {last_train.get('loss', float('nan')):.4g} "
+                                   f"inliers {last_train.get('num_inliers', float('nan')):.1f} "
+                                   f"val median inliers {last_val.get('median_inliers', float('nan')):.1f}"))
+    finally:
+        prefetch.close()
+        manager.wait_until_finished()
+    progress.close()
+    records = log.read()
+    curves = write_curves(workdir, records)
+    final = {"step": int(state.step), "skipped_steps": int(state.skipped_steps),
+             "best_step": manager.best_step(), "workdir": str(workdir),
+             "curves": [str(p) for p in curves]}
+    manager.close()
+    # The log, not this process's memory, so that a run resumed at its last step reports the same.
+    for split in ("train", "val"):
+        last = next((r for r in reversed(records) if r.get("split") == split), {})
+        final.update({f"{split}_{k}": v for k, v in last.items() if k not in ("step", "split", TIME_KEY)})
+    return final

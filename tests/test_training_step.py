@@ -1,0 +1,159 @@
+"""The EM training step: losses against NumPy references, learning on a fixed batch, skipped updates."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from selfsup_jax import geometry
+from selfsup_jax.data import Experience, load_dataset
+from selfsup_jax.data.disparity import DisparityCache
+from selfsup_jax.data.pairs import read_pairs
+from selfsup_jax.training import losses, parallel, state as state_lib
+from selfsup_jax.training.data import PairLoader
+from training_data import compiled_step, plane_batch, tiny_config, write_plane_dataset
+
+
+def _rotation(axis, angle):
+    return np.array(geometry.exp(jnp.asarray(np.r_[0.0, 0.0, 0.0, np.asarray(axis) * angle], jnp.float32)))
+
+
+def test_keypoint_loss_matches_numpy_with_cap_and_weights():
+    rng = np.random.default_rng(1)
+    T = _rotation([0.3, -0.5, 0.8], 0.2)
+    T[:3, 3] = [0.5, -0.2, 1.0]
+    p_src = rng.normal(size=(20, 3)).astype(np.float32)
+    p_trg = (p_src @ T[:3, :3].T + T[:3, 3] + rng.normal(scale=0.6, size=(20, 3))).astype(np.float32)
+    mask = rng.random(20) > 0.3
+    w = rng.random(20).astype(np.float32)
+    err = np.sum((p_src @ T[:3, :3].T + T[:3, 3] - p_trg) ** 2, axis=1)
+    capped = np.minimum(err, 0.8 ** 2)
+    got = losses.keypoint_loss(jnp.asarray(T, jnp.float32), p_src, p_trg, mask, cap=0.8)
+    np.testing.assert_allclose(got, capped[mask].mean(), rtol=1e-5)
+    got_w = losses.keypoint_loss(jnp.asarray(T, jnp.float32), p_src, p_trg, mask, w, cap=0.0)
+    np.testing.assert_allclose(got_w, np.sum(w[mask] * err[mask]) / np.sum(w[mask]), rtol=1e-5)
+    assert float(losses.keypoint_loss(jnp.eye(4), p_src, p_trg, np.zeros(20, bool))) == 0.0
+    # A capped point has no gradient; an uncapped one has 2 (T p_s - p_t) / count.
+    g = jax.grad(lambda q: losses.keypoint_loss(jnp.asarray(T, jnp.float32), p_src, q, mask, cap=0.8))(p_trg)
+    residual = p_src @ T[:3, :3].T + T[:3, 3] - p_trg
+    expected = np.where((mask & (err < 0.64))[:, None], -2 * residual / mask.sum(), 0.0)
+    np.testing.assert_allclose(g, expected, rtol=1e-4, atol=1e-6)
+
+
+def test_sample_disparity_matches_numpy_bilinear_and_masks_invalid():
+    rng = np.random.default_rng(2)
+    disparity = rng.uniform(1, 20, size=(6, 9)).astype(np.float32)
+    valid = np.ones((6, 9), bool)
+    valid[2, 3] = False
+    uv = np.array([[1.25, 1.5], [3.5, 2.5], [7.0, 4.0], [8.5, 0.0], [0.0, 0.0], [2.9, 2.9]], np.float32)
+    values, ok = losses.sample_disparity(jnp.where(valid, disparity, 0), valid, uv)
+
+    def reference(u, v):
+        u0, v0 = int(np.floor(u)), int(np.floor(v))
+        tu, tv = u - u0, v - v0
+        corners = [(v0, u0, (1 - tu) * (1 - tv)), (v0, u0 + 1, tu * (1 - tv)),
+                   (v0 + 1, u0, (1 - tu) * tv), (v0 + 1, u0 + 1, tu * tv)]
+        used = [(r, c, w) for r, c, w in corners if w > 0]
+        if any(not (0 <= r < 6 and 0 <= c < 9) or not valid[r, c] for r, c, _ in used):
+            return None
+        return sum(w * disparity[r, c] for r, c, w in used)
+
+    for i, (u, v) in enumerate(uv):
+        expected = reference(float(u), float(v))
+        assert bool(ok[i]) == (expected is not None), (u, v)
+        np.testing.assert_allclose(values[i], 0.0 if expected is None else expected, rtol=1e-5)
+
+
+def test_supervised_loss_vanishes_for_exact_correspondences_and_grows_with_noise():
+    rng = np.random.default_rng(3)
+    T_gt = _rotation([0.0, 1.0, 0.0], 0.05)
+    T_gt[:3, 3] = [0.3, 0.0, -0.5]
+    p_src = (rng.normal(size=(16, 3)) + [0, 0, 6]).astype(np.float32)
+    p_trg = (p_src @ T_gt[:3, :3].T + T_gt[:3, 3]).astype(np.float32)
+    settings = losses.LossSettings(loss="supervised", min_inliers=6)
+
+    def loss_of(p_trg, w):
+        corr = losses.Correspondences(uv_src=jnp.zeros((16, 2)), uv_trg=jnp.zeros((16, 2)), p_src=p_src,
+                                      p_trg=p_trg, weights=w, valid=jnp.ones(16, bool))
+        estimate = geometry.PoseEstimate(jnp.eye(4), jnp.zeros(16, bool), jnp.int32(0), jnp.bool_(False))
+        return losses.pair_loss(corr, estimate, settings, jnp.asarray(T_gt, jnp.float32))
+
+    w = jnp.asarray(rng.uniform(0.2, 1.0, 16), jnp.float32)
+    loss, counts = loss_of(p_trg, w)
+    assert bool(counts) and float(loss) < 1e-8
+    noisy = p_trg + rng.normal(scale=0.05, size=p_trg.shape).astype(np.float32)
+    assert float(loss_of(noisy, w)[0]) > 1e-4
+    # The pose term reaches the weights through the SVD: its gradient is finite and non-zero.
+    grad_w = jax.grad(lambda w: loss_of(noisy, w)[0])(w)
+    assert np.all(np.isfinite(grad_w)) and np.abs(grad_w).max() > 0
+
+
+def test_settings_reject_bad_values():
+    with pytest.raises(ValueError, match="train.loss"):
+        losses.LossSettings(loss="unsupervised")
+    with pytest.raises(ValueError, match="ransac_threshold_space"):
+        losses.LossSettings(ransac_threshold_space="pixels")
+    config = tiny_config(lr=-1.0)
+    with pytest.raises(ValueError, match="train.lr"):
+        state_lib.create_optimizer(config.train)
+
+
+def _run(num_devices, host_state, batch, steps, key=1):
+    fn, mesh, _ = compiled_step(num_devices)
+    state = parallel.replicate(host_state, mesh)
+    history = []
+    for _ in range(steps):
+        state, metrics = fn(state, parallel.shard_batch(batch, mesh), jax.random.key(key))
+        history.append(jax.device_get(metrics))
+    return jax.device_get(state), history
+
+
+def test_loss_falls_on_a_fixed_batch_with_finite_gradients():
+    _, _, host_state = compiled_step(1)
+    batch = plane_batch(np.random.default_rng(0), 2, 32, 64)
+    state, history = _run(1, host_state, batch, steps=8)
+    losses_seen = [float(m["loss"]) for m in history]
+    assert all(np.isfinite(m["grad_norm"]) and m["grad_norm"] > 0 for m in history)
+    assert all(m["skipped"] == 0 for m in history) and int(state.skipped_steps) == 0
+    assert all(m["pairs_in_loss"] == 2 for m in history), history
+    assert np.mean(losses_seen[-2:]) < 0.5 * losses_seen[0], losses_seen
+    assert int(state.step) == 8
+
+
+def test_non_finite_gradient_skips_the_update_and_counts_it():
+    _, _, host_state = compiled_step(1)
+    params = jax.tree.map(np.array, host_state.params)
+    params["keypoint_decoder"]["head"]["bias"][...] = np.nan  # a poisoned parameter: NaN keypoints
+    poisoned = host_state.replace(params=params)
+    batch = plane_batch(np.random.default_rng(0), 2, 32, 64)
+    state, history = _run(1, poisoned, batch, steps=2)
+    before, after = jax.tree.leaves(poisoned.params), jax.tree.leaves(state.params)
+    assert all(np.asarray(a).tobytes() == np.asarray(b).tobytes() for a, b in zip(before, after))
+    opt_before, opt_after = jax.tree.leaves(poisoned.opt_state), jax.tree.leaves(state.opt_state)
+    assert all(np.asarray(a).tobytes() == np.asarray(b).tobytes() for a, b in zip(opt_before, opt_after))
+    assert [m["skipped"] for m in history] == [1.0, 1.0]
+    assert [m["skipped_steps"] for m in history] == [1.0, 2.0]
+    assert int(state.skipped_steps) == 2 and int(state.step) == 2
+
+
+def test_selfsup_training_never_reads_ground_truth(tmp_path, monkeypatch):
+    root = tmp_path / "plane"
+    write_plane_dataset(root, num_experiences=2, num_frames=3, height=32, width=64, disparity=6)
+    dataset = load_dataset(root)
+
+    def forbidden(self):
+        raise AssertionError(f"ground truth of '{self.name}' read by the training path")
+
+    monkeypatch.setattr(Experience, "ground_truth", forbidden)
+    pairs = read_pairs(root / "pairs_train.csv")
+    cache = DisparityCache(tmp_path / "cache")
+    batch = PairLoader(dataset, pairs, cache).load([0, 1])
+    assert batch.T_ts_gt is None
+    for name in ("source_disparity", "target_disparity"):
+        assert np.all(np.isfinite(getattr(batch, name)))
+    _, _, host_state = compiled_step(1)
+    state, history = _run(1, host_state, batch, steps=1)
+    assert np.isfinite(history[0]["loss"]) and history[0]["skipped"] == 0
+    # The supervised ablation does read it, so the patch above is effective.
+    with pytest.raises(AssertionError, match="ground truth"):
+        PairLoader(dataset, pairs, cache, with_ground_truth=True).load([0])
