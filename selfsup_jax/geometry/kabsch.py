@@ -57,6 +57,7 @@ def _polar_rotation_jvp(primals, tangents):
     return C, jnp.matmul(UD, jnp.matmul(Omega, Vt))
 
 
+@jax.jit
 def weighted_kabsch(p_src: jax.Array, p_trg: jax.Array, weights: jax.Array) -> jax.Array:
     """Weighted least-squares rigid transform: argmin Σ wᵢ ‖C pᵢ + r − qᵢ‖².
 
@@ -100,6 +101,7 @@ def _triangle_frame(p: jax.Array, min_height_ratio: float):
     return jnp.stack([x, jnp.cross(z, x), z], axis=-1), well_shaped
 
 
+@jax.jit
 def kabsch_three_points(
     p_src: jax.Array, p_trg: jax.Array, min_height_ratio: float = 0.05
 ) -> tuple[jax.Array, jax.Array]:

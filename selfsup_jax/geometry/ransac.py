@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from selfsup_jax.geometry import se3
 from selfsup_jax.geometry.kabsch import MIN_TOTAL_WEIGHT, kabsch_three_points, weighted_kabsch
-from selfsup_jax.geometry.stereo import StereoCamera, points_to_stereo
+from selfsup_jax.geometry.stereo import StereoCamera, intrinsics, project_components
 
 # Inlier thresholds used when `threshold` is None: metres for 'metric', pixels for 'stereo'.
 DEFAULT_THRESHOLDS = {"metric": 0.2, "stereo": 5.0}
@@ -35,13 +35,14 @@ def _sample_triples(key: jax.Array, num_valid: jax.Array, num: int) -> jax.Array
     """(num, 3) int32 ranks of three distinct elements of range(num_valid), uniformly over triples.
 
     Draws i₀ from m values, i₁ from the m − 1 others and i₂ from the m − 2 remaining ones, shifting
-    each past the ones already taken, so no permutation of all N points is ever built.
+    each past the ones already taken, so no permutation of all N points is ever built. The draws come
+    from float32 uniforms, whose 2⁻²⁴ granularity biases nothing at the point counts used here.
     """
-    k0, k1, k2 = jax.random.split(key, 3)
     m = num_valid.astype(jnp.int32)
-    i0 = jax.random.randint(k0, (num,), 0, jnp.maximum(m, 1))
-    i1 = jax.random.randint(k1, (num,), 0, jnp.maximum(m - 1, 1))
-    i2 = jax.random.randint(k2, (num,), 0, jnp.maximum(m - 2, 1))
+    span = jnp.maximum(m - jnp.arange(3, dtype=jnp.int32), 1)  # m, m − 1, m − 2 choices
+    u = jax.random.uniform(key, (num, 3), dtype=jnp.float32)
+    ranks = jnp.minimum((u * span).astype(jnp.int32), span - 1)
+    i0, i1, i2 = ranks[:, 0], ranks[:, 1], ranks[:, 2]
     i1 = i1 + (i1 >= i0)
     lo, hi = jnp.minimum(i0, i1), jnp.maximum(i0, i1)
     i2 = i2 + (i2 >= lo)
@@ -50,25 +51,32 @@ def _sample_triples(key: jax.Array, num_valid: jax.Array, num: int) -> jax.Array
 
 
 def _inlier_fn(p_src, p_trg, valid, threshold, threshold_space, calib):
-    """Returns `inliers(T_ts) -> (N,) bool` for the chosen error space."""
+    """Returns `inliers(T_ts (4, 4)) -> (N,) bool` for the chosen error space.
+
+    Coordinates are kept as separate (N,) arrays: vmapped over a chunk of hypotheses this becomes
+    plain (K, N) elementwise arithmetic, several times faster on CPUs than (K, N, 3) matmuls.
+    """
     thr2 = jnp.square(jnp.asarray(threshold, dtype=p_src.dtype))
+    src = tuple(p_src[:, i] for i in range(3))
+
+    def transformed(T_ts):
+        return tuple(T_ts[i, 0] * src[0] + T_ts[i, 1] * src[1] + T_ts[i, 2] * src[2] + T_ts[i, 3] for i in range(3))
+
     if threshold_space == "metric":
-
-        def inliers(T_ts):
-            err = se3.transform_points(T_ts, p_src) - p_trg
-            return valid & (jnp.sum(err * err, axis=-1) < thr2)
-
-        return inliers
-
-    uvd_trg = points_to_stereo(jnp.where(valid[:, None], p_trg, jnp.ones_like(p_trg)), calib)
+        reference = tuple(p_trg[:, i] for i in range(3))
+    else:
+        safe_trg = jnp.where(valid[:, None], p_trg, jnp.ones_like(p_trg))
+        reference = project_components(*(safe_trg[:, i] for i in range(3)), intrinsics(calib))
 
     def inliers(T_ts):
-        p = se3.transform_points(T_ts, p_src)
-        in_front = p[:, 2] > 0
-        # Points that land behind the camera have no projection; keep the division finite.
-        p = jnp.where(in_front[:, None], p, jnp.ones_like(p))
-        err = points_to_stereo(p, calib) - uvd_trg
-        return valid & in_front & (jnp.sum(err * err, axis=-1) < thr2)
+        x, y, z = transformed(T_ts)
+        ok = valid
+        if threshold_space == "stereo":
+            # Points that land behind the camera have no projection; keep the division finite.
+            ok = ok & (z > 0)
+            x, y, z = project_components(x, y, jnp.where(z > 0, z, jnp.ones_like(z)), intrinsics(calib))
+        err2 = sum(jnp.square(a - b) for a, b in zip((x, y, z), reference))
+        return ok & (err2 < thr2)
 
     return inliers
 
@@ -123,7 +131,19 @@ def ransac_pose(
         calib = StereoCamera.from_calibration(calib)
     if threshold is None:
         threshold = DEFAULT_THRESHOLDS[threshold_space]
+    return _ransac_pose(
+        p_src, p_trg, weights, valid, key, threshold, calib, num_hypotheses=num_hypotheses,
+        chunk_size=chunk_size, threshold_space=threshold_space, min_inliers=min_inliers, refit=refit,
+    )
 
+
+@functools.partial(
+    jax.jit, static_argnames=("num_hypotheses", "chunk_size", "threshold_space", "min_inliers", "refit")
+)
+def _ransac_pose(
+    p_src, p_trg, weights, valid, key, threshold, calib, *, num_hypotheses, chunk_size, threshold_space,
+    min_inliers, refit,
+) -> PoseEstimate:
     dtype = jnp.result_type(p_src, p_trg, jnp.float32)
     valid = (
         jnp.asarray(valid, dtype=bool)

@@ -3,7 +3,8 @@
 `T_ab` (..., 4, 4) maps frame-b points into frame a: `p_a = C_ab p_b + r_ab`; `T_ac = T_ab @ T_bc`.
 Tangent vectors are 6-vectors `xi = (rho, phi)`: translation part `rho` first, rotation vector `phi`
 (axis × angle, radians) last, with `exp(xi) = [[exp(phi^), J(phi) rho], [0, 1]]` (Barfoot's convention).
-All functions broadcast over leading axes and are safe to differentiate at the identity and near π.
+All functions broadcast over leading axes and are safe to differentiate at the identity and near π; the
+public ones are jitted (inlined when called from traced code) so that eager calls compile once.
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ _SERIES_THETA2 = 1e-2
 _NEAR_PI_COS = -0.7
 
 
+@jax.jit
 def hat(phi: jax.Array) -> jax.Array:
     """(..., 3) -> (..., 3, 3) skew-symmetric matrix with `hat(a) @ b = a × b`."""
     x, y, z = phi[..., 0], phi[..., 1], phi[..., 2]
@@ -37,6 +39,7 @@ def _vee(skew: jax.Array) -> jax.Array:
     return jnp.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], axis=-1)
 
 
+@jax.jit
 def from_rotation_translation(C: jax.Array, r: jax.Array) -> jax.Array:
     """(..., 3, 3) rotation C_ab and (..., 3) translation r_ab -> (..., 4, 4) T_ab."""
     batch = jnp.broadcast_shapes(C.shape[:-2], r.shape[:-1])
@@ -49,6 +52,7 @@ def from_rotation_translation(C: jax.Array, r: jax.Array) -> jax.Array:
     return jnp.concatenate([top, bottom], axis=-2)
 
 
+@jax.jit
 def inverse(T_ab: jax.Array) -> jax.Array:
     """(..., 4, 4) T_ab -> T_ba, using the rotation's transpose (no general matrix inverse)."""
     C_ba = jnp.swapaxes(T_ab[..., :3, :3], -1, -2)
@@ -56,11 +60,13 @@ def inverse(T_ab: jax.Array) -> jax.Array:
     return from_rotation_translation(C_ba, r_ba)
 
 
+@jax.jit
 def compose(T_ab: jax.Array, T_bc: jax.Array) -> jax.Array:
     """(..., 4, 4) T_ab, (..., 4, 4) T_bc -> T_ac = T_ab @ T_bc."""
     return jnp.matmul(T_ab, T_bc)
 
 
+@jax.jit
 def transform_points(T_ab: jax.Array, p_b: jax.Array) -> jax.Array:
     """Applies T_ab (..., 4, 4) to points p_b (..., N, 3) (or (N, 3)); returns p_a with the broadcast shape."""
     C_ab = T_ab[..., :3, :3]
@@ -88,6 +94,7 @@ def _exp_coefficients(theta2: jax.Array):
     )
 
 
+@jax.jit
 def exp(xi: jax.Array) -> jax.Array:
     """(..., 6) tangent vector (rho, phi) -> (..., 4, 4) transform."""
     rho, phi = xi[..., :3], xi[..., 3:]
@@ -136,6 +143,7 @@ def _so3_log(C: jax.Array) -> tuple[jax.Array, jax.Array]:
     return phi, theta2
 
 
+@jax.jit
 def log(T: jax.Array) -> jax.Array:
     """(..., 4, 4) transform -> (..., 6) tangent vector (rho, phi), rotation angle in [0, π]."""
     phi, theta2 = _so3_log(T[..., :3, :3])
@@ -153,6 +161,7 @@ def log(T: jax.Array) -> jax.Array:
     return jnp.concatenate([rho, phi], axis=-1)
 
 
+@jax.jit
 def rotation_angle(T_or_C: jax.Array) -> jax.Array:
     """Rotation angle in [0, π] of (..., 4, 4) transforms or (..., 3, 3) rotations; differentiable at 0."""
     C = T_or_C[..., :3, :3]
@@ -164,6 +173,7 @@ def rotation_angle(T_or_C: jax.Array) -> jax.Array:
     return jnp.arctan2(sin_theta, cos_theta)
 
 
+@jax.jit
 def path_errors(
     T_ts_est: jax.Array, T_ts_gt: jax.Array, T_sv: jax.Array
 ) -> tuple[jax.Array, jax.Array, jax.Array]:

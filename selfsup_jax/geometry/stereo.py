@@ -31,7 +31,8 @@ class StereoCamera(NamedTuple):
         return cls(*(jnp.asarray(getattr(calib, name)) for name in cls._fields))
 
 
-def _intrinsics(calib: Any) -> tuple[Any, Any, Any, Any, Any]:
+def intrinsics(calib: Any) -> tuple[Any, Any, Any, Any, Any]:
+    """(fu, fv, cu, cv, baseline) of any object with those attributes; a TypeError names what is missing."""
     try:
         return tuple(getattr(calib, name) for name in StereoCamera._fields)
     except AttributeError as e:
@@ -50,11 +51,23 @@ def points_to_stereo(points: jax.Array, calib: Any) -> jax.Array:
     Returns:
       (..., 3) (u, v, d): pixel column, pixel row, disparity in pixels.
     """
-    fu, fv, cu, cv, b = _intrinsics(calib)
-    x, y, z = points[..., 0], points[..., 1], points[..., 2]
-    inv_z = 1.0 / z
-    return jnp.stack([fu * x * inv_z + cu, fv * y * inv_z + cv, fu * b * inv_z], axis=-1)
+    return _project(points, *intrinsics(calib))
 
+
+@jax.jit
+def _project(points, fu, fv, cu, cv, b):
+    return jnp.stack(project_components(points[..., 0], points[..., 1], points[..., 2], (fu, fv, cu, cv, b)), -1)
+
+
+def project_components(x, y, z, intrinsics):
+    """`points_to_stereo` on separate coordinate arrays: (x, y, z), (fu, fv, cu, cv, b) -> (u, v, d).
+
+    Scoring many hypotheses is much faster on CPUs with one array per coordinate than with a
+    trailing axis of size 3.
+    """
+    fu, fv, cu, cv, b = intrinsics
+    inv_z = 1.0 / z
+    return fu * x * inv_z + cu, fv * y * inv_z + cv, fu * b * inv_z
 
 def stereo_to_points(
     uvd: jax.Array, calib: Any, min_depth: float = 0.1, max_depth: float = 400.0
@@ -70,7 +83,11 @@ def stereo_to_points(
         values nor their gradients are ever NaN.
       valid: (..., ) bool, finite input, d > 0 and depth within [min_depth, max_depth].
     """
-    fu, fv, cu, cv, b = _intrinsics(calib)
+    return _back_project(uvd, *intrinsics(calib), min_depth, max_depth)
+
+
+@jax.jit
+def _back_project(uvd, fu, fv, cu, cv, b, min_depth, max_depth):
     finite = jnp.all(jnp.isfinite(uvd), axis=-1)
     d = uvd[..., 2]
     positive = finite & (d > 0)
