@@ -56,6 +56,7 @@ def build_model(config: Any) -> unet.FeatureNet:
     """The `FeatureNet` described by a model config."""
     return unet.FeatureNet(
         width=float(_get(config, "width", 1.0)),
+        decoder_width=float(_get(config, "decoder_width", 1.0)),
         dtype=jnp.dtype(_get(config, "dtype", "float32")),
         imagenet_normalize=bool(_get(config, "imagenet_normalize", True)),
     )
@@ -85,8 +86,9 @@ def extract_features(params: Any, image: jax.Array, config: Any) -> Features:
       params: the network's parameters (the `params` collection, as in `FeatureNet.init(...)['params']`).
       image: (H, W, 3) uint8, or float in [0, 1]; RGB. H and W must match the config's
         image_height / image_width when the config has them, and be multiples of 16.
-      config: model config (mapping or ConfigDict): width, dtype, imagenet_normalize, cell_size
-        (default 16), keypoint_temperature (default 1.0), image_height, image_width.
+      config: model config (mapping or ConfigDict, the `model` section of experiments/configs/paper.py):
+        width, decoder_width, dtype, imagenet_normalize, cell_size (default 16), softmax_temperature
+        (default 1.0), descriptor_eps (default 1e-6), image_height, image_width.
     Returns:
       Features with N = (H / cell) · (W / cell) keypoints and C = `unet.descriptor_dim(width)`.
     """
@@ -98,12 +100,13 @@ def extract_features(params: Any, image: jax.Array, config: Any) -> Features:
     keypoints = keypoints_lib.spatial_softmax_keypoints(
         out.keypoint_logits[0],
         cell_size=int(_get(config, "cell_size", 16)),
-        temperature=float(_get(config, "keypoint_temperature", 1.0)),
+        temperature=float(_get(config, "softmax_temperature", 1.0)),
     )
     maps = tuple(m[0] for m in out.descriptor_maps)
+    eps = float(_get(config, "descriptor_eps", 1e-6))
     return Features(
         keypoints=keypoints,
-        descriptors=descriptors_lib.sample_descriptors(maps, keypoints),
+        descriptors=descriptors_lib.sample_descriptors(maps, keypoints, eps),
         scores=sampling.bilinear_sample(out.scores[0], keypoints),
     )
 

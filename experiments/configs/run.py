@@ -1,0 +1,45 @@
+"""The main job: world → stage-1 pairs → training → teach & repeat evaluation.
+
+    python -m experiments.run --workdir=/tmp/run                                  # default world, CPU training
+    python -m experiments.run --workdir=/tmp/run_smoke --config=experiments/configs/run.py:smoke
+    python -m experiments.run --workdir=/tmp/run --config.ablations=True          # + supervised / GT-pair runs
+
+Each section is the full config of its stage (override e.g. `--config.train.num_steps=500`).
+`:smoke` runs every stage on the tiny world with a few training steps (tests).
+"""
+
+import ml_collections
+
+from experiments.configs import cpu as cpu_config
+from experiments.configs import evaluate as evaluate_config
+from experiments.configs import pairs as pairs_config
+from experiments.configs import tiny as tiny_config
+from experiments.configs import world as world_config
+
+
+def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
+    if arg not in (None, "", "smoke"):
+        raise ValueError(f"unknown run config variant {arg!r} (known: smoke)")
+    smoke = arg == "smoke"
+    c = ml_collections.ConfigDict()
+    c.world = world_config.get_config("tiny" if smoke else None)
+    c.pairs = pairs_config.get_config("tiny" if smoke else None)
+    c.pairs.plots = not smoke
+    c.train = tiny_config.get_config() if smoke else cpu_config.get_config()
+    # The network's input is the world's image size.
+    c.train.model.image_height = c.world.camera.height
+    c.train.model.image_width = c.world.camera.width
+    c.evaluate = evaluate_config.get_config("tiny" if smoke else None)
+    # Extra training runs for the ablations, added to the table: the supervised loss with ground-truth
+    # pose (upper reference) and self-supervised training on pairs chosen by ground truth.
+    c.ablations = False
+    c.ablation_gt_pairs = ml_collections.ConfigDict()
+    c.ablation_gt_pairs.num_train = c.pairs.sampling.num_train
+    c.ablation_gt_pairs.num_val = c.pairs.sampling.num_val
+    c.ablation_gt_pairs.max_distance = 3.0   # metres between paired camera centres
+    c.ablation_gt_pairs.seed = 0
+    if not smoke:
+        # Also the classical methods at the learned keypoint budget (one per 16x16 cell: 128 at 128x256).
+        cells = (c.world.camera.height // 16) * (c.world.camera.width // 16)
+        c.evaluate.methods = ("learned", "orb", "sift", "akaze", f"orb:{cells}", f"sift:{cells}")
+    return c
