@@ -16,7 +16,10 @@ Reference frames index rows ``i`` (``Nr``), query frames index columns ``j`` (``
    is to the nearest row with exact decimal halves away from zero, so every line is symmetric
    about ``(i, j)``. A line that leaves the reference range scores +inf (OpenSeqSLAM pads an inf
    row at the end for the same purpose); a query without a full window (the first and last
-   ``ds//2`` queries) scores +inf for every reference.
+   ``ds//2`` queries) scores +inf for every reference. The velocity set is given explicitly and
+   does not change with ``ds`` (OpenSeqSLAM derives it from whole-row moves ``vmin ds .. vmax ds``,
+   e.g. 9 velocities for ds = 20); the reported match is the line's centre row ``i`` (OpenSeqSLAM
+   reports the line's start row + ds/2, the centre only for v = 1).
 4. :func:`select_matches` — best reference per query and the uniqueness ratio
    ``best / (best score among references more than rwindow rows from the best)``. OpenSeqSLAM
    excludes only ``rwindow / 2`` rows on each side; this project excludes ``rwindow``.
@@ -33,7 +36,6 @@ the ratio is 0 (nothing competes), and if the competitor scores 0 (all scores eq
 """
 
 import functools
-import math
 from typing import NamedTuple, Sequence
 
 import jax
@@ -44,15 +46,15 @@ from jax import lax
 from selfsup_jax.place_recognition.preprocess import preprocess
 
 DEFAULT_VELOCITIES = (0.8, 0.9, 1.0, 1.1, 1.2)
-_FLAT_RELATIVE_STD = 1e-5
-_FLAT_ABSOLUTE_STD = 1e-30
+_CONSTANT_RELATIVE_STD = 1e-5
+_CONSTANT_ABSOLUTE_STD = 1e-30
 # v * k is computed in binary floating point; this nudge makes exact decimal halves (0.9 * 5 = 4.5)
 # round away from zero whichever way the product's last bit fell.
 _HALF_NUDGE = 1e-9
 # Pixels per step of the difference matrix (one 8x8 patch), and its reference rows per block
 # inside seqslam (see difference_matrix).
 _PIXEL_CHUNK = 64
-_DIFFERENCE_BLOCK = 64
+_DIFFERENCE_BLOCK = 128
 
 
 class SeqSLAMResult(NamedTuple):
@@ -144,7 +146,7 @@ def _blocked_min(n_rows: int, block: int, rows_fn) -> jax.Array:
 
 @functools.partial(jax.jit, static_argnames=("block_size", "query_tile"))
 def difference_matrix(
-    reference: jax.Array, query: jax.Array, block_size: int = 64, query_tile: int = 1024
+    reference: jax.Array, query: jax.Array, block_size: int = 128, query_tile: int = 512
 ) -> jax.Array:
     """Mean absolute difference between every reference and query image.
 
@@ -152,9 +154,9 @@ def difference_matrix(
       reference: (Nr, H, W) or (Nr, P) float, preprocessed images.
       query: (Nq, H, W) or (Nq, P) float, same image size as ``reference``.
       block_size: reference rows per block.
-      query_tile: query columns per block; each (block_size x query_tile) piece is computed 64
-        pixels at a time, so for the defaults a 64-pixel slice of the tile's queries and the
-        running sums (256 KiB each) stay in L2 cache.
+      query_tile: query columns per block. Each (block_size x query_tile) piece is computed 64
+        pixels at a time; with the defaults the tile's 64-pixel query slice (128 KiB) and the
+        running sums (256 KiB) stay in L2 cache.
     Returns:
       (Nr, Nq) float32, ``D[i, j] = mean_p |reference[i, p] - query[j, p]|``.
     """
@@ -207,7 +209,7 @@ def _window_zscore(d_rows: jax.Array, valid: jax.Array, half: int) -> jax.Array:
     # constant window has a std at rounding level and the guard below catches it.
     squares = sum(weight[k:k + length] * jnp.square(masked[k:k + length] - mean) for k in taps)
     std = jnp.sqrt(squares / jnp.maximum(count - 1.0, 1.0))
-    contrast = std > _FLAT_RELATIVE_STD * jnp.abs(mean) + _FLAT_ABSOLUTE_STD
+    contrast = std > _CONSTANT_RELATIVE_STD * jnp.abs(mean) + _CONSTANT_ABSOLUTE_STD
     centre = d_rows[half:half + length]
     return jnp.where(contrast, (centre - mean) / jnp.where(contrast, std, 1.0), 0.0)
 
@@ -267,7 +269,9 @@ def _scores_from_slabs(slab_fn, offsets, half: int, block: int, margin: int):
     """``scores(start) -> (block, Nq)`` from ``slab_fn(start) -> (block + 2 margin, Nq)``."""
     def scores(start):
         slab = jnp.pad(slab_fn(start), ((0, 0), (half, half)), constant_values=jnp.inf)
-        return _line_scores(slab, offsets, margin, half)
+        # Materialise the slab: fused into the line sums, its computation (a gather, or the
+        # z-scores rebuilt from D) would be repeated for each of the V x (2 half + 1) reads.
+        return _line_scores(lax.optimization_barrier(slab), offsets, margin, half)
 
     return scores
 
