@@ -28,7 +28,7 @@ from selfsup_jax.world import (
 from selfsup_jax.world.generate import as_plain
 from selfsup_jax.world.lighting import conditions_for_hour, sun_direction
 from selfsup_jax.world.raycast import BOX, CYLINDER, caster_grid, primitive_hit, screen_rectangles
-from selfsup_jax.world.render import T_left_right, cast
+from selfsup_jax.world.render import T_left_right
 from selfsup_jax.world.scene import Primitives
 from selfsup_jax.world.textures import TextureAtlas, mip_pyramid
 
@@ -400,3 +400,46 @@ def test_night_is_darker_and_noisier_than_day(tiny):
     noise_night = np.std(night.astype(float) - night2) / max(night.mean(), 1)
     noise_day = np.std(day.astype(float) - day2) / day.mean()
     assert noise_night > 3 * noise_day
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("hours", (), "hours"), ("hours", (12.0, 6.0), "temporal order"), ("frames_per_experience", 1, "frames"),
+])
+def test_bad_config_is_refused_with_the_field_name(tmp_path, field, value, message):
+    config = _small()
+    setattr(config, field, value)
+    with pytest.raises(ValueError, match=message):
+        generate_world(config, tmp_path / "w")
+    assert not (tmp_path / "w").exists()
+
+
+def test_bad_tile_size_names_the_field(tmp_path):
+    config = _small()
+    config.scene.tile_size = 100
+    with pytest.raises(ValueError, match="scene.tile_size"):
+        generate_world(config, tmp_path / "w")
+
+
+def test_snow_whitens_upward_surfaces_only(tiny):
+    config, world, calib = tiny
+    T = make_drives(world.route, config)[0].T_world_cam[12]
+    cond = experience_conditions(config)[1]
+    snowy = dict(cond, seasonal={"snow": 1.0, "autumn": 0.0})
+    hits_depth = render_depth(world, T, calib)
+    plain, _ = render_frame(world, T, calib, cond, shadows=False)
+    white, _ = render_frame(world, T, calib, snowy, shadows=False)
+    ground = np.isfinite(hits_depth) & (np.arange(calib.height)[:, None] > calib.height * 0.8)
+    assert white[ground].mean() > plain[ground].mean() + 40
+    # The sky is not a surface and does not change.
+    sky = ~np.isfinite(hits_depth)
+    np.testing.assert_array_equal(white[sky], plain[sky])
+
+
+def test_seasons_switch_progresses_from_autumn_to_snow():
+    config = as_plain(get_config())
+    assert all(not c["seasonal"] for c in experience_conditions(config))
+    config["seasons"] = True
+    seasonal = [c["seasonal"] for c in experience_conditions(config)]
+    assert seasonal[0] == {"autumn": 0.0, "snow": 0.0} and seasonal[-1] == {"autumn": 1.0, "snow": 1.0}
+    snow = [s["snow"] for s in seasonal]
+    assert snow == sorted(snow)

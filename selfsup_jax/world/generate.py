@@ -42,6 +42,51 @@ def as_plain(config: Any) -> Any:
     return config
 
 
+_REQUIRED = {
+    "": ("seed", "hours", "frames_per_experience", "route", "scene", "camera", "trajectory", "lighting", "sensor"),
+    "route": ("length", "lead_in", "run_out", "wavelengths", "max_curvature"),
+    "scene": ("tile_size", "road_half_width", "shoulder_width", "clearance", "near_spacing", "far_spacing",
+              "far_lateral", "structure_mix"),
+    "camera": ("width", "height", "focal_ratio", "baseline", "mount_height", "pitch_down_deg"),
+    "trajectory": ("max_lateral_offset", "offset_wavelengths", "max_extra_yaw_deg", "yaw_wavelengths",
+                   "speed_variation", "speed_wavelengths", "end_ramp", "frame_interval"),
+}
+
+
+def validate_config(config: Mapping[str, Any]) -> None:
+    """Raises ValueError naming the field of a world config that is missing or out of range."""
+    def fail(field, why):
+        raise ValueError(f"world config: field '{field}' {why}")
+
+    for block, keys in _REQUIRED.items():
+        values = config if not block else config[block]
+        for key in keys:
+            if key not in values:
+                fail(f"{block}.{key}".lstrip("."), "is missing")
+    hours = list(config["hours"])
+    if not hours or any(not np.isfinite(float(h)) for h in hours):
+        fail("hours", f"must be a non-empty list of finite hours, got {hours}")
+    if any(b < a for a, b in zip(hours, hours[1:])):
+        fail("hours", f"must be in temporal order, got {hours}")
+    if int(config["frames_per_experience"]) < 2:
+        fail("frames_per_experience", f"must be at least 2, got {config['frames_per_experience']}")
+    size = int(config["scene"]["tile_size"])
+    if size < 4 or size & (size - 1):
+        fail("scene.tile_size", f"must be a power of two >= 4, got {size}")
+    for key in ("length", "max_curvature"):
+        if not float(config["route"][key]) > 0:
+            fail(f"route.{key}", f"must be positive, got {config['route'][key]}")
+    if not float(config["scene"]["near_spacing"]) > 0 or not float(config["scene"]["far_spacing"]) > 0:
+        fail("scene.near_spacing", "and far_spacing must be positive")
+    mix = config["scene"]["structure_mix"]
+    if not mix or any(float(v) < 0 for v in mix.values()) or sum(float(v) for v in mix.values()) <= 0:
+        fail("scene.structure_mix", f"needs non-negative weights with a positive sum, got {dict(mix)}")
+    if not 0 <= float(config["trajectory"]["speed_variation"]) < 1:
+        fail("trajectory.speed_variation", "must lie in [0, 1)")
+    if not float(config["camera"]["focal_ratio"]) > 0:
+        fail("camera.focal_ratio", "must be positive")
+
+
 def calibration(config: Mapping[str, Any]) -> StereoCalibration:
     """The rig of a world config: pinhole with fu = fv = focal_ratio · width, centred principal point."""
     cam = config["camera"]
@@ -146,6 +191,7 @@ def generate_world(config: Any, out: str | pathlib.Path, overwrite: bool = False
       {'path', 'experiences', 'frames', 'seconds', 'frames_per_second'}.
     """
     config = as_plain(config)
+    validate_config(config)
     out = pathlib.Path(out)
     if out.exists() and not overwrite:
         raise FileExistsError(f"{out}: already exists (pass --overwrite to replace it)")
@@ -161,15 +207,17 @@ def generate_world(config: Any, out: str | pathlib.Path, overwrite: bool = False
     start = time.perf_counter()
     progress = Progress("render world", total=n_frames * len(names), unit="frames")
     results = _rendered(config, workers, chunk)
-    with DatasetWriter(out, config.get("name", out.name), metadata, overwrite=overwrite) as writer:
-        for i, (name, cond, drive) in enumerate(zip(names, conditions, drives)):
-            with writer.experience(name, calib, cond) as ew:
-                while len(ew) < n_frames:
-                    for left, right in next(results):
-                        k = len(ew)
-                        ew.add_frame(left, right, drive.times[k], drive.T_world_cam[k])
-                        progress.update(extra=f"{name} ({cond['label']})")
-    results.close()
+    try:
+        with DatasetWriter(out, config.get("name", out.name), metadata, overwrite=overwrite) as writer:
+            for name, cond, drive in zip(names, conditions, drives):
+                with writer.experience(name, calib, cond) as ew:
+                    while len(ew) < n_frames:
+                        for left, right in next(results):
+                            k = len(ew)
+                            ew.add_frame(left, right, drive.times[k], drive.T_world_cam[k])
+                            progress.update(extra=f"{name} ({cond['label']})")
+    finally:
+        results.close()  # stops the worker pool, also on error
     seconds = time.perf_counter() - start
     progress.close()
     total = n_frames * len(names)

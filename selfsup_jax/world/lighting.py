@@ -73,6 +73,12 @@ def conditions_for_hour(hour: float, lighting: Mapping[str, Any], sensor: Mappin
         sun_irradiance, sky_irradiance, night_sky_irradiance, headlight_intensity, ...).
       sensor: the config's `sensor` block (see sensor.exposure_settings).
       seasonal: optional {'autumn', 'snow'} amounts, recorded and applied to the albedo.
+    Returns:
+      {'hour', 'label', 'sun_elevation', 'sun_azimuth' (radians, azimuth clockwise from north),
+       'sun_direction' (unit vector to the sun), 'sun_rgb', 'sky_rgb' (irradiance), 'ambient' (mean
+       sky irradiance), 'headlight_rgb' (at 1 m on the axis), 'headlight_position' (vehicle frame, m),
+       'headlight_pitch', 'headlight_cone' ([inner, outer] half-angles, radians), 'seasonal', and the
+       camera settings of `sensor.exposure_settings` ('exposure', 'gain', 'noise_sigma', ...)}.
     """
     lat = math.radians(float(lighting["latitude_deg"]))
     dec = math.radians(float(lighting["declination_deg"]))

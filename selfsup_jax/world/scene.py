@@ -194,31 +194,29 @@ class World:
         out[struct] *= self.primitives.tint[p]
         out *= modulation[:, None].astype(np.float32)
         if seasonal:
-            out = apply_season(out, prim, face, point, self.primitives, seasonal)
+            out = apply_season(out, material, ground | (face == 2), point, seasonal)
         return np.clip(out, 0.0, 1.0)
 
 
-def apply_season(albedo: np.ndarray, prim: np.ndarray, face: np.ndarray, point: np.ndarray,
-                 primitives: Primitives, seasonal: Mapping[str, float]) -> np.ndarray:
-    """Seasonal albedo change: foliage and grass turn towards autumn colours, snow on upward faces.
+def apply_season(albedo: np.ndarray, material: np.ndarray, upward: np.ndarray, point: np.ndarray,
+                 seasonal: Mapping[str, float]) -> np.ndarray:
+    """Seasonal albedo change: grass and foliage turn towards autumn colours, snow on upward faces.
 
     Args:
-      albedo: (N, 3) summer albedo; prim, face, point as in `World.albedo`.
+      albedo: (N, 3) summer albedo; material: (N,) material id of each point (ground: its band);
+      upward: (N,) bool, the surface faces up (ground, box tops, cylinder caps); point: (N, 3) world.
       seasonal: {'autumn': a in [0, 1], 'snow': s in [0, 1]}; s is the fraction of upward-facing
         surfaces covered (a smooth pattern of the world position decides which ones).
     """
     out = albedo.copy()
     autumn = float(seasonal.get("autumn", 0.0))
     snow = float(seasonal.get("snow", 0.0))
-    ground = prim == GROUND
-    material = np.where(ground, -1, primitives.material[np.maximum(prim, 0)])
-    green = (material == MATERIAL_IDS["foliage"]) | ground
+    green = (material == MATERIAL_IDS["grass"]) | (material == MATERIAL_IDS["foliage"])
     if autumn > 0:
         lum = out[green].mean(axis=1, keepdims=True)
         autumn_colour = lum * np.array([2.2, 1.1, 0.35], np.float32)
         out[green] = (1 - autumn) * out[green] + autumn * autumn_colour
     if snow > 0:
-        upward = ground | (face == 2)
         # A smooth, fixed pattern decides where snow lies first as `snow` grows.
         pattern = 0.5 + 0.25 * (np.sin(0.9 * point[:, 0]) * np.cos(0.7 * point[:, 1])
                                 + np.sin(2.3 * point[:, 0] + 1.7 * point[:, 1]))
