@@ -102,6 +102,14 @@ def test_missing_arrays_and_files_are_clear_errors(state_dict, tmp_path, weights
         features.load_vgg16_weights(tmp_path / "absent.npz", params)
     with pytest.raises(FileExistsError, match="partial.npz"):
         pretrained.save_weights(partial, path)
+    garbage = tmp_path / "garbage.npz"
+    garbage.write_bytes(b"\x00 not a zip archive")
+    with pytest.raises(ValueError, match="garbage.npz"):
+        features.load_vgg16_weights(garbage, params)
+    single = tmp_path / "single.npy"
+    np.save(single, np.zeros(3))
+    with pytest.raises(ValueError, match="not an .npz"):
+        features.load_vgg16_weights(single, params)
 
 
 def test_cli_without_torch_fails_clearly(tmp_path, monkeypatch):

@@ -23,7 +23,7 @@ def get_config(arg=None):
     config.model.match_stride = 2  # 64x128 target grid: a quarter of the matching cost
 
     config.train.batch_size = 1  # image pairs per step
-    config.train.num_steps = 3_000  # optimiser steps
+    config.train.num_steps = 2_000  # optimiser steps (~1.2 CPU-s per step measured for the network + matching)
     config.train.log_every = 20  # steps between metric log lines
     config.train.eval_every = 500  # steps between validation runs
     config.train.checkpoint_every = 500  # steps between checkpoints

@@ -97,7 +97,7 @@ def soft_assign(
         (pass `descriptors.dense_descriptors`' uv for a strided map).
       temperature: tau in softmax(zncc / tau).
       chunk_size: target descriptors per scan step (memory ~ N * chunk_size floats).
-      trg_valid: optional (M,) bool, targets that may be matched.
+      trg_valid: optional (M,) (or (H, W) for a map) bool, targets that may be matched.
 
     Returns:
       (N, 2) float32 (u, v) pixels, differentiable in src_desc, trg_desc and trg_coords.
@@ -120,7 +120,7 @@ def soft_assign(
         )
     if trg_coords.shape != (num_trg, 2):
         raise ValueError(f"soft_assign: trg_coords must be ({num_trg}, 2), got {trg_coords.shape}")
-    valid = jnp.ones((num_trg,), bool) if trg_valid is None else trg_valid.astype(bool)
+    valid = jnp.ones((num_trg,), bool) if trg_valid is None else trg_valid.reshape(num_trg).astype(bool)
     chunk = max(1, min(chunk_size, num_trg))
     num_chunks = math.ceil(num_trg / chunk)
     pad = num_chunks * chunk - num_trg

@@ -107,6 +107,8 @@ def load_vgg16_weights(path: str | os.PathLike, params: Mapping[str, Any]) -> di
         archive = np.load(path, allow_pickle=False)
     except (OSError, ValueError) as e:
         raise ValueError(f"cannot read VGG16 weights file {path}: {e}") from e
+    if not isinstance(archive, np.lib.npyio.NpzFile):
+        raise ValueError(f"VGG16 weights file {path} is not an .npz archive")
     with archive:
         for name in LAYER_NAMES:
             if name not in encoder:

@@ -1,7 +1,7 @@
 """The feature network: VGG16 encoder, keypoint and score decoders, dense descriptor maps (SPEC §6).
 
-Input: (B, H, W, 3) float in [0, 1], RGB channel order (the order of torchvision's ImageNet VGG16),
-H and W multiples of 16. With `imagenet_normalize` (the default) the network standardises its input
+Input: (B, H, W, 3) float in [0, 1], RGB channel order (the order of torchvision's ImageNet VGG16;
+OpenCV reads BGR, so convert with cv2.cvtColor(image, cv2.COLOR_BGR2RGB)), H and W multiples of 16. With `imagenet_normalize` (the default) the network standardises its input
 with the ImageNet mean/std that torchvision's VGG16 was trained with, so pretrained weights
 (`pretrained.load_vgg16_weights`) see the statistics they expect; the same affine map is harmless for
 a randomly initialised network, so the default does not depend on whether weights are loaded.
@@ -130,7 +130,7 @@ class UNetDecoder(nn.Module):
 
 
 class FeatureNet(nn.Module):
-    """Keypoint / score / descriptor network of the paper (Fig. 2, §III-B).
+    """Keypoint / score / descriptor network of the paper (§III-B).
 
     Attributes:
       width: channel multiplier for every layer (1.0 = VGG16; pretrained weights need 1.0).
