@@ -108,10 +108,11 @@ def build_report(data: str, out: pathlib.Path) -> dict:
     by_gap = wr.inliers_by_gap(matrix)
     noon_night = float(per_pair[noon, night])
     ratio = by_gap[1] / max(noon_night, 1e-9)
-    heat = plotting.heatmap(np.nan_to_num(per_pair, nan=np.nanmax(per_pair)),
-                            title="mean ORB RANSAC inliers (row: map, col: live)",
-                            xlabel="experience index", ylabel="experience index", max_size=480)
-    plotting.save_png(out / "orb_inliers.png", cv2.resize(heat, None, fx=1, fy=1))
+    cell = max(1, 480 // len(per_pair))  # heatmap draws one pixel per entry: enlarge the cells
+    heat = plotting.heatmap(np.kron(np.nan_to_num(per_pair, nan=np.nanmax(per_pair)), np.ones((cell, cell))),
+                            title="mean ORB RANSAC inliers (row: map, col: live; diagonal: max)",
+                            xlabel="experience index (0 = first)", ylabel="experience index")
+    plotting.save_png(out / "orb_inliers.png", heat)
 
     counts = [wr.feature_counts([dataset[e].left(int(k)) for k in orb_frames[e][::3]])
               for e in range(len(dataset))]

@@ -37,10 +37,10 @@ MATERIALS: dict[str, float] = {
     "paint": 0.012,
 }
 MATERIAL_IDS = {name: i for i, name in enumerate(MATERIALS)}
-# The ground-scale modulation layers: "macro" at this texel size, "meso" at MESO_TEXEL (rotated).
-MACRO_TEXEL = 0.25
-MESO_TEXEL = 0.035
-MESO_ANGLE = 0.61
+# The modulation layers ("macro", a tile twice the materials' side) at this texel size, rotated by
+# MACRO_ANGLE against the world axes so that they never line up with the material tiles.
+MACRO_TEXEL = 0.05
+MACRO_ANGLE = 0.61
 # Ground bands blend over this distance either side of an edge (metres).
 BAND_BLEND = 0.08
 
@@ -109,8 +109,8 @@ class World:
     Attributes:
       route: the taught centreline.
       primitives: the vertical structures.
-      atlas: texture atlas of MATERIALS (atlas index = MATERIAL_IDS) plus 'macro', the low-frequency
-        modulation layers (three independent noise channels).
+      atlas: texture atlas of MATERIALS (atlas index = MATERIAL_IDS).
+      macro: one-texture atlas of the modulation layers (brightness, band-edge noise, spots).
       distance_origin: (2,) world (x, y) of the distance raster's pixel (0, 0), metres.
       distance_resolution: metres per raster pixel.
       distance_map: (Hd, Wd) float32 distance from the (extended) centreline, metres.
@@ -121,6 +121,7 @@ class World:
     route: Route
     primitives: Primitives
     atlas: tex.TextureAtlas
+    macro: tex.TextureAtlas
     distance_origin: np.ndarray
     distance_resolution: float
     distance_map: np.ndarray
@@ -158,21 +159,17 @@ class World:
         coords = np.array(uv, np.float32)
         coords[struct] += self.primitives.uv_offset[p] + np.float32(17.0) * face[struct, None]
 
-        # Two low-frequency layers (the second rotated and finer) break the tiles' periodicity.
-        macro = atlas.index("macro")
-        c, s = np.float32(np.cos(MESO_ANGLE)), np.float32(np.sin(MESO_ANGLE))
-        layers = atlas.sample(
-            macro,
-            np.concatenate([coords[:, 0] * (1 / MACRO_TEXEL), (c * coords[:, 0] - s * coords[:, 1]) * (1 / MESO_TEXEL)]),
-            np.concatenate([coords[:, 1] * (1 / MACRO_TEXEL), (s * coords[:, 0] + c * coords[:, 1]) * (1 / MESO_TEXEL)]),
-            np.concatenate([footprint * (1 / MACRO_TEXEL), footprint * (1 / MESO_TEXEL)]))
-        big, meso = layers[:n], layers[n:]
-        modulation = (1.0 + 0.35 * big[:, 0]) * (1.0 + meso[:, 2])
+        # The modulation layers (a large, rotated tile) break the material tiles' periodicity.
+        c, s = np.float32(np.cos(MACRO_ANGLE)), np.float32(np.sin(MACRO_ANGLE))
+        layers = self.macro.sample(0, (c * coords[:, 0] - s * coords[:, 1]) * (1 / MACRO_TEXEL),
+                                   (s * coords[:, 0] + c * coords[:, 1]) * (1 / MACRO_TEXEL),
+                                   footprint * (1 / MACRO_TEXEL))
+        modulation = (1.0 + 0.35 * layers[:, 0]) * (1.0 + layers[:, 2])
 
         material = np.empty(n, np.int64)
         material[struct] = self.primitives.material[p]
         # Ground bands by distance to the centreline; their edges wander by ~±0.5 m along the route.
-        d = self.distance_to_route(point[g, :2]) + 1.2 * big[g, 1]
+        d = self.distance_to_route(point[g, :2]) + 1.2 * layers[g, 1]
         road_edge = self.road_half_width
         verge_edge = self.road_half_width + self.shoulder_width
         band = np.where(d < road_edge, 0, np.where(d < verge_edge, 1, 2))
@@ -364,15 +361,16 @@ def build_world(config: Mapping[str, Any]) -> World:
     rng_place = np.random.default_rng([seed, 1])
     route = build_route(config)
     size = int(scene_cfg["tile_size"])
-    names = list(MATERIALS) + ["macro"]
     tiles = {name: tex.TILE_GENERATORS[name](np.random.default_rng([seed, 100 + i]), size)
-             for i, name in enumerate(names)}
-    atlas = tex.TextureAtlas.build(tiles, {**MATERIALS, "macro": MACRO_TEXEL})
+             for i, name in enumerate(MATERIALS)}
+    atlas = tex.TextureAtlas.build(tiles, MATERIALS)
+    macro_tile = tex.macro_tile(np.random.default_rng([seed, 100 + len(MATERIALS)]), 2 * size)
+    macro = tex.TextureAtlas.build({"macro": macro_tile}, {"macro": MACRO_TEXEL})
 
     resolution = 0.2
     margin = float(scene_cfg["far_lateral"]) + 30.0
     origin, dist = _distance_raster(route, margin, resolution)
-    stub = World(route=route, primitives=None, atlas=atlas, distance_origin=origin,
+    stub = World(route=route, primitives=None, atlas=atlas, macro=macro, distance_origin=origin,
                  distance_resolution=resolution, distance_map=dist,
                  road_half_width=float(scene_cfg["road_half_width"]),
                  shoulder_width=float(scene_cfg["shoulder_width"]), config=dict(config))

@@ -334,10 +334,10 @@ def macro_tile(rng: np.random.Generator, size: int) -> np.ndarray:
     """Modulation layers in about [-1, 1]: two smooth noise channels (brightness, band edges) and a
     third of sharp-edged spots (stains, patches, pebbles) on faint noise, which gives every surface
     salient, non-repeating detail."""
-    smooth = [fractal_noise(rng, size, base_cells=4, octaves=5, persistence=0.55) / 2.5 for _ in range(2)]
-    spots = (0.12 * fractal_noise(rng, size, base_cells=8, octaves=5, persistence=0.6))[:, :, None]
+    smooth = [fractal_noise(rng, size, base_cells=2, octaves=6, persistence=0.55) / 2.5 for _ in range(2)]
+    spots = (0.12 * fractal_noise(rng, size, base_cells=16, octaves=5, persistence=0.6))[:, :, None]
     spots = np.repeat(spots, 3, axis=2).astype(np.float32)
-    _scatter_blobs(rng, spots, size * size // 60, (1.2, 6.0),
+    _scatter_blobs(rng, spots, size * size // 30, (0.8, 4.2),
                    lambda: np.full(3, rng.choice([-1.0, 1.0]) * rng.uniform(0.25, 0.6)),
                    elongation=(0.4, 1.0))
     return np.clip(np.stack(smooth + [spots[:, :, 0]], axis=-1), -1, 1).astype(np.float32)
@@ -352,5 +352,4 @@ TILE_GENERATORS: dict[str, Callable[[np.random.Generator, int], np.ndarray]] = {
     "foliage": foliage_tile,
     "bark": bark_tile,
     "paint": paint_tile,
-    "macro": macro_tile,
 }
