@@ -104,7 +104,7 @@ def build_report(data: str, out: pathlib.Path) -> dict:
     # (d) ORB across experiences at the same places.
     orb_frames = wr.place_frames(poses, wr.reference_places(poses, _ORB_PLACES.value))
     matrix = wr.orb_inlier_matrix(dataset, orb_frames, calib)
-    per_pair = np.nanmean(matrix, axis=2)
+    per_pair = wr.pair_means(matrix)
     by_gap = wr.inliers_by_gap(matrix)
     noon_night = float(per_pair[noon, night])
     ratio = by_gap[1] / max(noon_night, 1e-9)

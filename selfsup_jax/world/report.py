@@ -208,8 +208,18 @@ def orb_inlier_matrix(dataset: Dataset, frames: np.ndarray, calib: StereoCalibra
     return out
 
 
+def pair_means(matrix: np.ndarray) -> np.ndarray:
+    """(E, E) mean over places of an (E, E, P) inlier matrix; NaN on the diagonal."""
+    out = np.full(matrix.shape[:2], np.nan)
+    for a in range(matrix.shape[0]):
+        for b in range(matrix.shape[1]):
+            if a != b:
+                out[a, b] = np.nanmean(matrix[a, b])
+    return out
+
+
 def inliers_by_gap(matrix: np.ndarray) -> dict[int, float]:
     """Mean inliers (over places and pairs) for each experience-index gap |a − b| ≥ 1."""
     num_exp = matrix.shape[0]
-    per_pair = np.nanmean(matrix, axis=2)
-    return {g: float(np.mean([per_pair[a, a + g] for a in range(num_exp - g)])) for g in range(1, num_exp)}
+    return {g: float(np.mean([np.nanmean(matrix[a, a + g]) for a in range(num_exp - g)]))
+            for g in range(1, num_exp)}
