@@ -134,7 +134,7 @@ class World:
         xy = np.asarray(xy, np.float64)
         px = (xy[:, 0] - self.distance_origin[0]) / self.distance_resolution
         py = (xy[:, 1] - self.distance_origin[1]) / self.distance_resolution
-        return tex._remap(self.distance_map[:, :, None], px, py)[:, 0].astype(np.float64)
+        return tex.bilinear_samples(self.distance_map[:, :, None], px, py)[:, 0].astype(np.float64)
 
     def albedo(self, prim: np.ndarray, face: np.ndarray, point: np.ndarray, uv: np.ndarray,
                footprint: np.ndarray, seasonal: Mapping[str, float] | None = None) -> np.ndarray:

@@ -122,13 +122,14 @@ class TextureAtlas:
             shift = np.float32(0.5) * scale
             map_x[half] = x * scale + (shift + column)
             map_y[half] = y * scale + (shift + row[level])
-        values = _remap(self.image, map_x, map_y)
+        values = bilinear_samples(self.image, map_x, map_y)
         lo, hi = values[:n], values[n:]
         return lo + frac * (hi - lo)
 
 
-def _remap(image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:
-    """Bilinear samples of `image` at (N,) pixel coordinates → (N, C)."""
+def bilinear_samples(image: np.ndarray, map_x: np.ndarray, map_y: np.ndarray) -> np.ndarray:
+    """Bilinear samples of an (H, W, C) float32 image at (N,) pixel coordinates (centres at integers;
+    outside, the border is repeated) → (N, C)."""
     n = map_x.shape[0]
     rows = max(1, -(-n // _REMAP_COLS))
     mx = np.zeros(rows * _REMAP_COLS, np.float32)
