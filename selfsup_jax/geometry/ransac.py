@@ -164,19 +164,29 @@ def _ransac_pose(
     num_chunks = math.ceil(num_hypotheses / chunk_size)
     num_valid = jnp.sum(valid)
     valid_index = jnp.nonzero(valid, size=num_points, fill_value=0)[0]
-    # Draw exactly num_hypotheses sets (then pad) so that the result does not depend on chunk_size.
+    # Exactly num_hypotheses sets, so that the result does not depend on chunk_size. Their poses are
+    # computed all at once: the closed form is cheap, and one batched call beats one per chunk.
     sets = valid_index[_sample_triples(key, num_valid, num_hypotheses)]
+    T_hyps, usable = kabsch_three_points(s_src[sets], s_trg[sets])
     padding = num_chunks * chunk_size - num_hypotheses
-    sets = jnp.pad(sets, ((0, padding), (0, 0)))
-    active = jnp.arange(num_chunks * chunk_size) < num_hypotheses
+    T_hyps = jnp.pad(T_hyps, ((0, padding), (0, 0), (0, 0)))
+    usable = jnp.pad(usable, (0, padding))
+
+    def score(T_ts):
+        inl = inliers_of(T_ts)
+        # One variadic reduction yields both figures without evaluating the residuals twice.
+        return jax.lax.reduce(
+            (inl.astype(jnp.int32), jnp.where(inl, s_weights, 0)),
+            (jnp.array(0, jnp.int32), jnp.array(0, dtype)),
+            lambda a, b: (a[0] + b[0], a[1] + b[1]),
+            (0,),
+        )
 
     def score_chunk(best, chunk):
-        idx, chunk_active = chunk
-        T_k, ok = kabsch_three_points(s_src[idx], s_trg[idx])
-        inl = jax.vmap(inliers_of)(T_k)
-        usable = ok & chunk_active
-        counts = jnp.where(usable, jnp.sum(inl, axis=-1), -1)
-        wsums = jnp.where(usable, inl.astype(dtype) @ s_weights, -jnp.inf)
+        T_k, usable_k = chunk
+        counts, wsums = jax.vmap(score)(T_k)
+        counts = jnp.where(usable_k, counts, -1)
+        wsums = jnp.where(usable_k, wsums, -jnp.inf)
         top = jnp.max(counts)
         k = jnp.argmax(jnp.where(counts == top, wsums, -jnp.inf))
         best_count, best_wsum, best_T = best
@@ -188,7 +198,7 @@ def _ransac_pose(
         ), None
 
     init = (jnp.array(-1, jnp.int32), jnp.array(-jnp.inf, dtype), jnp.eye(4, dtype=dtype))
-    chunks = (sets.reshape(num_chunks, chunk_size, 3), active.reshape(num_chunks, chunk_size))
+    chunks = (T_hyps.reshape(num_chunks, chunk_size, 4, 4), usable.reshape(num_chunks, chunk_size))
     (best_count, _, T_hyp), _ = jax.lax.scan(score_chunk, init, chunks)
 
     found = (best_count >= 0) & (num_valid >= 3)
