@@ -151,3 +151,26 @@ def test_missing_inputs_are_clear_errors(plane, tmp_path):
     config.methods = ("surf",)
     with pytest.raises(evaluate.EvaluationError, match="unknown method 'surf'"):
         evaluate.run_evaluation(config, dataset)
+
+
+# Orbax reports the failed array read from a background coroutine as well as raising it.
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_checkpoint_from_another_config_names_the_field(tmp_path):
+    import jax
+
+    from experiments.configs import tiny
+    from selfsup_jax.training import checkpoints
+    from selfsup_jax.training.train import create_state
+
+    config = tiny.get_config()
+    state = create_state(config, jax.random.key(0))[0]
+    manager = checkpoints.checkpoint_manager(tmp_path)
+    checkpoints.save(manager, 1, state, {checkpoints.BEST_METRIC: 1.0})
+    manager.close()
+    checkpoints.write_config(tmp_path, config)
+    assert evaluate.load_learned(tmp_path).step == 1
+    # config.json now describes a wider network than the one saved.
+    config.model.width = 1 / 8
+    checkpoints.write_config(tmp_path, config)
+    with pytest.raises(evaluate.EvaluationError, match=r"model\.width: .*4 channels.*0\.0625.*0\.125"):
+        evaluate.load_learned(tmp_path)

@@ -20,6 +20,11 @@ def params():
     return jax.jit(model.init)(jax.random.key(0), jnp.zeros((1, 32, 64, 3)))["params"]
 
 
+@pytest.fixture(scope="module")
+def extractor(params):
+    return inference.make_extractor(params, CONFIG)
+
+
 def _images(n, seed=0):
     return np.random.default_rng(seed).integers(0, 256, (n, 32, 64, 3), dtype=np.uint8)
 
@@ -34,10 +39,11 @@ def _np_bilinear(image, uv):
             + tv * ((1 - tu) * image[v1, u0] + tu * image[v1, u1]))
 
 
-def test_extract_features_matches_network_outputs(params):
+def test_extract_features_matches_network_outputs(params, extractor):
     image = _images(1)[0]
-    features = inference.extract_features(params, jnp.asarray(image), CONFIG)
-    out = inference.build_model(CONFIG).apply({"params": params}, jnp.asarray(image[None] / 255.0, jnp.float32))
+    features = extractor(image)
+    apply = jax.jit(inference.build_model(CONFIG).apply)
+    out = apply({"params": params}, jnp.asarray(image[None] / 255.0, jnp.float32))
     logits = np.asarray(out.keypoint_logits[0], np.float64)
     # NumPy reference: softmax expectation of (u, v) inside each 16x16 cell, row-major cells.
     expected = []
@@ -55,9 +61,12 @@ def test_extract_features_matches_network_outputs(params):
     assert desc.shape == (8, 4 + 8 + 16 + 32)
     np.testing.assert_allclose(desc.mean(axis=1), 0, atol=1e-4)
     np.testing.assert_allclose(desc.std(axis=1), 1, atol=1e-2)
+    # Float images in [0, 1] give the same features as uint8.
+    as_float = extractor((image / 255.0).astype(np.float32))
+    np.testing.assert_allclose(as_float.keypoints, features.keypoints, atol=1e-4)
 
 
-def test_extract_features_inside_user_jit_and_vmap(params):
+def test_extract_features_inside_user_jit_and_vmap(params, extractor):
     images = _images(3, seed=1)
 
     @jax.jit
@@ -67,21 +76,16 @@ def test_extract_features_inside_user_jit_and_vmap(params):
 
     batched, total = user_fn(params, jnp.asarray(images))
     for i, image in enumerate(images):
-        single = inference.extract_features(params, jnp.asarray(image), CONFIG)
+        single = extractor(image)
         for a, b in zip(batched, single):
             np.testing.assert_allclose(a[i], b, atol=1e-4)
         np.testing.assert_allclose(total[i], np.sum(single.scores), rtol=1e-5)
-    # Float images in [0, 1] give the same features as uint8.
-    as_float = inference.extract_features(params, jnp.asarray(images[0] / 255.0, jnp.float32), CONFIG)
-    np.testing.assert_allclose(as_float.keypoints, batched.keypoints[0], atol=1e-4)
 
 
-def test_make_extractor_batches_and_rejects_wrong_size(params):
-    extractor = inference.make_extractor(params, CONFIG)
+def test_make_extractor_batches_and_rejects_wrong_size(extractor):
     images = _images(2, seed=2)
     batch = extractor(images)
-    single = extractor(images[1])
-    np.testing.assert_allclose(batch.descriptors[1], single.descriptors, atol=1e-4)
+    np.testing.assert_allclose(batch.descriptors[1], extractor(images[1]).descriptors, atol=1e-4)
     with pytest.raises(inference.ImageSizeError, match=r"64x48.*64x32"):
         extractor(np.zeros((48, 64, 3), np.uint8))
 

@@ -210,7 +210,7 @@ class LearnedMethod:
         self.extractor = make_extractor(params, model_config)
         self.settings, self.batch_size = settings, batch_size
 
-    def features(self, images: Sequence[np.ndarray]) -> list:
+    def features(self, images: Sequence[np.ndarray], keys: Sequence[Any] = ()) -> list:
         out = []
         for start in range(0, len(images), self.batch_size):
             chunk = images[start:start + self.batch_size]
@@ -227,18 +227,33 @@ class LearnedMethod:
 
 
 class ClassicalMethod:
-    """OpenCV keypoints and matching, then `keypoint_points` + `pose_from_matches`."""
+    """OpenCV keypoints and matching, then `keypoint_points` + `pose_from_matches`.
+
+    Variants of one detector ('sift', 'sift:128') share its detections: the detector runs once per
+    image with the largest budget and a variant keeps the strongest `max_keypoints` of them (OpenCV
+    ranks its own `nfeatures` the same way, by response).
+    """
 
     def __init__(self, spec: str, settings: LocalizationSettings, max_keypoints: int, ratio: float,
-                 batch_size: int):
+                 batch_size: int, shared: dict):
         method, _, budget = spec.partition(":")
         self.name, self.method = spec, method
         self.max_keypoints = int(budget) if budget else int(max_keypoints)
-        self.detector = classical.make_detector(method, self.max_keypoints)
+        self.shared = shared  # {'budget': int, 'detector': cv2.Feature2D, 'cache': {key: ClassicalFeatures}}
         self.settings, self.ratio, self.batch_size = settings, ratio, batch_size
 
-    def features(self, images: Sequence[np.ndarray]) -> list:
-        return [classical.detect(self.method, self.detector, image, self.max_keypoints) for image in images]
+    def features(self, images: Sequence[np.ndarray], keys: Sequence[Any]) -> list:
+        cache, budget = self.shared["cache"], self.shared["budget"]
+        if "detector" not in self.shared:
+            self.shared["detector"] = classical.make_detector(self.method, budget)
+        out = []
+        for image, key in zip(images, keys):
+            if key not in cache:
+                cache[key] = classical.detect(self.method, self.shared["detector"], image, budget)
+            full = cache[key]
+            k = self.max_keypoints
+            out.append(classical.ClassicalFeatures(full.keypoints[:k], full.descriptors[:k], min(full.count, k)))
+        return out
 
     def localize(self, map_features, live_features, map_disp, live_disp, camera, keys):
         matches = [classical.match(self.method, live, map_, self.ratio)
@@ -404,14 +419,18 @@ def _shape_mismatches(checkpoint_dir: pathlib.Path, config: Any) -> list[str]:
     expected = jax.eval_shape(lambda: create_state(config, jax.random.key(0))[0]).params
     try:
         metadata = ocp.StandardCheckpointer().metadata(checkpoint_dir / "state")
+        saved = metadata.item_metadata.tree["params"]
     except Exception:  # the metadata layout is Orbax's; without it only the original error remains
-        return []
-    tree = getattr(metadata, "item_metadata", metadata)
-    saved = tree["params"] if isinstance(tree, dict) and "params" in tree else getattr(tree, "params", None)
-    if saved is None:
         return []
     flat_saved = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_leaves_with_path(saved)}
     out = []
+    first = flat_saved.get("['encoder']['conv1_1']['kernel']")
+    if first is not None and len(getattr(first, "shape", ())) == 4:
+        # VGG16's first block has 64 channels at width 1: the saved count reveals the trained width.
+        implied = first.shape[-1] / 64
+        if abs(implied - float(config.model.width)) > 0.5 / 64:
+            out.append(f"model.width: the checkpoint's conv1_1 has {first.shape[-1]} channels (width ≈ "
+                       f"{implied:g}) but the config says {config.model.width}")
     for path, leaf in jax.tree_util.tree_leaves_with_path(expected):
         name = jax.tree_util.keystr(path)
         shape = tuple(getattr(flat_saved.get(name), "shape", ()) or ())
@@ -488,11 +507,21 @@ def _held_out_frames(path: pathlib.Path, dataset: Dataset) -> dict[str, np.ndarr
 
 
 def build_methods(config: Any, settings: LocalizationSettings, learned: dict[str, tuple[Any, Any]]):
-    """Method objects by name, in table order; unavailable ones map to the reason (str).
+    """Method objects by name, in table order (unavailable ones map to the reason, a str), and the
+    detection caches shared by the variants of each classical detector ({method: {...}}).
 
     'learned' in `config.methods` stands for every entry of `learned` ({name: (params, model config)}).
     """
     methods: dict[str, Any] = {}
+    budgets: dict[str, int] = {}
+    for spec in config.methods:
+        method, _, budget = spec.partition(":")
+        if spec != "learned":
+            if method not in classical.METHODS:
+                raise EvaluationError(f"config field 'methods': unknown method {spec!r} (known: learned, "
+                                      f"{', '.join(classical.METHODS)}, optionally 'name:budget')")
+            budgets[method] = max(budgets.get(method, 0), int(budget) if budget else int(config.classical.max_keypoints))
+    shared = {method: {"budget": b, "cache": {}} for method, b in budgets.items()}
     for spec in config.methods:
         if spec == "learned":
             if not learned:
@@ -501,15 +530,12 @@ def build_methods(config: Any, settings: LocalizationSettings, learned: dict[str
                 methods[name] = LearnedMethod(params, model_config, settings, int(config.batch_size))
             continue
         method = spec.partition(":")[0]
-        if method not in classical.METHODS:
-            raise EvaluationError(f"config field 'methods': unknown method {spec!r} "
-                                  f"(known: learned, {', '.join(classical.METHODS)}, optionally 'name:budget')")
         if not classical.available(method):
             methods[spec] = f"not available in this OpenCV build (cv2 has no {method.upper()}_create)"
             continue
         methods[spec] = ClassicalMethod(spec, settings, int(config.classical.max_keypoints),
-                                        float(config.classical.ratio), int(config.batch_size))
-    return methods
+                                        float(config.classical.ratio), int(config.batch_size), shared[method])
+    return methods, shared
 
 
 def frame_errors(T_map_live: np.ndarray, T_world_map: np.ndarray, T_world_live: np.ndarray,
@@ -612,7 +638,7 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
     graph = load_stage1_graph(pathlib.Path(stage1_dir) / "correspondences.npz", dataset) \
         if ("stage1" in associations and stage1_dir) else None
     held_out = _held_out_frames(pathlib.Path(train_pairs), dataset) if train_pairs else None
-    methods = build_methods(config, settings, learned or {})
+    methods, detections = build_methods(config, settings, learned or {})
     calib = dataset[pairs[0][0]].calibration
     camera = StereoCamera(*(jnp.float32(getattr(calib, f)) for f in StereoCamera._fields))
     # Legacy uint32 keys stack and slice like any array; each live frame's key depends on its index only.
@@ -654,8 +680,10 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
             if isinstance(method, str):
                 continue
             tick = time.perf_counter()
-            map_features = dict(zip(map_frames.tolist(), method.features([map_images[k] for k in map_frames.tolist()])))
-            live_features = method.features([live_images[k] for k in live_frames.tolist()])
+            map_features = dict(zip(map_frames.tolist(), method.features(
+                [map_images[k] for k in map_frames.tolist()], [("map", k) for k in map_frames.tolist()])))
+            live_features = method.features([live_images[k] for k in live_frames.tolist()],
+                                            [("live", k) for k in live_frames.tolist()])
             for association, assoc in keyframes.items():
                 T_est, success, num_inliers = _localize_frames(
                     method, map_features, live_features, map_disparity, live_disparity, assoc, live_frames, camera,
@@ -672,6 +700,8 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
                     results[association]["held_out"].setdefault(key, {})[name] = summarize(
                         success[mask], num_inliers[mask], lateral[mask], heading[mask])
             timings[f"{key}/{name}"] = time.perf_counter() - tick
+        for shared in detections.values():
+            shared["cache"].clear()  # detections are per pair of experiences
 
     report = {
         "data": data_label or dataset.name,
