@@ -1,12 +1,14 @@
 """The embedded default data (SPEC §3): a procedural multi-experience stereo world, ray cast exactly.
 
-- `scene`: route, ground bands, vertical structures, texture atlas (`build_world`).
+- `route`: the taught centreline (closed-form heading, arc length).
+- `scene`: ground bands, vertical structures, texture atlas, albedo (`build_world`).
 - `textures`: periodic procedural tiles and trilinear sampling.
 - `raycast`: ray–plane / box / cylinder intersection, screen-space culling, shadow caster grid.
 - `lighting`, `sensor`: conditions of a time of day (sun, sky, headlight) and the camera response.
 - `render`: `render_frame`, `render_stereo`, `render_depth`, `exact_disparity`.
 - `trajectory`: one drive along the route (offsets, heading, speed).
 - `generate`: the dataset writer (`generate_world`) and `world_from_metadata`.
+- `report`: evaluation helpers of experiments.world_report (ground truth allowed; imports JAX).
 """
 
 from selfsup_jax.world.generate import (
