@@ -59,15 +59,16 @@ def _project(points, fu, fv, cu, cv, b):
     return jnp.stack(project_components(points[..., 0], points[..., 1], points[..., 2], (fu, fv, cu, cv, b)), -1)
 
 
-def project_components(x, y, z, intrinsics):
+def project_components(x, y, z, camera_intrinsics):
     """`points_to_stereo` on separate coordinate arrays: (x, y, z), (fu, fv, cu, cv, b) -> (u, v, d).
 
     Scoring many hypotheses is much faster on CPUs with one array per coordinate than with a
     trailing axis of size 3.
     """
-    fu, fv, cu, cv, b = intrinsics
+    fu, fv, cu, cv, b = camera_intrinsics
     inv_z = 1.0 / z
     return fu * x * inv_z + cu, fv * y * inv_z + cv, fu * b * inv_z
+
 
 def stereo_to_points(
     uvd: jax.Array, calib: Any, min_depth: float = 0.1, max_depth: float = 400.0
