@@ -40,6 +40,28 @@ def test_keypoint_loss_matches_numpy_with_cap_and_weights():
     np.testing.assert_allclose(g, expected, rtol=1e-4, atol=1e-6)
 
 
+def test_keypoint_loss_in_stereo_and_image_space_matches_numpy_projection():
+    rng = np.random.default_rng(4)
+    fu, fv, cu, cv, b = 120.0, 110.0, 63.5, 31.5, 0.24
+    camera = geometry.StereoCamera(*(jnp.float32(x) for x in (fu, fv, cu, cv, b)))
+    T = _rotation([0.0, 1.0, 0.0], 0.1)
+    T[:3, 3] = [0.2, 0.0, -0.4]
+    p_src = (rng.normal(size=(12, 3)) + [0, 0, 8]).astype(np.float32)
+    p_trg = (p_src @ T[:3, :3].T + T[:3, 3] + rng.normal(scale=0.1, size=(12, 3))).astype(np.float32)
+    p_src[0] = [0.0, 0.0, -20.0]  # moved behind the camera by nothing: dropped from the projected losses
+    mask = np.ones(12, bool)
+
+    def project(p):
+        return np.stack([fu * p[:, 0] / p[:, 2] + cu, fv * p[:, 1] / p[:, 2] + cv, fu * b / p[:, 2]], 1)
+
+    a, t = project(p_src @ T[:3, :3].T + T[:3, 3]), project(p_trg)
+    keep = (p_src @ T[:3, :3].T + T[:3, 3])[:, 2] > 0
+    for space, dims in (("stereo", 3), ("image", 2)):
+        expected = np.sum((a - t)[:, :dims] ** 2, axis=1)[keep].mean()
+        got = losses.keypoint_loss(jnp.asarray(T, jnp.float32), p_src, p_trg, mask, space=space, camera=camera)
+        np.testing.assert_allclose(got, expected, rtol=1e-4)
+
+
 def test_sample_disparity_matches_numpy_bilinear_and_masks_invalid():
     rng = np.random.default_rng(2)
     disparity = rng.uniform(1, 20, size=(6, 9)).astype(np.float32)
@@ -71,12 +93,13 @@ def test_supervised_loss_vanishes_for_exact_correspondences_and_grows_with_noise
     p_src = (rng.normal(size=(16, 3)) + [0, 0, 6]).astype(np.float32)
     p_trg = (p_src @ T_gt[:3, :3].T + T_gt[:3, 3]).astype(np.float32)
     settings = losses.LossSettings(loss="supervised", min_inliers=6)
+    camera = geometry.StereoCamera(*(jnp.float32(x) for x in (100.0, 100.0, 64.0, 32.0, 0.24)))
 
     def loss_of(p_trg, w):
         corr = losses.Correspondences(uv_src=jnp.zeros((16, 2)), uv_trg=jnp.zeros((16, 2)), p_src=p_src,
                                       p_trg=p_trg, weights=w, valid=jnp.ones(16, bool))
         estimate = geometry.PoseEstimate(jnp.eye(4), jnp.zeros(16, bool), jnp.int32(0), jnp.bool_(False))
-        return losses.pair_loss(corr, estimate, settings, jnp.asarray(T_gt, jnp.float32))
+        return losses.pair_loss(corr, estimate, settings, camera, jnp.asarray(T_gt, jnp.float32))
 
     w = jnp.asarray(rng.uniform(0.2, 1.0, 16), jnp.float32)
     loss, counts = loss_of(p_trg, w)
@@ -93,6 +116,8 @@ def test_settings_reject_bad_values():
         losses.LossSettings(loss="unsupervised")
     with pytest.raises(ValueError, match="ransac_threshold_space"):
         losses.LossSettings(ransac_threshold_space="pixels")
+    with pytest.raises(ValueError, match="train.loss_space"):
+        losses.LossSettings(loss_space="pixels")
     config = tiny_config(lr=-1.0)
     with pytest.raises(ValueError, match="train.lr"):
         state_lib.create_optimizer(config.train)

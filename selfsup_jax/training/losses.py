@@ -7,7 +7,9 @@ Per pair:
   E-step           RANSAC + weighted SVD on the inliers -> T̂_ts (under stop-gradient unless the
                    `svd_gradient` ablation lets the gradient through the SVD refit).
   M-step           keypoint loss  mean_i∈inliers min(‖T̂_ts p_s − p̂_t‖², cap²), T̂_ts held fixed;
-                   optionally weighted by the normalised w (the `weighted_loss` ablation).
+                   optionally weighted by the normalised w (the `weighted_loss` ablation). The
+                   error is measured in 3-D (the paper, 'metric'), or after projecting both points
+                   with the stereo model, in (u, v, d) pixels ('stereo') or (u, v) pixels ('image').
 The supervised predecessor's losses (ground-truth pose; upper-reference ablation only) are here too.
 
 Everything handles one pair; the step vmaps it over the batch. Disparity enters as finite values plus
@@ -29,6 +31,7 @@ from selfsup_jax.features import keypoints as keypoints_lib
 from selfsup_jax.features import matching, sampling
 
 LOSSES = ("selfsup", "supervised")
+LOSS_SPACES = ("metric", "stereo", "image")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,7 +53,9 @@ class LossSettings:
       loss: 'selfsup' (EM keypoint loss, no ground truth) or 'supervised' (ground-truth pose).
       svd_gradient: let the gradient flow through the weighted-SVD refit of T̂_ts.
       weighted_loss: weight each inlier's squared error by its normalised weight w.
-      loss_cap: squared errors are capped at loss_cap² (metres; 0 = no cap).
+      loss_space: where the keypoint loss measures the error: 'metric' (3-D, metres, the paper),
+        'stereo' ((u, v, d) pixels) or 'image' ((u, v) pixels).
+      loss_cap: squared errors are capped at loss_cap² (units of loss_space; 0 = no cap).
       supervised_inlier_threshold: ground-truth outlier rejection, ‖T_gt p_s − p̂_t‖ < threshold (m).
       supervised_keypoint_weight, supervised_rotation_weight, supervised_translation_weight: weights
         of the predecessor's keypoint loss and pose loss terms.
@@ -72,6 +77,7 @@ class LossSettings:
     loss: str = "selfsup"
     svd_gradient: bool = False
     weighted_loss: bool = False
+    loss_space: str = "metric"
     loss_cap: float = 1.0
     supervised_inlier_threshold: float = 1.0
     supervised_keypoint_weight: float = 1.0
@@ -89,6 +95,9 @@ class LossSettings:
         for name in ("match_temperature", "ransac_threshold", "supervised_inlier_threshold"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"loss setting '{name}' must be positive, got {getattr(self, name)}")
+        if self.loss_space not in LOSS_SPACES:
+            raise ValueError(f"config field 'train.loss_space' must be one of {LOSS_SPACES}, "
+                             f"got {self.loss_space!r}")
         if self.loss_cap < 0:
             raise ValueError(f"config field 'train.loss_cap' must be >= 0 (0 = off), got {self.loss_cap}")
 
@@ -192,20 +201,36 @@ def e_step(corr: Correspondences, key: jax.Array, camera: geometry.StereoCamera,
     )
 
 
+def _project(points: jax.Array, camera, space: str) -> tuple[jax.Array, jax.Array]:
+    """Points in the loss space and whether they can be projected (in front of the camera)."""
+    if space == "metric":
+        return points, jnp.ones(points.shape[:-1], bool)
+    in_front = points[..., 2] > 1e-3
+    uvd = geometry.points_to_stereo(jnp.where(in_front[..., None], points, 1.0), camera)
+    return (uvd if space == "stereo" else uvd[..., :2]), in_front
+
+
 def keypoint_loss(T_ts: jax.Array, p_src: jax.Array, p_trg: jax.Array, mask: jax.Array,
-                  weights: jax.Array | None = None, cap: float = 0.0) -> jax.Array:
-    """Mean capped squared 3-D error ‖T_ts p_src − p_trg‖² over the masked points.
+                  weights: jax.Array | None = None, cap: float = 0.0, space: str = "metric",
+                  camera=None) -> jax.Array:
+    """Mean capped squared error between T_ts p_src and p_trg over the masked points.
 
     Args:
       T_ts: (4, 4) source → target; p_src, p_trg: (N, 3) metres; mask: (N,) bool.
       weights: optional (N,) non-negative weights; the mean is then weighted by them (normalised to sum
         to one over the mask), otherwise every masked point counts once.
       cap: squared errors are capped at cap² (0 = no cap); a capped point has no gradient.
+      space: 'metric' (3-D, metres), 'stereo' ((u, v, d) pixels) or 'image' ((u, v) pixels); the
+        projected spaces need `camera` and drop points that T_ts moves behind the camera.
+      camera: `StereoCamera` for the projected spaces.
 
     Returns:
       () float32; 0 when the mask is empty (or its weights sum to 0).
     """
-    residual = geometry.transform_points(T_ts, p_src) - p_trg
+    a, front_a = _project(geometry.transform_points(T_ts, p_src), camera, space)
+    b, front_b = _project(p_trg, camera, space)
+    mask = mask & front_a & front_b
+    residual = a - b
     error = jnp.sum(residual * residual, axis=-1)
     if cap > 0:
         error = jnp.minimum(error, cap * cap)
@@ -225,13 +250,14 @@ def pose_loss(T_est: jax.Array, T_gt: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 
 def pair_loss(corr: Correspondences, estimate: geometry.PoseEstimate, settings: LossSettings,
-              T_ts_gt: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
+              camera, T_ts_gt: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
     """Training loss of one pair and whether the pair counts.
 
     Args:
       corr: the pair's correspondences (differentiable).
       estimate: `e_step` result (its T_ts still differentiable through the refit).
       settings: static settings.
+      camera: the pair's `StereoCamera` (for the projected loss spaces).
       T_ts_gt: (4, 4) ground truth, only for settings.loss == 'supervised'.
 
     Returns:
@@ -242,7 +268,8 @@ def pair_loss(corr: Correspondences, estimate: geometry.PoseEstimate, settings: 
         T_ts = estimate.T_ts if settings.svd_gradient else jax.lax.stop_gradient(estimate.T_ts)
         mask = estimate.inliers & corr.valid
         weights = corr.weights if settings.weighted_loss else None
-        loss = keypoint_loss(T_ts, corr.p_src, corr.p_trg, mask, weights, settings.loss_cap)
+        loss = keypoint_loss(T_ts, corr.p_src, corr.p_trg, mask, weights, settings.loss_cap,
+                             settings.loss_space, camera)
         return jnp.where(estimate.success, loss, 0.0), estimate.success
     if T_ts_gt is None:
         raise ValueError("the supervised loss needs the ground-truth pose T_ts_gt in the batch")
@@ -253,7 +280,8 @@ def pair_loss(corr: Correspondences, estimate: geometry.PoseEstimate, settings: 
     inliers = corr.valid & (jnp.sum(residual * residual, -1) < settings.supervised_inlier_threshold ** 2)
     counts = jnp.sum(inliers) >= max(settings.min_inliers, 3)
     weights = corr.weights if settings.weighted_loss else None
-    kp = keypoint_loss(T_gt, corr.p_src, corr.p_trg, inliers, weights, settings.loss_cap)
+    kp = keypoint_loss(T_gt, corr.p_src, corr.p_trg, inliers, weights, settings.loss_cap,
+                       settings.loss_space, camera)
     svd_weights = jnp.where(inliers, corr.weights, 0.0)
     T_est = geometry.weighted_kabsch(corr.p_src, corr.p_trg, svd_weights)
     T_est = jnp.where(jnp.sum(svd_weights) > geometry.MIN_TOTAL_WEIGHT, T_est, jnp.eye(4, dtype=T_est.dtype))
@@ -283,6 +311,7 @@ def settings_from_config(config: Any) -> LossSettings:
         loss=str(train.loss),
         svd_gradient=bool(train.svd_gradient),
         weighted_loss=bool(train.weighted_loss),
+        loss_space=str(train.loss_space),
         loss_cap=float(train.loss_cap),
         supervised_inlier_threshold=float(train.supervised_inlier_threshold),
         supervised_keypoint_weight=float(train.supervised_keypoint_weight),

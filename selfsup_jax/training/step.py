@@ -88,8 +88,9 @@ def _loss_fn(params, model, batch: Batch, key, settings: losses.LossSettings):
     if settings.loss == "supervised" and T_gt is None:
         raise ValueError("train.loss='supervised' needs a batch with T_ts_gt (ground-truth poses)")
     pair_losses, counts = jax.vmap(
-        lambda c, e, t: losses.pair_loss(c, e, settings, t), in_axes=(0, 0, None if T_gt is None else 0)
-    )(corr, estimate, T_gt)
+        lambda c, e, cam, t: losses.pair_loss(c, e, settings, cam, t),
+        in_axes=(0, 0, 0, None if T_gt is None else 0),
+    )(corr, estimate, batch.camera, T_gt)
     num_counted = jnp.sum(counts)
     loss = jnp.sum(pair_losses) / jnp.maximum(num_counted, 1)
     num_valid = jnp.sum(corr.valid, axis=-1)

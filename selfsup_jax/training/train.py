@@ -83,8 +83,7 @@ class MetricsLog:
 def _init_params(config: ml_collections.ConfigDict, key: jax.Array) -> Any:
     model = feature_net_from_config(config.model)
     height, width = int(config.model.image_height), int(config.model.image_width)
-    # One compiled init instead of op-by-op dispatch of every layer's initialiser.
-    params = jax.jit(model.init)(key, jnp.zeros((1, height, width, 3), jnp.float32))["params"]
+    params = model.init(key, jnp.zeros((1, height, width, 3), jnp.float32))["params"]
     if config.model.pretrained_weights:
         params = pretrained.load_vgg16_weights(config.model.pretrained_weights, params)
     return params
