@@ -47,7 +47,8 @@ def get_config(arg=None):
     config.train.loss = "selfsup"  # 'selfsup' (EM keypoint loss) or 'supervised' (ground-truth pose, ablation)
     config.train.svd_gradient = False  # ablation: differentiate through the weighted-SVD refit of T_ts
     config.train.weighted_loss = False  # ablation: weight the keypoint loss by the normalised w_i
-    config.train.loss_cap = 1.0  # squared 3-D errors capped at loss_cap^2 (m; 0 = no cap)
+    config.train.loss_space = "metric"  # keypoint-loss error: 'metric' (3-D m, paper), 'stereo' (u,v,d px), 'image' (u,v px)
+    config.train.loss_cap = 1.0  # squared errors capped at loss_cap^2 (units of loss_space; 0 = no cap)
     config.train.ransac_hypotheses = 256  # minimal 3-point sets per pair in the E-step
     config.train.ransac_chunk_size = 64  # hypotheses scored at once
     config.train.ransac_threshold = 2.0  # E-step inlier threshold (pixels in (u, v, d) for 'stereo')
