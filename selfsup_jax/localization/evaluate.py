@@ -480,13 +480,10 @@ def load_learned(workdir: str | pathlib.Path, which: str = "best", requested_mod
 
 
 def export_next_to(trained) -> pathlib.Path:
-    """Writes the jax.export extractor into the checkpoint's folder (once; kept if already there)."""
+    """The jax.export extractor in the folder of a loaded checkpoint (written if missing)."""
     from selfsup_jax.localization import export
 
-    path = pathlib.Path(trained.path) / export.FILENAME
-    if not path.is_file():
-        export.export_extractor(trained.params, trained.config.model, path)
-    return path
+    return export.export_next_to_checkpoint(trained.params, trained.config.model, trained.path)
 
 
 # --------------------------------------------------------------------------------------------------
