@@ -37,6 +37,7 @@ from selfsup_jax.data.disparity import DisparityCache
 from selfsup_jax.data.pairs import TRAIN_FILE, VAL_FILE, read_pairs
 from selfsup_jax.features import pretrained
 from selfsup_jax.features.unet import feature_net_from_config
+from selfsup_jax.localization import export as export_lib
 from selfsup_jax.progress import Progress
 from selfsup_jax.training import checkpoints, losses, parallel
 from selfsup_jax.training import data as data_lib
@@ -288,6 +289,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
             if validated or step % ckpt_every == 0:
                 checkpoints.save(manager, step, state,
                                  {checkpoints.BEST_METRIC: last_val["median_inliers"]} if validated else None)
+                # The jax.export feature extractor of these parameters, inside the checkpoint's folder.
+                export_lib.export_next_to_checkpoint(state.params, config.model,
+                                                     pathlib.Path(manager.directory) / str(step))
             progress.update(extra=(f"loss {last_train.get('loss', float('nan')):.4g} "
                                    f"inliers {last_train.get('num_inliers', float('nan')):.1f} "
                                    f"val median inliers {last_val.get('median_inliers', float('nan')):.1f}"))
