@@ -7,7 +7,8 @@ import pytest
 
 from selfsup_jax.data import load_dataset
 from selfsup_jax.data.pairs import read_pairs
-from selfsup_jax.training.data import Prefetcher, make_batch, relative_ground_truth, train_indices
+from selfsup_jax.training.data import (Prefetcher, make_batch, manifest_rows, relative_ground_truth,
+                                      train_indices, training_rows)
 from selfsup_jax.training.train import MetricsLog
 from training_data import calibration, write_plane_dataset
 
@@ -22,6 +23,20 @@ def test_train_indices_visit_every_pair_once_per_epoch_and_depend_only_on_the_st
     assert not np.array_equal(train_indices(0, batch, num_pairs, seed=4), stream[:4])
     big = train_indices(0, 25, num_pairs, seed=0)  # a batch larger than the manifest wraps epochs
     assert sorted(big[:10]) == list(range(10)) and sorted(big[10:20]) == list(range(10))
+
+
+def test_training_rows_mix_in_temporal_pairs_deterministically(tmp_path):
+    root = tmp_path / "plane"
+    write_plane_dataset(root, num_experiences=2, num_frames=5, height=32, width=64, disparity=6)
+    dataset, pairs = load_dataset(root), read_pairs(root / "pairs_train.csv")
+    plain = training_rows(3, 6, pairs, dataset, seed=1)
+    assert plain == manifest_rows(pairs, train_indices(3, 6, len(pairs), seed=1))
+    mixed = [training_rows(s, 6, pairs, dataset, seed=1, temporal_fraction=0.5, temporal_max_gap=2)
+             for s in range(20)]
+    assert mixed[3] == training_rows(3, 6, pairs, dataset, seed=1, temporal_fraction=0.5, temporal_max_gap=2)
+    temporal = [r for rows in mixed for r in rows if r[0] == r[2]]  # the manifest pairs two experiences
+    assert 0.3 < len(temporal) / 120 < 0.7
+    assert all(1 <= abs(r[1] - r[3]) <= 2 and 0 <= min(r[1], r[3]) and max(r[1], r[3]) < 5 for r in temporal)
 
 
 def test_make_batch_replaces_nan_by_zero_and_a_mask():
@@ -39,7 +54,7 @@ def test_relative_ground_truth_is_the_known_sliding_camera_translation(tmp_path)
     root = tmp_path / "plane"
     write_plane_dataset(root, num_experiences=2, num_frames=3, height=32, width=64, disparity=6, frame_step=3)
     pairs = read_pairs(root / "pairs_train.csv")
-    T = relative_ground_truth(load_dataset(root), pairs, range(len(pairs)))
+    T = relative_ground_truth(load_dataset(root), manifest_rows(pairs, range(len(pairs))))
     calib = calibration(32, 64)
     depth = calib.fu * calib.baseline / 6
     for i in range(len(pairs)):

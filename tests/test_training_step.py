@@ -182,3 +182,33 @@ def test_selfsup_training_never_reads_ground_truth(tmp_path, monkeypatch):
     # The supervised ablation does read it, so the patch above is effective.
     with pytest.raises(AssertionError, match="ground truth"):
         PairLoader(dataset, pairs, cache, with_ground_truth=True).load([0])
+
+
+def test_ablation_switches_route_the_gradient_to_the_weights():
+    """EM holds T̂ fixed, so the weights get no gradient unless the loss is weighted or the SVD is
+    differentiated."""
+    rng = np.random.default_rng(6)
+    T = _rotation([0.0, 1.0, 0.0], 0.05)
+    T[:3, 3] = [0.2, 0.0, -0.3]
+    p_src = (rng.normal(size=(24, 3)) + [0, 0, 6]).astype(np.float32)
+    p_trg = (p_src @ T[:3, :3].T + T[:3, 3] + rng.normal(scale=0.02, size=(24, 3))).astype(np.float32)
+    p_trg[:4] += 3.0  # outliers
+    camera = geometry.StereoCamera(*(jnp.float32(x) for x in (100.0, 100.0, 64.0, 32.0, 0.24)))
+
+    def grad_of(**switches):
+        settings = losses.LossSettings(ransac_threshold=0.2, ransac_hypotheses=64, **switches)
+
+        def loss(w):
+            corr = losses.Correspondences(uv_src=jnp.zeros((24, 2)), uv_trg=jnp.zeros((24, 2)), p_src=p_src,
+                                          p_trg=p_trg, weights=w, valid=jnp.ones(24, bool))
+            estimate = losses.e_step(corr, jax.random.key(0), camera, settings)
+            assert int(estimate.num_inliers) == 20
+            return losses.pair_loss(corr, estimate, settings, camera)[0]
+
+        return jax.grad(loss)(jnp.asarray(rng.uniform(0.2, 1.0, 24), jnp.float32))
+
+    assert float(jnp.abs(grad_of()).max()) == 0.0
+    for switches in ({"weighted_loss": True}, {"svd_gradient": True}):
+        g = grad_of(**switches)
+        assert np.all(np.isfinite(g)) and float(jnp.abs(g[4:]).max()) > 0, switches
+        assert float(jnp.abs(g[:4]).max()) == 0.0  # outliers are not in the loss nor in the refit

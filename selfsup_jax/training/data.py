@@ -38,8 +38,50 @@ def train_indices(step: int, batch_size: int, num_pairs: int, seed: int) -> np.n
     return out
 
 
-def relative_ground_truth(dataset: Dataset, pairs: Pairs, index: Sequence[int]) -> np.ndarray:
-    """(K, 4, 4) float64 T_ts = T_world_t⁻¹ T_world_s of the given manifest rows.
+Row = tuple[str, int, str, int]  # (source experience, source frame, target experience, target frame)
+
+
+def manifest_rows(pairs: Pairs, index: Sequence[int]) -> list[Row]:
+    """The given manifest rows as (source experience, source frame, target experience, target frame)."""
+    return [(str(pairs.source_experience[i]), int(pairs.source_frame[i]),
+             str(pairs.target_experience[i]), int(pairs.target_frame[i])) for i in index]
+
+
+def temporal_rows(rng: np.random.Generator, dataset: Dataset, count: int, max_gap: int) -> list[Row]:
+    """Pairs of frames of one drive at most `max_gap` frames apart, either order.
+
+    Neighbouring frames of a traversal see the same place by construction, so these pairs need no
+    pose at all (the self-supervised analogue of the temporal edges of the experience graph).
+    """
+    rows = []
+    lengths = np.array([len(e) for e in dataset])
+    usable = np.flatnonzero(lengths > 1)
+    if count and not usable.size:
+        raise DataError(f"dataset '{dataset.name}': temporal pairs need an experience with two frames")
+    for _ in range(count):
+        e = int(usable[rng.integers(usable.size)])
+        gap = int(rng.integers(1, min(max_gap, lengths[e] - 1) + 1))
+        k = int(rng.integers(lengths[e] - gap))
+        a, b = (k, k + gap) if rng.random() < 0.5 else (k + gap, k)
+        rows.append((dataset[e].name, a, dataset[e].name, b))
+    return rows
+
+
+def training_rows(step: int, batch_size: int, pairs: Pairs, dataset: Dataset, seed: int,
+                  temporal_fraction: float = 0.0, temporal_max_gap: int = 3) -> list[Row]:
+    """The B pairs of the batch taken at `step`: manifest rows in `train_indices` order, each slot
+    replaced with probability `temporal_fraction` by a `temporal_rows` pair; a function of the step."""
+    rows = manifest_rows(pairs, train_indices(step, batch_size, len(pairs), seed))
+    if temporal_fraction > 0:
+        rng = np.random.default_rng([seed, step, 1])
+        slots = np.flatnonzero(rng.random(batch_size) < temporal_fraction)
+        for j, row in zip(slots, temporal_rows(rng, dataset, len(slots), temporal_max_gap)):
+            rows[j] = row
+    return rows
+
+
+def relative_ground_truth(dataset: Dataset, rows: Sequence[Row]) -> np.ndarray:
+    """(K, 4, 4) float64 T_ts = T_world_t⁻¹ T_world_s of the given pairs.
 
     Reads ground truth: for validation monitoring and the supervised ablation only.
     """
@@ -50,11 +92,7 @@ def relative_ground_truth(dataset: Dataset, pairs: Pairs, index: Sequence[int]) 
             poses[name] = dataset[name].ground_truth()
         return poses[name][frame]
 
-    return np.stack([
-        invert(pose(str(pairs.target_experience[i]), int(pairs.target_frame[i])))
-        @ pose(str(pairs.source_experience[i]), int(pairs.source_frame[i]))
-        for i in index
-    ])
+    return np.stack([invert(pose(trg, kt)) @ pose(src, ks) for src, ks, trg, kt in rows])
 
 
 def make_batch(source_image: np.ndarray, target_image: np.ndarray, source_disparity: np.ndarray,
@@ -127,24 +165,26 @@ class PairLoader:
 
     def load(self, index: Sequence[int]) -> Batch:
         """Host batch of the given manifest rows (float32 images in [0, 1], NaN-free disparity)."""
+        return self.load_rows(manifest_rows(self.pairs, index))
+
+    def load_rows(self, rows: Sequence[Row]) -> Batch:
+        """Host batch of (source experience, source frame, target experience, target frame) pairs."""
         fields = {k: [] for k in ("source_image", "target_image", "source_disparity", "target_disparity")}
         cameras = []
-        for i in index:
-            src_name, trg_name = str(self.pairs.source_experience[i]), str(self.pairs.target_experience[i])
-            src = self._frame(src_name, int(self.pairs.source_frame[i]))
-            trg = self._frame(trg_name, int(self.pairs.target_frame[i]))
+        for src_name, src_frame, trg_name, trg_frame in rows:
+            src = self._frame(src_name, src_frame)
+            trg = self._frame(trg_name, trg_frame)
             a, b = intrinsics_of(src[2]), intrinsics_of(trg[2])
             if not np.allclose(a, b, rtol=1e-6):
-                raise DataError(f"{self.source}: row {int(i) + 2} pairs experiences '{src_name}' and "
-                                f"'{trg_name}' with different intrinsics {a} vs {b}")
+                raise DataError(f"{self.source}: pair ({src_name} {src_frame}, {trg_name} {trg_frame}) joins "
+                                f"experiences with different intrinsics {a} vs {b}")
             cameras.append(a)
             for side, (image, disparity, _) in (("source", src), ("target", trg)):
                 fields[f"{side}_image"].append(image)
                 fields[f"{side}_disparity"].append(disparity)
         return make_batch(
             **{k: np.stack(v) for k, v in fields.items()}, intrinsics=np.asarray(cameras),
-            T_ts_gt=(relative_ground_truth(self.dataset, self.pairs, index)
-                     if self.with_ground_truth else None),
+            T_ts_gt=relative_ground_truth(self.dataset, rows) if self.with_ground_truth else None,
         )
 
 

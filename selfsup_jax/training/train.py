@@ -124,17 +124,13 @@ class Validator:
         self.loader, self.rows, self.batch_size = loader, rows, batch_size
         self.eval_step, self.mesh, self.key = eval_step, mesh, key
         self.ground_truth = ground_truth
-        self._batches = None
 
     def _host_batches(self):
-        # Validation pairs are few; their images and disparity are loaded once and kept.
-        if self._batches is None:
-            self._batches = []
-            for start in range(0, len(self.rows), self.batch_size):
-                chunk = self.rows[start:start + self.batch_size]
-                padded = np.concatenate([chunk, np.repeat(chunk[-1:], self.batch_size - len(chunk))])
-                self._batches.append((len(chunk), self.loader.load(padded)))
-        return self._batches
+        # The last batch is padded with its last pair (results dropped) to keep one compiled shape.
+        for start in range(0, len(self.rows), self.batch_size):
+            chunk = self.rows[start:start + self.batch_size]
+            padded = np.concatenate([chunk, np.repeat(chunk[-1:], self.batch_size - len(chunk))])
+            yield len(chunk), self.loader.load(padded)
 
     def __call__(self, params) -> dict:
         inliers, success, poses = [], [], []
@@ -252,7 +248,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     with_gt = all(dataset[n].has_ground_truth for n in names)
     validator = Validator(val_loader, val_rows, batch_size, eval_step, mesh,
                           jax.random.fold_in(root_key, _VAL_KEY_FOLD),
-                          data_lib.relative_ground_truth(dataset, val_pairs, val_rows) if with_gt else None)
+                          data_lib.relative_ground_truth(dataset, data_lib.manifest_rows(val_pairs, val_rows))
+                          if with_gt else None)
 
     t0 = time.time()
     last_val: dict = {}
@@ -270,8 +267,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
 
     eval_every, log_every = int(train_cfg.eval_every), int(train_cfg.log_every)
     ckpt_every = int(train_cfg.checkpoint_every)
+    temporal = float(train_cfg.temporal_fraction), int(train_cfg.temporal_max_gap)
     prefetch = data_lib.Prefetcher(
-        lambda s: train_loader.load(data_lib.train_indices(s, batch_size, len(train_loader), seed)),
+        lambda s: train_loader.load_rows(data_lib.training_rows(s, batch_size, train_loader.pairs, dataset, seed,
+                                                                *temporal)),
         start, num_steps)
     progress = Progress("train", total=num_steps - start, unit="steps", interval=10.0)
     last_train: dict = {}
