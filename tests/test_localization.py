@@ -6,12 +6,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from experiments.configs import paper
 from selfsup_jax.data import StereoCalibration
 from selfsup_jax.geometry import StereoCamera
 from selfsup_jax.localization import classical, inference
 from selfsup_jax.localization.localize import LocalizationSettings, localize
 
-CONFIG = {"width": 1 / 16, "image_height": 32, "image_width": 64, "cell_size": 16}
+CONFIG = paper.get_config().model
+CONFIG.update(width=1 / 16, image_height=32, image_width=64)
 
 
 @pytest.fixture(scope="module")

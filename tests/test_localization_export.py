@@ -11,9 +11,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from experiments.configs import paper
 from selfsup_jax.localization import export, inference
 
-CONFIG = {"width": 1 / 16, "image_height": 32, "image_width": 64}
+CONFIG = paper.get_config().model
+CONFIG.update(width=1 / 16, image_height=32, image_width=64)
 
 
 @pytest.fixture(scope="module")

@@ -16,6 +16,7 @@ from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import ml_collections
 import numpy as np
 
 from selfsup_jax.features import descriptors as descriptors_lib
@@ -53,13 +54,10 @@ def image_shape(config: Any) -> tuple[int, int]:
 
 
 def build_model(config: Any) -> unet.FeatureNet:
-    """The `FeatureNet` described by a model config."""
-    return unet.FeatureNet(
-        width=float(_get(config, "width", 1.0)),
-        decoder_width=float(_get(config, "decoder_width", 1.0)),
-        dtype=jnp.dtype(_get(config, "dtype", "float32")),
-        imagenet_normalize=bool(_get(config, "imagenet_normalize", True)),
-    )
+    """The `FeatureNet` described by a model config (`unet.feature_net_from_config`, as in training)."""
+    if isinstance(config, Mapping):
+        config = ml_collections.ConfigDict(dict(config))
+    return unet.feature_net_from_config(config)
 
 
 def _as_float_image(image: jax.Array) -> jax.Array:
