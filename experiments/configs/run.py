@@ -26,6 +26,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.pairs = pairs_config.get_config("tiny" if smoke else None)
     c.pairs.plots = not smoke
     c.train = tiny_config.get_config() if smoke else cpu_config.get_config()
+    if smoke:
+        c.train.train.checkpoint_every = c.train.train.eval_every  # one checkpoint (and export) at the end
     # The network's input is the world's image size.
     c.train.model.image_height = c.world.camera.height
     c.train.model.image_width = c.world.camera.width

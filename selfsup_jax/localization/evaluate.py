@@ -48,7 +48,7 @@ import numpy as np
 
 from selfsup_jax import plotting
 from selfsup_jax.data.disparity import DisparityCache, default_cache_dir
-from selfsup_jax.data.experience import DataError, Dataset, Experience
+from selfsup_jax.data.experience import Dataset, Experience
 from selfsup_jax.data.loading import load_dataset
 from selfsup_jax.data.pairs import read_pairs
 from selfsup_jax.data.transforms import invert
