@@ -59,3 +59,14 @@ def test_stage_with_missing_input_is_a_clear_error(tmp_path):
     main_job.run_stages([stage], log=lambda s: None)
     with pytest.raises(main_job.StageError, match=r"world/dataset.json: missing dataset.*'pairs'"):
         main_job.run_main_job(config, workdir)
+
+
+@pytest.mark.slow
+def test_main_job_smoke_with_ablations(tmp_path):
+    config = run_config.get_config("smoke")
+    config.ablations = True
+    report = main_job.run_main_job(config, tmp_path / "run")
+    assert report["methods"][:3] == ["learned", "learned_supervised_gt_pose", "learned_gt_pairs"]
+    for name in ("supervised", "gt_pairs"):
+        assert list((tmp_path / "run" / "ablations" / name / "checkpoints").glob("*/extractor.npz"))
+    assert (tmp_path / "run" / "ablations" / "gt_pairs_manifest" / "pairs_train.csv").is_file()
