@@ -369,14 +369,14 @@ def _plots(out: pathlib.Path, frames: dict, report: dict, min_inliers: int) -> N
                 x = frames[f"{association}/{p['key']}/frames"]
                 series["min inliers"] = (x, np.full(len(x), float(min_inliers)))
                 plotting.save_png(out / f"inliers_{association}_{p['key']}.png", plotting.line_plot(
-                    series, f"inliers along the route, teach {p['teach']} / repeat {p['repeat']} ({association})",
+                    series, f"inliers: teach {p['teach']}, repeat {p['repeat']} ({association})",
                     "repeat frame", "inliers"))
         for name, values, unit, clip in (("lateral", lateral, "m", 0.5), ("heading", heading, "deg", 5.0)):
             if values:
                 groups = {m: np.clip(np.concatenate(v), 0, clip) for m, v in values.items()}
                 plotting.save_png(out / f"errors_{association}_{name}.png", plotting.histogram(
-                    groups, bins=25, title=f"|{name} error| of successful frames, all pairs "
-                    f"({association}; clipped at {clip} {unit})", xlabel=unit))
+                    groups, bins=25, title=f"|{name} error|, successes, all pairs ({association})",
+                    xlabel=f"{unit} (clipped at {clip})"))
 
 
 def _json_ready(value):
