@@ -1,5 +1,6 @@
 """Teach & repeat evaluation: pair selection, keyframe association, errors, report, bad input."""
 
+import gc
 import json
 
 import cv2
@@ -174,3 +175,4 @@ def test_checkpoint_from_another_config_names_the_field(tmp_path):
     checkpoints.write_config(tmp_path, config)
     with pytest.raises(evaluate.EvaluationError, match=r"model\.width: .*4 channels.*0\.0625.*0\.125"):
         evaluate.load_learned(tmp_path)
+    gc.collect()  # inside this test's warning filter: collects Orbax's abandoned read coroutine
