@@ -22,9 +22,15 @@ def get_config(arg=None):
     config.model.match_chunk_size = 2048  # target points per scan step
     config.model.match_stride = 2  # 64x128 target grid: a quarter of the matching cost
 
-    config.train.batch_size = 1  # image pairs per step
-    config.train.num_steps = 2_000  # optimiser steps (~1.2 CPU-s per step measured for the network + matching)
-    config.train.log_every = 20  # steps between metric log lines
-    config.train.eval_every = 500  # steps between validation runs
-    config.train.checkpoint_every = 500  # steps between checkpoints
+    config.train.lr = 1e-4  # from scratch (no ImageNet weights): 1e-3 and 3e-4 collapsed the matching
+    config.train.grad_clip_norm = 1.0  # soft-assignment gradients spike (tau = 0.01); clipping keeps Adam steady
+    config.train.batch_size = 2  # image pairs per step
+    config.train.num_steps = 800  # optimiser steps (~1.8 CPU-s per step at batch 2: about 25 min on 2 idle cores)
+    config.train.log_every = 10  # steps between metric log lines
+    config.train.eval_every = 200  # steps between validation runs
+    config.train.checkpoint_every = 100  # steps between checkpoints
+    config.train.num_val_pairs = 64  # validation pairs per evaluation
+    config.train.loss_space = "image"  # (u, v) pixel error: 3-D errors of far points are stereo noise
+    config.train.loss_cap = 10.0  # pixels
+    config.train.temporal_fraction = 0.5  # bootstrap: random init finds too few inliers on stage-1 pairs alone
     return config
