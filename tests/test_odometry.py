@@ -7,9 +7,16 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from experiments.configs.world import get_config as get_world_config
 from selfsup_jax.data import DisparityCache, Experience, StereoCalibration, load_dataset, write_image
 from selfsup_jax.geometry.stereo import StereoCamera
 from selfsup_jax.odometry import chain_odometry, estimate_odometry, match_ratio, odometry_drift, refine_pose
+from selfsup_jax.odometry.stereo_vo import descriptor_distances, refine_disparity, track_klt
+from selfsup_jax.world.generate import generate_world
+
+
+# The `:tiny` stage-1 settings, so that the jitted pose step compiles once for the whole test run.
+_TINY = {"max_features": 400, "num_hypotheses": 128}
 
 
 def _rotation(axis, angle):
@@ -54,9 +61,44 @@ def test_match_ratio_keeps_unambiguous_nearest_neighbours():
     target = rng.normal(size=(40, 16)).astype(np.float32)
     source = target[[3, 7, 11, 20]] + 0.01 * rng.normal(size=(4, 16)).astype(np.float32)
     ambiguous = (target[30] + target[31]) / 2  # equidistant from two targets: fails the ratio test
-    matches = match_ratio(np.vstack([source, ambiguous[None]]), target, cv2.NORM_L2, 0.8)
+    matches = match_ratio(np.vstack([source, ambiguous[None]]), target, 0.8)
     np.testing.assert_array_equal(matches, [[0, 3], [1, 7], [2, 11], [3, 20]])
-    assert match_ratio(None, target, cv2.NORM_L2, 0.8).shape == (0, 2)
+    assert match_ratio(None, target, 0.8).shape == (0, 2)
+    # Guided: the ambiguous descriptor becomes unique once only target 30 is allowed for it.
+    allowed = np.ones((5, 40), bool)
+    allowed[4] = False
+    allowed[4, 30] = True
+    np.testing.assert_array_equal(match_ratio(np.vstack([source, ambiguous[None]]), target, 0.8, allowed)[-1],
+                                  [4, 30])
+
+
+def test_descriptor_distances_match_brute_force():
+    rng = np.random.default_rng(2)
+    a, b = rng.integers(0, 256, (6, 32), dtype=np.uint8), rng.integers(0, 256, (9, 32), dtype=np.uint8)
+    hamming = np.array([[sum(bin(int(x) ^ int(y)).count("1") for x, y in zip(u, v)) for v in b] for u in a])
+    np.testing.assert_array_equal(descriptor_distances(a, b), hamming)
+    fa, fb = rng.normal(size=(6, 8)).astype(np.float32), rng.normal(size=(9, 8)).astype(np.float32)
+    np.testing.assert_allclose(descriptor_distances(fa, fb), np.linalg.norm(fa[:, None] - fb[None], axis=-1),
+                               rtol=1e-5, atol=1e-5)
+
+
+def test_refine_disparity_and_tracking_recover_subpixel_shifts():
+    rng = np.random.default_rng(3)
+    texture = cv2.GaussianBlur(rng.integers(0, 256, (120, 200)).astype(np.float32), (0, 0), 1.5)
+    grid = np.mgrid[0:80, 0:160].astype(np.float32)
+
+    def shifted(du, dv):  # image(v, u) = texture(v + 20 + dv, u + 20 + du), bicubic
+        return cv2.remap(texture, grid[1] + 20 + du, grid[0] + 20 + dv, cv2.INTER_CUBIC).clip(0, 255).astype(np.uint8)
+
+    left, right = shifted(0.0, 0.0), shifted(3.3, 0.0)  # left[v, u] = right[v, u - 3.3]: disparity 3.3
+    uv = np.array([[40.0, 30.0], [80.5, 40.0], [120.0, 55.25]], np.float32)
+    uvd = np.concatenate([uv, np.full((3, 1), 3.0, np.float32)], 1)  # integer-locked SGBM-like guess
+    refined, valid = refine_disparity(left, right, uvd, np.ones(3, bool), 11)
+    np.testing.assert_allclose(refined[:, 2], 3.3, atol=0.05)
+    nxt = shifted(1.7, -0.6)  # the scene moves by (-1.7, +0.6) px in the next frame
+    tracked, ok = track_klt(left, nxt, uv, 11, 1)
+    assert ok.all()
+    np.testing.assert_allclose(tracked - uv, np.tile([-1.7, 0.6], (3, 1)), atol=0.05)
 
 
 def test_odometry_drift_of_a_scaled_straight_line():
@@ -83,7 +125,7 @@ def test_static_euroc_frames_give_near_identity_odometry(shared_data, tmp_path):
     dataset = load_dataset(shared_data / "euroc_v101_micro", format="euroc")
     experience = dataset[0]
     vo, info = estimate_odometry(experience, DisparityCache(tmp_path / "disparity"), progress=False,
-                                 max_features=400, num_hypotheses=128)
+                                 **_TINY)
     assert vo.shape == (len(experience) - 1, 4, 4)
     assert not info["fallback"].any()
     T_last_first = chain_odometry(vo)[-1]
@@ -106,11 +148,28 @@ def _constant_experience(root: pathlib.Path, n=4, size=(48, 64)):
 def test_constant_images_fall_back_without_nan_and_results_are_cached(tmp_path):
     experience = _constant_experience(tmp_path)
     cache = DisparityCache(tmp_path / "cache")
-    vo, info = estimate_odometry(experience, cache, progress=False, max_features=400, num_hypotheses=128)
+    vo, info = estimate_odometry(experience, cache, progress=False, **_TINY)
     assert info["fallback"].all() and not info["cached"]
     np.testing.assert_array_equal(vo, np.tile(np.eye(4), (3, 1, 1)))
-    again, info2 = estimate_odometry(experience, cache, progress=False, max_features=400, num_hypotheses=128)
+    again, info2 = estimate_odometry(experience, cache, progress=False, **_TINY)
     assert info2["cached"]
     np.testing.assert_array_equal(again, vo)
     with pytest.raises(ValueError, match="detector"):
         estimate_odometry(experience, cache, detector="surf")
+
+
+def test_vo_on_the_tiny_world(tmp_path):
+    config = get_world_config("tiny")
+    config.hours = (12.0, 22.0)
+    generate_world(config, tmp_path / "world", workers=1)
+    dataset = load_dataset(tmp_path / "world")
+    cache = DisparityCache(tmp_path / "disparity")
+    noon, night = dataset
+    vo, info = estimate_odometry(noon, cache, progress=False, **_TINY)
+    drift = odometry_drift(vo, noon.ground_truth())
+    # 128x64 images, 30 one-metre steps: far looser than the default world's ~1 %.
+    assert drift["segment_translation_drift_pct"] < 10.0
+    assert drift["segment_rotation_drift_deg_per_m"] < 1.0
+    assert info["fallback"].sum() <= 5
+    vo_night, info_night = estimate_odometry(night, cache, progress=False, **_TINY)
+    assert np.all(np.isfinite(vo_night)) and vo_night.shape == (len(night) - 1, 4, 4)

@@ -2,12 +2,18 @@
 
 import itertools
 
+import cv2
 import networkx as nx
 import numpy as np
 import pytest
 
+from experiments.configs.pairs import get_config
+from experiments.configs.world import get_config as get_world_config
+from selfsup_jax.data import DataError, Dataset, Experience, StereoCalibration, load_dataset, write_image
+from selfsup_jax.data.pairs import TRAIN_FILE, VAL_FILE, read_pairs
 from selfsup_jax.place_recognition.graph import ExperienceGraph, invert_map
 from selfsup_jax.place_recognition.pairs import sample_pairs
+from selfsup_jax.place_recognition.pipeline import build_pairs, match_experiences
 from selfsup_jax.place_recognition.validation import (
     NO_CANDIDATE,
     REJECTED,
@@ -15,6 +21,7 @@ from selfsup_jax.place_recognition.validation import (
     DirectCorrespondences,
     validate_matches,
 )
+from selfsup_jax.world.generate import generate_world
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -94,6 +101,27 @@ def test_rejection_does_not_update_last_validated_match():
     assert abs(kept - moved) > 1e-3
     d_rejected = abs((s_r[19] - s_r[candidates[9]]) - (s_q[10] - s_q[9]))
     assert out.candidate_distance[10] == pytest.approx(d_rejected, abs=1e-9)
+
+
+def test_reanchoring_recovers_from_a_stale_match():
+    # The query's VO misjudges its first metres (0.2 m instead of 1 m per frame): with the paper's rule
+    # every later, correct candidate is rejected; re-anchoring accepts them once W of them agree.
+    steps_q = np.r_[np.full(4, 0.2), np.ones(25)]
+    candidates = np.arange(30)
+    candidates[:3] = -1
+    vo_q, vo_r = _forward_vo(steps_q), _forward_vo(np.ones(29))
+    paper = validate_matches(vo_q, vo_r, candidates, threshold=2.0)
+    assert np.all(paper.status[5:] == REJECTED) and not paper.reanchored.any()
+    out = validate_matches(vo_q, vo_r, candidates, threshold=2.0, reanchor_window=5)
+    window = np.flatnonzero(paper.status == REJECTED)[:5]  # the first 5 consecutive rejections
+    np.testing.assert_array_equal(window, np.arange(window[0], window[0] + 5))
+    np.testing.assert_array_equal(np.flatnonzero(out.reanchored), window)
+    assert np.all(out.status[window[0]:] == VALIDATED)
+    np.testing.assert_array_equal(out.reference[window[0]:], candidates[window[0]:])
+    # A run of candidates that VO cannot reconcile with each other is never re-anchored.
+    noisy = candidates.copy()
+    noisy[5:] = np.random.default_rng(0).permutation(np.arange(5, 30))
+    assert not validate_matches(vo_q, vo_r, noisy, threshold=2.0, reanchor_window=5).reanchored.any()
 
 
 def _curve_poses(s):
@@ -254,3 +282,146 @@ def test_sampling_returns_all_when_fewer_candidates():
                                     val_fraction=0.25)
     assert len(train) == info["train"]["available"] < 1000
     assert len(val) == info["val"]["available"] > 0
+
+
+# ---------------------------------------------------------------------------------------------------
+# Pipeline
+
+
+def _textured_experience(root, name, n, size=(64, 128), seed=0, constant=False, step=1.0):
+    """An experience whose frames are crops of one random texture sliding by 4 px per frame, with VO."""
+    rng = np.random.default_rng(seed)
+    h, w = size
+    texture = cv2.GaussianBlur(rng.integers(0, 256, (h, w + 4 * n + 8)).astype(np.uint8), (3, 3), 0)
+    lefts, rights = [], []
+    root.mkdir(parents=True, exist_ok=True)
+    for k in range(n):
+        image = np.full((h, w, 3), 100, np.uint8) if constant else np.repeat(texture[:, 4 * k:4 * k + w, None], 3, 2)
+        for side, paths in (("l", lefts), ("r", rights)):
+            path = root / f"{name}_{side}{k:03d}.png"
+            write_image(path, image)
+            paths.append(path)
+    calib = StereoCalibration(fu=64.0, fv=64.0, cu=(w - 1) / 2, cv=(h - 1) / 2, baseline=0.24, width=w, height=h)
+    vo = np.tile(np.eye(4), (n - 1, 1, 1))
+    vo[:, 2, 3] = -step
+    return Experience(name, calib, lefts, rights, np.arange(n, dtype=float), vo=vo)
+
+
+def _small_config(**overrides):
+    config = get_config("tiny")
+    config.progress = False
+    config.plots = False
+    config.sampling.num_train, config.sampling.num_val = 50, 10
+    for key, value in overrides.items():
+        node = config
+        *path, last = key.split(".")
+        for p in path:
+            node = node[p]
+        node[last] = value
+    return config
+
+
+def test_different_image_sizes_are_rejected(tmp_path):
+    a = _textured_experience(tmp_path, "a", 12)
+    b = _textured_experience(tmp_path, "b", 12, size=(32, 64))
+    with pytest.raises(DataError, match="'b'.*64x32"):
+        match_experiences(Dataset((a, b)), _small_config(), tmp_path / "cache")
+
+
+def test_k_larger_than_available_uses_all_previous_and_short_experiences_get_vo_matches(tmp_path):
+    # Experience 'short' has fewer frames than the SeqSLAM window: SeqSLAM gives no candidate for any
+    # of its frames, so its matches come from VO alone (status NO_CANDIDATE; only the shared start counts
+    # as validated).
+    experiences = [_textured_experience(tmp_path, f"e{i}", 24) for i in range(3)]  # one place, same texture
+    experiences.append(_textured_experience(tmp_path, "short", 6))
+    result = match_experiences(Dataset(tuple(experiences)), _small_config(**{"validation.k": 5}), tmp_path / "c")
+    assert sorted(result.direct) == sorted((q, r) for q in range(4) for r in range(q))
+    short = [result.direct[(3, r)] for r in range(3)]
+    for corr in short:
+        assert np.all(corr.candidate == -1) and np.all(corr.status[1:] == NO_CANDIDATE)
+        assert corr.cost == pytest.approx(5 / 6)
+        np.testing.assert_array_equal(corr.reference, np.arange(6))  # same 1 m steps in both
+    # Full-length neighbours: every frame with a SeqSLAM window is matched and validated.
+    corr = result.direct[(1, 0)]
+    has = corr.candidate >= 0
+    assert has.sum() >= 24 - 10
+    np.testing.assert_array_equal(corr.candidate[has], np.flatnonzero(has))
+    assert np.all(corr.status[has] == VALIDATED)
+
+
+def test_constant_images_give_no_nan(tmp_path):
+    # Flat images carry no appearance information: every SeqSLAM score ties (uniqueness ratio 1), the
+    # candidates are dropped (seqslam.max_ratio = 1.0) and VO alone places every frame.
+    experiences = tuple(_textured_experience(tmp_path, f"c{i}", 30, constant=True) for i in range(2))
+    result = match_experiences(Dataset(experiences), _small_config(), tmp_path / "c")
+    matches, ratios = result.seqslam[(1, 0)]
+    assert np.all(ratios[matches >= 0] == 1.0)
+    corr = result.direct[(1, 0)]
+    assert np.all(np.isfinite(corr.distance)) and np.all(corr.candidate == -1)
+    np.testing.assert_array_equal(corr.reference, np.arange(30))
+    assert len(result.train) > 0
+
+
+@pytest.fixture(scope="module")
+def tiny_world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("world") / "tiny"
+    generate_world(get_world_config("tiny"), root, workers=1)
+    return root
+
+
+@pytest.fixture(scope="module")
+def stage1_cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("stage1_cache")
+
+
+def test_build_pairs_on_tiny_world(tiny_world, stage1_cache, tmp_path):
+    config = get_config("tiny")
+    config.progress = False
+    config.cache_dir = str(stage1_cache)
+    out = tmp_path / "pairs"
+    report = build_pairs(config, tiny_world, out)
+    dataset = load_dataset(tiny_world)
+    train, val = read_pairs(out / TRAIN_FILE), read_pairs(out / VAL_FILE)
+    train.validate(dataset)
+    val.validate(dataset)
+    assert len(train) == report["sampling"]["train"]["sampled"] > 0
+    assert {p.name for p in out.iterdir()} >= {TRAIN_FILE, VAL_FILE, "report.json", "correspondences.npz",
+                                                "graph.png", "pair_distances.png"}
+    with np.load(out / "correspondences.npz") as data:
+        edges = [tuple(e) for e in data["edges"]]
+        assert len(edges) == 6  # 4 experiences, k = 3: every pair
+        for q, r in edges:
+            assert data[f"reference_{q}_{r}"].shape == (len(dataset[q]),)
+    evaluation = report["ground_truth_evaluation"]
+    assert set(evaluation) >= {"raw_seqslam", "vo_validated", "train_pairs", "vo_drift"}
+    # Candidates that VO accepted are right (within 3 m), even on this small, hard world.
+    with np.load(out / "correspondences.npz") as data:
+        accepted = np.concatenate([
+            _true_distances(dataset, q, r, data[f"reference_{q}_{r}"])[data[f"status_{q}_{r}"] == VALIDATED]
+            for q, r in edges])
+    assert accepted.size > 20 and np.mean(accepted <= 3.0) >= 0.8
+    assert evaluation["vo_validated_status_validated"]["within_3m"] == pytest.approx(np.mean(accepted <= 3.0))
+    with pytest.raises(FileExistsError):
+        build_pairs(config, tiny_world, out)
+    build_pairs(config, tiny_world, out, overwrite=True)
+    assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
+
+
+def _true_distances(dataset, q, r, reference):
+    gt_q, gt_r = dataset[q].ground_truth(), dataset[r].ground_truth()
+    return np.linalg.norm(gt_q[:, :3, 3] - gt_r[reference, :3, 3], axis=1)
+
+
+def test_matching_path_never_reads_ground_truth(tiny_world, tmp_path, monkeypatch):
+    def forbidden(self):
+        raise AssertionError(f"ground truth of '{self.name}' read on the matching path")
+
+    monkeypatch.setattr(Experience, "ground_truth", forbidden)
+    config = get_config("tiny")
+    config.progress = False
+    config.cache_dir = str(tmp_path / "fresh_cache")  # no cached VO: odometry really runs
+    config.evaluate_with_ground_truth = False
+    report = build_pairs(config, tiny_world, tmp_path / "pairs")
+    assert report["ground_truth_evaluation"] == "disabled"
+    assert all(v["source"] == "stereo_vo" and not v["cached"] for v in report["vo"].values())
+    assert read_pairs(tmp_path / "pairs" / TRAIN_FILE).source_frame.size > 0

@@ -47,6 +47,10 @@ class VOParams:
 
     Attributes:
       detector: 'orb' or 'sift'.
+      depth_mask: detect keypoints only where the disparity is valid (others have no 3-D point).
+      illumination_sigma: scale (pixels) of `normalise_illumination` applied to the images used for
+        temporal tracking (0 = none).
+      min_detect_size: images whose short side is smaller are upsampled for detection (pixels).
       max_features: keypoints per frame (the jitted pose step is padded to this size).
       ratio: Lowe ratio test, best ÷ second-best descriptor distance must be below it.
       threshold_space: RANSAC inlier test, 'stereo' (pixels in (u, v, d)) or 'metric' (metres).
@@ -56,10 +60,28 @@ class VOParams:
       refine_iterations: Gauss–Newton steps on the stereo reprojection error (0 = none).
       huber: Huber threshold (pixels) of the refinement.
       min_depth, max_depth: valid depth range of keypoints (metres).
+      guided_radius: from the second frame pair on, match only within this many pixels of where the
+        previous motion predicts each keypoint (0 = always unguided); a failed guided pose is retried
+        unguided.
+      klt_below: when descriptor matching yields fewer inliers than this, keypoints are also tracked
+        with Lucas–Kanade (`track_klt`) and the pose with more inliers is kept (0 = never).
+      klt_window, klt_levels: window side (pixels) and pyramid levels of that tracking.
+      klt_rounds: tracking passes, each started from the motion of the previous one.
+      max_rotation_change_deg, max_translation_change: a pose is implausible when it differs from
+        the previous frame's motion by more than this rotation (degrees) or translation (metres);
+        vehicles change their motion smoothly. 0 disables the check.
+      reset_after: after this many consecutive fallbacks the previous motion is no longer used as a
+        prediction or plausibility reference.
+      subpixel: refine matched target positions (`refine_matches`) and keypoint disparities
+        (`refine_disparity`) by Lucas–Kanade tracking.
+      subpixel_window: its window side (pixels).
       seed: RANSAC PRNG seed (frame k uses fold_in(seed, k)).
     """
 
     detector: str = "orb"
+    depth_mask: bool = True
+    illumination_sigma: float = 5.0
+    min_detect_size: int = 100
     max_features: int = 1000
     ratio: float = 0.8
     threshold_space: str = "stereo"
@@ -70,6 +92,16 @@ class VOParams:
     huber: float = 1.0
     min_depth: float = 0.1
     max_depth: float = 400.0
+    guided_radius: float = 20.0
+    klt_below: int = 40
+    klt_window: int = 7
+    klt_levels: int = 1
+    klt_rounds: int = 2
+    max_rotation_change_deg: float = 3.0
+    max_translation_change: float = 0.5
+    reset_after: int = 3
+    subpixel: bool = True
+    subpixel_window: int = 11
     seed: int = 0
 
     def __post_init__(self):
@@ -94,42 +126,182 @@ def _make_detector(params: VOParams, image_shape: tuple[int, int]):
                           patchSize=patch, fastThreshold=10)
 
 
-def detect(image: np.ndarray, params: VOParams) -> tuple[np.ndarray, np.ndarray | None]:
-    """Keypoints and descriptors of an (H, W, 3) uint8 RGB image.
+def normalise_illumination(grey: np.ndarray, sigma: float) -> np.ndarray:
+    """(H, W) uint8 image divided by its Gaussian-weighted neighbourhood mean (scale `sigma` pixels).
 
+    Temporal tracking assumes a point keeps its brightness, which fails under light that moves with
+    the vehicle: headlights brighten the road ahead as it approaches and their cone edge stays fixed
+    in the image. Dividing by the local mean removes such smooth illumination and keeps texture.
+    """
+    grey = grey.astype(np.float32)
+    local = cv2.GaussianBlur(grey, (0, 0), sigma)
+    return np.clip(64.0 * grey / (local + 2.0), 0, 255).astype(np.uint8)
+
+
+def detect(grey: np.ndarray, params: VOParams, mask: np.ndarray | None = None
+           ) -> tuple[np.ndarray, np.ndarray | None]:
+    """Keypoints and descriptors of an (H, W) uint8 grey image.
+
+    Images smaller than `params.min_detect_size` on their short side are upsampled by an integer
+    factor first, so that detectors find enough structure in the tiny synthetic worlds.
+
+    Args:
+      grey: (H, W) uint8.
+      params: VO parameters.
+      mask: optional (H, W) bool, where keypoints may lie (e.g. where disparity is valid).
     Returns:
-      uv: (K, 2) float32 (u, v) pixels, K ≤ params.max_features.
+      uv: (K, 2) float32 (u, v) pixels of the original image, K ≤ params.max_features.
       descriptors: (K, D) uint8 (ORB) or float32 (SIFT), None when K = 0.
     """
-    detector = _make_detector(params, image.shape[:2])
-    grey = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
-    keypoints, descriptors = detector.detectAndCompute(grey, None)
+    scale = max(1, -(-params.min_detect_size // min(grey.shape)))
+    if scale > 1:
+        grey = cv2.resize(grey, None, fx=scale, fy=scale, interpolation=cv2.INTER_LINEAR)
+    if mask is not None:
+        mask = cv2.resize(np.asarray(mask, np.uint8) * 255, grey.shape[::-1], interpolation=cv2.INTER_NEAREST)
+    detector = _make_detector(params, grey.shape)
+    keypoints, descriptors = detector.detectAndCompute(grey, mask)
     if not keypoints or descriptors is None:
         return np.zeros((0, 2), np.float32), None
     keypoints, descriptors = keypoints[:params.max_features], descriptors[:params.max_features]
-    # OpenCV keypoint coordinates already put pixel centres at integers.
-    uv = np.array([kp.pt for kp in keypoints], np.float32).reshape(-1, 2)
+    # OpenCV keypoint coordinates put pixel centres at integers; undo the resize in that convention.
+    uv = (np.array([kp.pt for kp in keypoints], np.float32).reshape(-1, 2) + 0.5) / scale - 0.5
     return uv, descriptors
 
 
-def match_ratio(desc_src: np.ndarray | None, desc_trg: np.ndarray | None, norm: int,
-                ratio: float) -> np.ndarray:
-    """Nearest-neighbour matches passing the ratio test.
+def descriptor_distances(desc_src: np.ndarray, desc_trg: np.ndarray) -> np.ndarray:
+    """(Ns, Nt) float32 distances: Hamming for binary (uint8) descriptors, Euclidean for float ones."""
+    if desc_src.dtype == np.uint8:
+        return np.bitwise_count(desc_src[:, None, :] ^ desc_trg[None, :, :]).sum(-1, dtype=np.int32
+                                                                                 ).astype(np.float32)
+    a, b = desc_src.astype(np.float32), desc_trg.astype(np.float32)
+    squared = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * a @ b.T
+    return np.sqrt(np.maximum(squared, 0.0))
 
+
+def match_ratio(desc_src: np.ndarray | None, desc_trg: np.ndarray | None, ratio: float,
+                allowed: np.ndarray | None = None) -> np.ndarray:
+    """Nearest-neighbour matches passing the ratio test, optionally among allowed pairs only.
+
+    Args:
+      desc_src, desc_trg: (Ns, D), (Nt, D) descriptors (uint8 binary or float), or None.
+      ratio: best distance must be below ratio × second best (a lone allowed candidate passes).
+      allowed: optional (Ns, Nt) bool, the candidate targets of each source (guided matching).
     Returns:
-      (M, 2) int64 (source index, target index); a target used twice keeps only its better match.
+      (M, 2) int64 (source index, target index), sorted by source; a target claimed twice keeps only
+      its better match.
     """
-    if desc_src is None or desc_trg is None or len(desc_trg) < 2:
+    if desc_src is None or desc_trg is None or len(desc_src) == 0 or len(desc_trg) == 0:
         return np.zeros((0, 2), np.int64)
-    knn = cv2.BFMatcher(norm).knnMatch(desc_src, desc_trg, k=2)
-    best: dict[int, tuple[float, int]] = {}
-    for pair in knn:
-        if len(pair) == 2 and pair[0].distance < ratio * pair[1].distance:
-            m = pair[0]
-            if m.trainIdx not in best or m.distance < best[m.trainIdx][0]:
-                best[m.trainIdx] = (m.distance, m.queryIdx)
-    out = np.array([(q, t) for t, (_, q) in best.items()], np.int64).reshape(-1, 2)
-    return out[np.argsort(out[:, 0])]
+    dist = descriptor_distances(desc_src, desc_trg)
+    if allowed is not None:
+        dist = np.where(allowed, dist, np.inf)
+    if dist.shape[1] < 2:
+        dist = np.concatenate([dist, np.full((len(dist), 1), np.inf, np.float32)], axis=1)
+    two = np.partition(dist, 1, axis=1)[:, :2]
+    best = np.argmin(dist, axis=1)
+    keep = np.isfinite(two[:, 0]) & (two[:, 0] < ratio * two[:, 1])
+    src = np.flatnonzero(keep)
+    trg, d = best[src], two[src, 0]
+    # One match per target: the smallest distance wins (stable order for ties).
+    order = np.lexsort((src, d))
+    _, first = np.unique(trg[order], return_index=True)
+    chosen = np.sort(order[first])
+    return np.stack([src[chosen], trg[chosen]], axis=1).astype(np.int64)
+
+
+def refine_matches(grey_src: np.ndarray, grey_trg: np.ndarray, uv_src: np.ndarray, uv_trg: np.ndarray,
+                   window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel target positions of matches by pyramidal Lucas–Kanade from the source keypoints.
+
+    Descriptor matches locate the target only to the keypoint grid of its pyramid level; tracking the
+    source patch into the target image, started at the matched keypoint, makes the pair consistent to
+    a fraction of a pixel.
+
+    Args:
+      grey_src, grey_trg: (H, W) uint8 images.
+      uv_src, uv_trg: (M, 2) float32 matched keypoints, (u, v) pixels.
+      window: Lucas–Kanade window side in pixels.
+    Returns:
+      (M, 2) float32 refined target positions and (M,) bool, tracked and within 2 px of the match.
+    """
+    refined, status, _ = cv2.calcOpticalFlowPyrLK(
+        grey_src, grey_trg, uv_src.reshape(-1, 1, 2).astype(np.float32),
+        uv_trg.reshape(-1, 1, 2).astype(np.float32).copy(), winSize=(window, window), maxLevel=1,
+        flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+    refined = refined.reshape(-1, 2)
+    ok = (status.reshape(-1) == 1) & np.all(np.isfinite(refined), axis=1)
+    ok &= np.linalg.norm(refined - uv_trg, axis=1) <= 2.0
+    return np.where(ok[:, None], refined, uv_trg).astype(np.float32), ok
+
+
+def refine_disparity(grey_left: np.ndarray, grey_right: np.ndarray, uvd: np.ndarray, valid: np.ndarray,
+                     window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-pixel disparity at keypoints by Lucas–Kanade from the left into the right image.
+
+    SGBM disparities are biased towards integers (sub-pixel "pixel locking") and, with its paths
+    running only from the top, towards the disparity of the rows above on slanted ground; both bias the
+    depth and hence the VO scale. Tracking each keypoint's patch into the right image, started at the
+    SGBM match, removes both. A keypoint keeps its SGBM disparity when tracking fails, leaves the row
+    (rectified images: |Δv| > 0.5 px) or moves the disparity by more than 1 px.
+
+    Args:
+      grey_left, grey_right: (H, W) uint8 rectified images.
+      uvd: (M, 3) float32 (u, v, d) with d from SGBM.
+      valid: (M,) bool, rows whose d is usable.
+      window: Lucas–Kanade window side in pixels.
+    Returns:
+      (M, 3) float32 with refined d and (M,) bool validity (unchanged).
+    """
+    rows = np.flatnonzero(valid)
+    if rows.size == 0:
+        return uvd, valid
+    start = uvd[rows, :2].reshape(-1, 1, 2).astype(np.float32)
+    guess = start.copy()
+    guess[:, 0, 0] -= uvd[rows, 2]
+    tracked, status, _ = cv2.calcOpticalFlowPyrLK(
+        grey_left, grey_right, start, guess, winSize=(window, window), maxLevel=0,
+        flags=cv2.OPTFLOW_USE_INITIAL_FLOW, criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+    tracked = tracked.reshape(-1, 2)
+    d = uvd[rows, 0] - tracked[:, 0]
+    ok = (status.reshape(-1) == 1) & np.isfinite(d) & (np.abs(tracked[:, 1] - uvd[rows, 1]) <= 0.5)
+    ok &= (np.abs(d - uvd[rows, 2]) <= 1.0) & (d > 0)
+    out = uvd.copy()
+    out[rows[ok], 2] = d[ok]
+    return out, valid
+
+
+def track_klt(grey_src: np.ndarray, grey_trg: np.ndarray, uv_src: np.ndarray, window: int, levels: int,
+              uv_init: np.ndarray | None = None, max_error: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Tracks keypoints into the next image with pyramidal Lucas–Kanade and a forward–backward check.
+
+    Descriptors of noisy, dark images (night, headlights only) rarely pass the ratio test, while
+    intensity tracking over a window still locks on, provided it starts close enough: the lit road
+    right in front of the camera moves and stretches most, so tracks start at positions predicted
+    from a motion estimate (`uv_init`) when there is one.
+
+    Args:
+      grey_src, grey_trg: (H, W) uint8 images.
+      uv_src: (M, 2) float32 keypoints of the source image.
+      window, levels: Lucas–Kanade window side (pixels) and pyramid levels.
+      uv_init: optional (M, 2) float32 starting positions in the target image (default uv_src).
+      max_error: largest forward–backward distance (pixels) of a kept track.
+    Returns:
+      (M, 2) float32 target positions and (M,) bool, tracked both ways within max_error.
+    """
+    if len(uv_src) == 0:
+        return np.zeros((0, 2), np.float32), np.zeros(0, bool)
+    start = uv_src.reshape(-1, 1, 2).astype(np.float32)
+    init = start.copy() if uv_init is None else uv_init.reshape(-1, 1, 2).astype(np.float32).copy()
+    size, flag = (window, window), cv2.OPTFLOW_USE_INITIAL_FLOW
+    forward, ok_f, _ = cv2.calcOpticalFlowPyrLK(grey_src, grey_trg, start, init, winSize=size, maxLevel=levels,
+                                                flags=flag)
+    backward, ok_b, _ = cv2.calcOpticalFlowPyrLK(grey_trg, grey_src, forward, start.copy(), winSize=size,
+                                                 maxLevel=levels, flags=flag)
+    forward, backward = forward.reshape(-1, 2), backward.reshape(-1, 2)
+    ok = (ok_f.reshape(-1) == 1) & (ok_b.reshape(-1) == 1) & np.all(np.isfinite(forward), axis=1)
+    ok &= np.linalg.norm(backward - uv_src, axis=1) <= max_error
+    return np.where(ok[:, None], forward, uv_src).astype(np.float32), ok
 
 
 @jax.jit
@@ -205,7 +377,10 @@ def _frame_pose(uvd_src, uvd_trg, valid, key, camera, params: VOParams):
     p_src, valid_src = stereo_to_points(uvd_src, camera, params.min_depth, params.max_depth)
     p_trg, valid_trg = stereo_to_points(uvd_trg, camera, params.min_depth, params.max_depth)
     valid = valid & valid_src & valid_trg
-    estimate = ransac_pose(p_src, p_trg, jnp.ones(valid.shape, p_src.dtype), valid, key,
+    # Depth error grows with depth squared (σ_z ≈ z² σ_d / (fu b)), so the metric refit weighs each
+    # correspondence by its smaller disparity squared; otherwise far points dominate it.
+    weights = jnp.square(jnp.minimum(uvd_src[:, 2], uvd_trg[:, 2]))
+    estimate = ransac_pose(p_src, p_trg, weights, valid, key,
                            num_hypotheses=params.num_hypotheses, chunk_size=64,
                            threshold=params.threshold, threshold_space=params.threshold_space,
                            calib=camera, min_inliers=params.min_inliers, refit=True)
@@ -214,6 +389,65 @@ def _frame_pose(uvd_src, uvd_trg, valid, key, camera, params: VOParams):
         T_ts = refine_pose(T_ts, uvd_src, uvd_trg, estimate.inliers, camera, params.refine_iterations,
                            params.huber)
     return T_ts, estimate.num_inliers, estimate.success, jnp.sum(valid)
+
+
+@dataclasses.dataclass
+class _Frame:
+    """One frame's images and keypoints; uvd/valid are (max_features, ·) padded stereo coordinates.
+
+    grey, grey_right: (H, W) uint8 rectified images; track: the left image used for temporal tracking
+    (illumination-normalised when configured).
+    """
+
+    grey: np.ndarray
+    grey_right: np.ndarray
+    track: np.ndarray
+    disparity: jax.Array
+    uv: np.ndarray
+    descriptors: np.ndarray | None
+    uvd: np.ndarray | None
+    valid: np.ndarray | None
+
+
+def predict_positions(uvd_src: np.ndarray, valid_src: np.ndarray, T_pred: np.ndarray,
+                      camera: StereoCamera) -> tuple[np.ndarray, np.ndarray]:
+    """Where source keypoints should appear in the next image if the camera moves by T_pred.
+
+    Args:
+      uvd_src: (N, 3) source stereo coordinates; valid_src: (N,) bool.
+      T_pred: (4, 4) predicted T_{k+1,k}.
+      camera: stereo intrinsics.
+    Returns:
+      (N, 2) float32 predicted (u, v) and (N,) bool (valid depth, in front of the camera).
+    """
+    points, ok = stereo_to_points(jnp.asarray(uvd_src, jnp.float32), camera)
+    points = np.asarray(points, np.float64) @ T_pred[:3, :3].T + T_pred[:3, 3]
+    ok = np.asarray(ok) & valid_src & (points[:, 2] > 1e-3)
+    z = np.where(ok, points[:, 2], 1.0)
+    fu, fv, cu, cv = (float(x) for x in (camera.fu, camera.fv, camera.cu, camera.cv))
+    predicted = np.stack([fu * points[:, 0] / z + cu, fv * points[:, 1] / z + cv], axis=1)
+    return np.where(ok[:, None], predicted, uvd_src[:, :2]).astype(np.float32), ok
+
+
+def guided_candidates(uvd_src: np.ndarray, valid_src: np.ndarray, uv_trg: np.ndarray, T_pred: np.ndarray,
+                      camera: StereoCamera, radius: float) -> np.ndarray:
+    """Which target keypoints may match each source keypoint, given a predicted motion.
+
+    The candidates of a source keypoint are the targets within `radius` pixels of its predicted
+    position (`predict_positions`); sources without depth get none (the pose could not use them).
+
+    Args:
+      uvd_src: (Ns, 3) source stereo coordinates; valid_src: (Ns,) bool.
+      uv_trg: (Nt, 2) target keypoints.
+      T_pred: (4, 4) predicted T_{k+1,k} (e.g. the previous motion: constant velocity).
+      camera: stereo intrinsics.
+      radius: search radius in pixels.
+    Returns:
+      (Ns, Nt) bool.
+    """
+    predicted, ok = predict_positions(uvd_src, valid_src, T_pred, camera)
+    gap = np.linalg.norm(predicted[:, None, :] - uv_trg[None, :, :], axis=-1)
+    return ok[:, None] & (gap <= radius)
 
 
 def _cache_key(experience: Experience, params: VOParams) -> str:
@@ -264,7 +498,8 @@ def estimate_odometry(experience: Experience, cache: DisparityCache, *, detector
     Returns:
       vo: (N−1, 4, 4) float64, vo[k] = T_{k+1,k}.
       info: {'num_keypoints': (N,) int, 'num_matches', 'num_valid', 'num_inliers': (N−1,) int,
-        'fallback': (N−1,) bool (constant-velocity guess used), 'cached': bool}.
+        'fallback': (N−1,) bool (constant-velocity guess used), 'guided', 'klt': (N−1,) bool (pose
+        from guided matching / from Lucas–Kanade tracks), 'cached': bool}.
     """
     params = VOParams(detector=detector, **options)
     n = len(experience)
@@ -279,56 +514,116 @@ def estimate_odometry(experience: Experience, cache: DisparityCache, *, detector
         if cached is not None:
             return cached
 
-    camera = StereoCamera.from_calibration(experience.calibration)
-    norm = cv2.NORM_L2 if params.detector == "sift" else cv2.NORM_HAMMING
+    calibration = experience.calibration
+    camera = StereoCamera.from_calibration(calibration)
     base_key = jax.random.key(params.seed)
     width = params.max_features
     num_keypoints = np.zeros(n, np.int64)
     num_matches, num_valid, num_inliers = (np.zeros(n - 1, np.int64) for _ in range(3))
-    fallback = np.zeros(n - 1, bool)
+    fallback, guided, klt = (np.zeros(n - 1, bool) for _ in range(3))
     vo = np.tile(np.eye(4), (n - 1, 1, 1))
     report = Progress(f"VO {experience.name}", total=n, unit="frames") if progress else None
 
-    def frame_features(k):
-        left, right = experience.stereo(k)
-        uv, desc = detect(left, params)
+    def stereo_coordinates(frame: _Frame, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(width, 3) padded (u, v, d) of keypoints at uv and their (width,) validity."""
         padded = np.zeros((width, 2), np.float32)
         padded[:len(uv)] = uv
-        disparity = cache.get(left, right, calibration=experience.calibration)
-        uvd, ok = _sample_uvd(jnp.asarray(disparity), jnp.asarray(padded))
-        return np.asarray(uvd)[:len(uv)], np.asarray(ok)[:len(uv)], desc
+        uvd, ok = _sample_uvd(frame.disparity, jnp.asarray(padded))
+        uvd, ok = np.array(uvd), np.asarray(ok) & (np.arange(width) < len(uv))
+        if params.subpixel:
+            uvd, ok = refine_disparity(frame.grey, frame.grey_right, uvd, ok, params.subpixel_window)
+        return uvd, ok
 
-    previous = frame_features(0)
-    num_keypoints[0] = len(previous[0])
+    def load(k: int) -> _Frame:
+        left, right = experience.stereo(k)
+        disparity = cache.get(left, right, calibration=calibration)
+        grey, grey_right = (cv2.cvtColor(np.ascontiguousarray(x), cv2.COLOR_RGB2GRAY) for x in (left, right))
+        uv, desc = detect(grey, params, np.isfinite(disparity) if params.depth_mask else None)
+        track = normalise_illumination(grey, params.illumination_sigma) if params.illumination_sigma > 0 else grey
+        frame = _Frame(grey, grey_right, track, jnp.asarray(disparity), uv, desc, None, None)
+        frame.uvd, frame.valid = stereo_coordinates(frame, uv)
+        return frame
+
+    def plausible(T_ts: np.ndarray, prior: np.ndarray | None) -> bool:
+        """Vehicle-like motion: close to the previous motion (constant velocity) when there is one."""
+        if prior is None or params.max_rotation_change_deg <= 0:
+            return True
+        change = T_ts @ np.linalg.inv(prior)
+        angle = np.degrees(np.arccos(np.clip((np.trace(change[:3, :3]) - 1) / 2, -1, 1)))
+        return bool(angle <= params.max_rotation_change_deg
+                    and np.linalg.norm(T_ts[:3, 3] - prior[:3, 3]) <= params.max_translation_change)
+
+    def pose(src: _Frame, trg: _Frame, k: int, allowed: np.ndarray | None = None, track: bool = False,
+             T_pred: np.ndarray | None = None):
+        """(T_ts, num_inliers, success, num_valid, num_matches) from descriptor matches or tracks."""
+        if track:
+            rows = np.flatnonzero(src.valid[:len(src.uv)])[:width]
+            init = None if T_pred is None else predict_positions(src.uvd[rows], src.valid[rows], T_pred, camera)[0]
+            uv_trg, tracked = track_klt(src.track, trg.track, src.uv[rows], params.klt_window, params.klt_levels,
+                                        init)
+            matches = np.stack([rows, np.zeros_like(rows)], 1)
+        else:
+            matches = match_ratio(src.descriptors, trg.descriptors, params.ratio, allowed)[:width]
+            uv_trg = trg.uv[matches[:, 1]]
+            tracked = np.ones(len(matches), bool)
+            if params.subpixel and len(matches):
+                uv_trg, tracked = refine_matches(src.track, trg.track, src.uv[matches[:, 0]], uv_trg,
+                                                 params.subpixel_window)
+        uvd_src = np.zeros((width, 3), np.float32)
+        valid = np.zeros(width, bool)
+        uvd_src[:len(matches)] = src.uvd[matches[:, 0]]
+        valid[:len(matches)] = src.valid[matches[:, 0]] & tracked
+        uvd_trg, valid_trg = stereo_coordinates(trg, uv_trg)
+        T_ts, inliers, success, usable = _frame_pose(jnp.asarray(uvd_src), jnp.asarray(uvd_trg),
+                                                     jnp.asarray(valid & valid_trg),
+                                                     jax.random.fold_in(base_key, k), camera, params)
+        return np.asarray(T_ts, np.float64), int(inliers), bool(success), int(usable), int(tracked.sum())
+
+    previous = load(0)
+    num_keypoints[0] = len(previous.uv)
     if report:
         report.update()
     for k in range(n - 1):
-        current = frame_features(k + 1)
-        num_keypoints[k + 1] = len(current[0])
-        matches = match_ratio(previous[2], current[2], norm, params.ratio)[:width]
-        uvd_src = np.zeros((width, 3), np.float32)
-        uvd_trg = np.zeros((width, 3), np.float32)
-        valid = np.zeros(width, bool)
-        m = len(matches)
-        uvd_src[:m] = previous[0][matches[:, 0]]
-        uvd_trg[:m] = current[0][matches[:, 1]]
-        valid[:m] = previous[1][matches[:, 0]] & current[1][matches[:, 1]]
-        T_ts, inliers, success, usable = _frame_pose(jnp.asarray(uvd_src), jnp.asarray(uvd_trg),
-                                                     jnp.asarray(valid), jax.random.fold_in(base_key, k),
-                                                     camera, params)
-        num_matches[k], num_valid[k], num_inliers[k] = m, int(usable), int(inliers)
-        if bool(success):
-            vo[k] = np.asarray(T_ts, np.float64)
+        current = load(k + 1)
+        num_keypoints[k + 1] = len(current.uv)
+        # Candidate poses: guided descriptor matches (prediction = previous motion, which after a
+        # fallback repeats the last estimate), unguided matches, then Lucas–Kanade tracks when the
+        # matches leave few inliers. The most-supported plausible one wins.
+        prior = vo[k - 1] if k > 0 else None
+        if k >= params.reset_after and fallback[k - params.reset_after:k].all():
+            prior = None  # a run of rejections: the prediction itself is suspect, start afresh
+        candidates = []
+        if params.guided_radius > 0 and prior is not None:
+            allowed = guided_candidates(previous.uvd[:len(previous.uv)], previous.valid[:len(previous.uv)],
+                                        current.uv, prior, camera, params.guided_radius)
+            candidates.append(("guided", pose(previous, current, k, allowed)))
+        if not any(c[1][2] and plausible(c[1][0], prior) for c in candidates):
+            candidates.append(("unguided", pose(previous, current, k)))
+        best = max((c[1][1] for c in candidates if c[1][2] and plausible(c[1][0], prior)), default=0)
+        if params.klt_below > 0 and best < params.klt_below:
+            T_pred = prior
+            for _ in range(params.klt_rounds):
+                tracked = pose(previous, current, k, track=True, T_pred=T_pred)
+                if not tracked[2]:
+                    break
+                candidates.append(("klt", tracked))
+                T_pred = tracked[0]
+        usable = [c for c in candidates if c[1][2] and plausible(c[1][0], prior)]
+        if usable:
+            kind, (T_ts, num_inliers[k], _, num_valid[k], num_matches[k]) = max(usable, key=lambda c: c[1][1])
+            vo[k] = T_ts
+            guided[k], klt[k] = kind == "guided", kind == "klt"
         else:
+            num_inliers[k] = max(c[1][1] for c in candidates)
             fallback[k] = True
-            vo[k] = vo[k - 1] if k > 0 else np.eye(4)
+            vo[k] = prior if prior is not None else np.eye(4)
         previous = current
         if report:
-            report.update(extra=f"inliers {int(inliers)}")
+            report.update(extra=f"inliers {num_inliers[k]}")
     if report:
         report.close(extra=f"fallbacks {int(fallback.sum())}")
     info = {"num_keypoints": num_keypoints, "num_matches": num_matches, "num_valid": num_valid,
-            "num_inliers": num_inliers, "fallback": fallback}
+            "num_inliers": num_inliers, "fallback": fallback, "guided": guided, "klt": klt}
     if cache_path is not None:
         _save_cached(cache_path, vo, info)
     info["cached"] = False

@@ -38,7 +38,9 @@ class DirectCorrespondences:
         replaced by the VO estimate) or NO_CANDIDATE (no SeqSLAM match; VO replacement).
       distance: float64, VO distance d (metres) of the chosen reference frame.
       candidate: int64 SeqSLAM candidate, −1 where there was none.
-      candidate_distance: float64 VO distance of the candidate, NaN where there was none.
+      candidate_distance: float64 VO distance of the candidate from the match m it was checked
+        against, NaN where there was none.
+      reanchored: bool, frames validated by re-anchoring (see `validate_matches`).
     """
 
     reference: np.ndarray
@@ -46,6 +48,11 @@ class DirectCorrespondences:
     distance: np.ndarray
     candidate: np.ndarray
     candidate_distance: np.ndarray
+    reanchored: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.reanchored is None:
+            object.__setattr__(self, "reanchored", np.zeros(len(self.reference), bool))
 
     def __len__(self) -> int:
         return len(self.reference)
@@ -64,8 +71,10 @@ class DirectCorrespondences:
         return float(np.mean(self.replaced))
 
     def counts(self) -> dict[str, int]:
-        return {name: int(np.sum(self.status == s)) for s, name in
-                ((VALIDATED, "validated"), (REJECTED, "rejected"), (NO_CANDIDATE, "no_candidate"))}
+        counts = {name: int(np.sum(self.status == s)) for s, name in
+                  ((VALIDATED, "validated"), (REJECTED, "rejected"), (NO_CANDIDATE, "no_candidate"))}
+        counts["reanchored"] = int(self.reanchored.sum())
+        return counts
 
 
 def vo_distances(poses_query: np.ndarray, poses_reference: np.ndarray, q: int, match: tuple[int, int],
@@ -89,7 +98,7 @@ def vo_distances(poses_query: np.ndarray, poses_reference: np.ndarray, q: int, m
 
 def validate_matches(vo_query: np.ndarray, vo_reference: np.ndarray, candidates: np.ndarray, *,
                      threshold: float = 2.0, search_radius: int = 20, search_rate: float = 2.0,
-                     start: tuple[int, int] = (0, 0)) -> DirectCorrespondences:
+                     start: tuple[int, int] = (0, 0), reanchor_window: int = 0) -> DirectCorrespondences:
     """Validates SeqSLAM candidates with visual odometry (paper §III-A.1).
 
     Args:
@@ -102,6 +111,13 @@ def validate_matches(vo_query: np.ndarray, vo_reference: np.ndarray, candidates:
         frames since the last validated match so that the true place stays inside it (speeds of the two
         traversals may differ), but stays bounded so that VO drift cannot pull the match far away.
       start: the first validated match (q₀, r₀); both experiences start at the same place.
+      reanchor_window: W > 0 enables re-anchoring, an extension of the paper's rule (0, the default,
+        is the paper's rule exactly). Once m is stale, because VO drifted or misjudged the first
+        metres, every later candidate is rejected and m is never updated again. So when the last W
+        query frames all had their candidate rejected, the candidates are checked against each other:
+        taking the oldest of them as the same place, if VO validates all the others (distance ≤ e),
+        the W candidates are accepted (status VALIDATED, flagged in `reanchored`) and the newest
+        becomes m. A wrong SeqSLAM sequence would have to stay VO-consistent for W frames to pass.
     Returns:
       `DirectCorrespondences` for every query frame; frames before start[0] are left unmatched
       (reference −1, status NO_CANDIDATE, distance NaN) and never occur with the default start.
@@ -128,8 +144,10 @@ def validate_matches(vo_query: np.ndarray, vo_reference: np.ndarray, candidates:
     status = np.full(n_q, NO_CANDIDATE, np.int8)
     distance = np.full(n_q, np.nan)
     candidate_distance = np.full(n_q, np.nan)
+    reanchored = np.zeros(n_q, bool)
     reference[q0], status[q0], distance[q0] = r0, VALIDATED, 0.0
     match = (q0, r0)
+    rejected_run: list[int] = []  # consecutive query frames whose candidate was rejected
     for q in range(q0 + 1, n_q):
         r_c = int(candidates[q])
         if r_c >= 0:
@@ -138,6 +156,7 @@ def validate_matches(vo_query: np.ndarray, vo_reference: np.ndarray, candidates:
             if d_c <= threshold:
                 reference[q], status[q], distance[q] = r_c, VALIDATED, d_c
                 match = (q, r_c)
+                rejected_run = []
                 continue
         radius = search_radius + math.ceil(search_rate * (q - match[0]))
         window = np.arange(max(0, match[1] - radius), min(n_r, match[1] + radius + 1))
@@ -145,4 +164,16 @@ def validate_matches(vo_query: np.ndarray, vo_reference: np.ndarray, candidates:
         best = int(np.argmin(d))
         reference[q], distance[q] = window[best], d[best]
         status[q] = REJECTED if r_c >= 0 else NO_CANDIDATE
-    return DirectCorrespondences(reference, status, distance, candidates.astype(np.int64), candidate_distance)
+        rejected_run = rejected_run + [q] if r_c >= 0 else []
+        if reanchor_window > 0 and len(rejected_run) >= reanchor_window:
+            frames = rejected_run[-reanchor_window:]
+            anchor = (frames[0], int(candidates[frames[0]]))
+            d_run = np.array([0.0] + [float(vo_distances(poses_q, poses_r, f, anchor,
+                                                          np.array([candidates[f]]))[0]) for f in frames[1:]])
+            if d_run.max() <= threshold:
+                reference[frames], status[frames], distance[frames] = candidates[frames], VALIDATED, d_run
+                reanchored[frames] = True
+                match = (frames[-1], int(candidates[frames[-1]]))
+                rejected_run = []
+    return DirectCorrespondences(reference, status, distance, candidates.astype(np.int64), candidate_distance,
+                                 reanchored)
