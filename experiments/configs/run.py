@@ -41,9 +41,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.ablation_gt_pairs.max_distance = 3.0   # metres between paired camera centres
     c.ablation_gt_pairs.seed = 0
     if not smoke:
-        # Half the CPU config's steps and every second repeat frame keep the whole job within about
-        # 45 minutes on 2 cores (raise them with --config.train.num_steps / --config.evaluate.frame_stride).
-        c.train.num_steps = 1500
+        # Every second repeat frame keeps the whole job within about 45 minutes on 2 cores
+        # (--config.evaluate.frame_stride=1 evaluates all of them).
         c.evaluate.frame_stride = 2
         # Also the classical methods at the learned keypoint budget (one per 16x16 cell: 128 at 128x256).
         cells = (c.world.camera.height // 16) * (c.world.camera.width // 16)
