@@ -1,13 +1,24 @@
 """Frame-to-frame stereo visual odometry for experiences recorded without odometry (SPEC §5).
 
-For each frame: OpenCV keypoints and descriptors (ORB or SIFT) on the left image, and their stereo
-coordinates (u, v, d) with d bilinearly sampled from the cached SGBM disparity (invalid where the
-interpolation cell touches an invalid disparity). Frames k and k+1 are matched with a ratio test on
-the two nearest descriptors; the 3-D points of the matches go to `ransac_pose` (RANSAC on minimal
-sets, weighted SVD refit on the inliers), and a few Gauss–Newton steps then minimise the symmetric
-stereo reprojection error of the inliers (Huber-weighted, in (u, v, d) pixels), which weighs far,
-depth-uncertain points less than the 3-D refit does. When too few inliers support a pose the previous
-motion is repeated (constant velocity) and the frame is flagged in the returned info.
+Per frame: OpenCV keypoints and descriptors (ORB or SIFT) on the left image where the cached SGBM
+disparity is valid, and their stereo coordinates (u, v, d): d bilinearly sampled from the disparity
+(invalid where the interpolation cell touches an invalid value), then refined to sub-pixel accuracy by
+Lucas–Kanade from the left into the right image (`refine_disparity`; SGBM is biased towards integer
+disparities, which biases the VO scale by a few per cent).
+
+Per frame pair k → k+1, candidate poses come from
+  1. descriptor matches with a ratio test, guided by the previous motion (constant velocity): only
+     targets near each keypoint's predicted position compete (`guided_candidates`);
+  2. unguided descriptor matches with a ratio test, when no guided pose is plausible;
+  3. Lucas–Kanade tracks of the keypoints (`track_klt`, started at the predicted positions, on
+     illumination-normalised images), when the matches leave few inliers, as at night, where noise
+     ruins descriptors and the headlight cone moves with the camera.
+Descriptor matches are refined to sub-pixel positions by Lucas–Kanade (`refine_matches`). Each set
+goes to `ransac_pose` (RANSAC on minimal sets in stereo-image or metric space, weighted SVD refit on the
+inliers, weights ∝ disparity² since depth error grows with depth²), followed by a few Gauss–Newton
+steps on the Huber-weighted symmetric stereo reprojection error (`refine_pose`). The pose with most
+inliers among the plausible ones (close to the previous motion: vehicles move smoothly) is kept; when
+there is none, the previous motion is repeated (constant velocity) and the frame is flagged.
 
 Ground truth is never read here. Results are cached on disk, keyed by the image contents, the
 calibration and every parameter, so a re-run only reads the images to hash them.
@@ -56,7 +67,7 @@ class VOParams:
       threshold_space: RANSAC inlier test, 'stereo' (pixels in (u, v, d)) or 'metric' (metres).
       threshold: RANSAC inlier threshold in that space.
       num_hypotheses: RANSAC minimal sets per frame pair.
-      min_inliers: fewer inliers than this → constant-velocity fallback.
+      min_inliers: a pose needs this many inliers; with none plausible → constant-velocity fallback.
       refine_iterations: Gauss–Newton steps on the stereo reprojection error (0 = none).
       huber: Huber threshold (pixels) of the refinement.
       min_depth, max_depth: valid depth range of keypoints (metres).
@@ -64,7 +75,7 @@ class VOParams:
         previous motion predicts each keypoint (0 = always unguided); a failed guided pose is retried
         unguided.
       klt_below: when descriptor matching yields fewer inliers than this, keypoints are also tracked
-        with Lucas–Kanade (`track_klt`) and the pose with more inliers is kept (0 = never).
+        with Lucas–Kanade (`track_klt`) (0 = never).
       klt_window, klt_levels: window side (pixels) and pyramid levels of that tracking.
       klt_rounds: tracking passes, each started from the motion of the previous one.
       max_rotation_change_deg, max_translation_change: a pose is implausible when it differs from

@@ -296,7 +296,7 @@ def _write_correspondences(path: pathlib.Path, result: Stage1Result) -> None:
 def _difference_plot(difference: np.ndarray, title: str, xlabel: str, ylabel: str,
                      overlays: dict[str, np.ndarray]) -> np.ndarray:
     """Heat map of a difference matrix, enlarged by an integer factor when small so it stays readable."""
-    factor = max(1, 300 // max(difference.shape))
+    factor = max(1, 600 // max(difference.shape))
     matrix = np.kron(difference, np.ones((factor, factor)))
     scaled = {k: v * factor + (factor - 1) / 2 for k, v in overlays.items()}
     return plotting.heatmap(matrix, title, xlabel=xlabel, ylabel=ylabel, overlays=scaled)
@@ -311,7 +311,7 @@ def _plots(out: pathlib.Path, result: Stage1Result, evaluation: dict[str, Any] |
         matches = np.asarray(darkest_seqslam.matches)
         has = matches >= 0
         image = _difference_plot(np.asarray(darkest_seqslam.difference),
-                                 f"difference {names[0]} (rows) vs darkest {names[darkest]} (cols)",
+                                 f"{names[0]} (rows) vs darkest {names[darkest]}",
                                  f"query {names[darkest]} frame", f"reference {names[0]} frame",
                                  {"SeqSLAM": np.stack([matches[has], frames[has]], 1),
                                   "graph": np.stack([indirect, frames], 1)})
@@ -323,14 +323,13 @@ def _plots(out: pathlib.Path, result: Stage1Result, evaluation: dict[str, Any] |
         has = matches >= 0
         overlays = {"SeqSLAM": np.stack([matches[has], frames[has]], 1),
                     "validated": np.stack([corr.reference, frames], 1)}
-        image = _difference_plot(difference, f"difference {names[r]} (rows) vs {names[q]} (cols), cost "
-                                 f"{corr.cost:.2f}", f"query {names[q]} frame", f"reference {names[r]} frame",
-                                 overlays)
+        image = _difference_plot(difference, f"{names[r]} (rows) vs {names[q]}, cost {corr.cost:.2f}",
+                                 f"query {names[q]} frame", f"reference {names[r]} frame", overlays)
         plotting.save_png(out / f"difference_{names[q]}_{names[r]}.png", image)
 
     num = len(names)
-    angles = np.pi * np.arange(num) / max(num - 1, 1)
-    positions = {n: (float(-np.cos(a)), float(-np.sin(a))) for n, a in zip(names, angles)}
+    angles = 2 * np.pi * np.arange(num) / num  # on a circle: the k-nearest edges become spread chords
+    positions = {n: (float(np.sin(a)), float(-np.cos(a))) for n, a in zip(names, angles)}
     edges = {(names[q], names[r]): f"{cost:.2f}" for (q, r), cost in result.graph.edge_costs().items()}
     highlight = []
     if darkest != 0:
