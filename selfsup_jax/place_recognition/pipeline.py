@@ -13,6 +13,12 @@ Outputs of `build_pairs` (written to a temporary folder next to OUT, then rename
   report.json                      settings, per-edge statistics, sampling, VO and (optionally)
                                    ground-truth accuracy
   difference_*.png, graph.png, pair_distances.png (with ground truth)
+
+Inputs the matching handles: experiences of different image sizes are an error (`check_dataset`);
+an experience shorter than the SeqSLAM window gets no SeqSLAM candidates, so all its matches come
+from VO alone (status NO_CANDIDATE); featureless (constant) images make every SeqSLAM score tie
+(uniqueness ratio 1), those candidates are dropped and VO places the frames, without NaN; k larger
+than the number of earlier experiences matches an experience with all earlier ones.
 """
 
 from __future__ import annotations
