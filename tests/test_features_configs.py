@@ -19,7 +19,8 @@ def test_config_is_consistent(name):
     assert model.image_height % 16 == 0 and model.image_width % 16 == 0
     assert model.image_height % model.cell_size == 0 and model.image_width % model.cell_size == 0
     assert model.image_height % model.match_stride == 0 and model.image_width % model.match_stride == 0
-    assert config.train.lr == 1e-5
+    # The paper's learning rate; the from-scratch CPU configs need a larger one (BUILD_NOTES).
+    assert config.train.lr == 1e-5 if name == "paper" else 0 < config.train.lr <= 1e-3
     assert isinstance(config.data_dir, str) and isinstance(config.pairs_dir, str)
     net = features.feature_net_from_config(model)
     assert net.width == model.width

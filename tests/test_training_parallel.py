@@ -27,7 +27,8 @@ def test_two_devices_give_the_single_device_loss_and_update():
         assert m1["pairs_in_loss"] == m2["pairs_in_loss"] >= 1
         # Per-pair RANSAC keys come from the global pair index, so both runs find the same inliers.
         assert m1["num_inliers"] == m2["num_inliers"]
-        np.testing.assert_allclose(m1["loss"], m2["loss"], rtol=1e-5)
+        # float32 sums split over devices round differently: same tolerance as the gradient norm.
+        np.testing.assert_allclose(m1["loss"], m2["loss"], rtol=1e-4)
         np.testing.assert_allclose(m1["grad_norm"], m2["grad_norm"], rtol=1e-4)
     for a, b in zip(jax.tree.leaves(state1.params), jax.tree.leaves(state2.params)):
         np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
