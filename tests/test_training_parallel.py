@@ -31,7 +31,9 @@ def test_two_devices_give_the_single_device_loss_and_update():
         np.testing.assert_allclose(m1["loss"], m2["loss"], rtol=1e-4)
         np.testing.assert_allclose(m1["grad_norm"], m2["grad_norm"], rtol=1e-4)
     for a, b in zip(jax.tree.leaves(state1.params), jax.tree.leaves(state2.params)):
-        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+        # Adam normalises the update, so float32 rounding differences in tiny gradients reach a few 1e-6
+        # in the parameters; the update itself is checked to be far larger below (> 1e-4).
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
     moved = max(float(np.abs(a - b).max()) for a, b in
                 zip(jax.tree.leaves(state1.params), jax.tree.leaves(compiled_step(1)[2].params)))
     assert moved > 1e-4  # the comparison is between updated parameters, not two copies of the init
