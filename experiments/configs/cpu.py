@@ -33,4 +33,5 @@ def get_config(arg=None):
     config.train.loss_space = "image"  # (u, v) pixel error: 3-D errors of far points are stereo noise
     config.train.loss_cap = 10.0  # pixels
     config.train.temporal_fraction = 0.5  # bootstrap: random init finds too few inliers on stage-1 pairs alone
+    config.train.temporal_max_gap = 1  # consecutive frames: the untrained net matches 1-frame gaps best
     return config

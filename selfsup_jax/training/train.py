@@ -163,7 +163,10 @@ def _scalars(metrics: dict) -> dict:
     return {k: float(v) for k, v in sorted(metrics.items())}
 
 
-def write_curves(workdir: pathlib.Path, records: list[dict]) -> list[pathlib.Path]:
+_LOSS_UNITS = {"metric": "m^2", "stereo": "px^2 in (u, v, d)", "image": "px^2"}
+
+
+def write_curves(workdir: pathlib.Path, records: list[dict], loss_space: str = "metric") -> list[pathlib.Path]:
     """loss.png, val_inliers.png and val_pose_error.png from the metrics lines."""
     train = [r for r in records if r.get("split") == "train"]
     val = [r for r in records if r.get("split") == "val"]
@@ -174,7 +177,8 @@ def write_curves(workdir: pathlib.Path, records: list[dict]) -> list[pathlib.Pat
         window = max(1, len(loss) // 20)
         smooth = np.convolve(loss, np.ones(window) / window, mode="same") if window > 1 else loss
         image = plotting.line_plot({"loss": (steps, loss), f"moving mean ({window})": (steps, smooth)},
-                                   title="training loss (keypoint loss, m^2)", xlabel="step", ylabel="loss")
+                                   title=f"training keypoint loss ({_LOSS_UNITS.get(loss_space, '')})",
+                                   xlabel="step", ylabel="loss")
         paths.append(plotting.save_png(workdir / "loss.png", image))
     if val:
         steps = np.array([r["step"] for r in val], float)
@@ -299,7 +303,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
         manager.wait_until_finished()
     progress.close()
     records = log.read()
-    curves = write_curves(workdir, records)
+    curves = write_curves(workdir, records, settings.loss_space)
     final = {"step": int(state.step), "skipped_steps": int(state.skipped_steps),
              "best_step": manager.best_step(), "workdir": str(workdir),
              "curves": [str(p) for p in curves]}
