@@ -152,9 +152,13 @@ class Validator:
             translation = np.linalg.norm(T_err[:, :3, 3], axis=-1)
             cos = np.clip((np.trace(T_err[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
             rotation = np.degrees(np.arccos(cos))
+            ok = success.astype(bool)
             result.update({
                 "median_translation_error_m": float(np.median(translation)),
                 "median_rotation_error_deg": float(np.median(rotation)),
+                # Over the pairs RANSAC accepted (null when none was).
+                "success_median_translation_error_m": float(np.median(translation[ok])) if ok.any() else None,
+                "success_median_rotation_error_deg": float(np.median(rotation[ok])) if ok.any() else None,
             })
         return result
 
@@ -166,6 +170,17 @@ def _scalars(metrics: dict) -> dict:
 _LOSS_UNITS = {"metric": "m^2", "stereo": "px^2 in (u, v, d)", "image": "px^2"}
 
 
+def _running_mean(x: np.ndarray, window: int) -> np.ndarray:
+    """Mean of the last `window` finite values up to each point (NaN until one is seen)."""
+    out = np.full(len(x), np.nan)
+    for i in range(len(x)):
+        recent = x[max(0, i - window + 1):i + 1]
+        recent = recent[np.isfinite(recent)]
+        if recent.size:
+            out[i] = recent.mean()
+    return out
+
+
 def write_curves(workdir: pathlib.Path, records: list[dict], loss_space: str = "metric") -> list[pathlib.Path]:
     """loss.png, val_inliers.png and val_pose_error.png from the metrics lines."""
     train = [r for r in records if r.get("split") == "train"]
@@ -173,25 +188,29 @@ def write_curves(workdir: pathlib.Path, records: list[dict], loss_space: str = "
     paths = []
     if train:
         steps = np.array([r["step"] for r in train], float)
-        loss = np.array([r["loss"] for r in train], float)
-        window = max(1, len(loss) // 20)
-        smooth = np.convolve(loss, np.ones(window) / window, mode="same") if window > 1 else loss
-        image = plotting.line_plot({"loss": (steps, loss), f"moving mean ({window})": (steps, smooth)},
-                                   title=f"training keypoint loss ({_LOSS_UNITS.get(loss_space, '')})",
-                                   xlabel="step", ylabel="loss")
+        # A step where no pair reached min_inliers has loss 0 by construction; it is left out.
+        loss = np.array([r["loss"] if r.get("pairs_in_loss", 1) > 0 else np.nan for r in train], float)
+        window = max(1, len(loss) // 10)
+        image = plotting.line_plot(
+            {"loss": (steps, loss), f"running mean ({window} logs)": (steps, _running_mean(loss, window))},
+            title=f"training keypoint loss ({_LOSS_UNITS.get(loss_space, '')}), steps with pairs in the loss",
+            xlabel="step", ylabel="loss")
         paths.append(plotting.save_png(workdir / "loss.png", image))
     if val:
         steps = np.array([r["step"] for r in val], float)
-        image = plotting.line_plot(
-            {"median inliers": (steps, np.array([r["median_inliers"] for r in val], float)),
-             "mean inliers": (steps, np.array([r["mean_inliers"] for r in val], float))},
-            title="validation RANSAC inliers", xlabel="step", ylabel="inliers", markers=True)
+        series = {"val median inliers": (steps, np.array([r["median_inliers"] for r in val], float)),
+                  "val mean inliers": (steps, np.array([r["mean_inliers"] for r in val], float))}
+        if train:
+            inliers = np.array([r["num_inliers"] for r in train], float)
+            series[f"train inliers (running mean, {window} logs)"] = (
+                np.array([r["step"] for r in train], float), _running_mean(inliers, window))
+        image = plotting.line_plot(series, title="RANSAC inliers per pair", xlabel="step", ylabel="inliers")
         paths.append(plotting.save_png(workdir / "val_inliers.png", image))
         if "median_translation_error_m" in val[0]:
             image = plotting.line_plot(
                 {"translation (m)": (steps, np.array([r["median_translation_error_m"] for r in val], float)),
                  "rotation (deg)": (steps, np.array([r["median_rotation_error_deg"] for r in val], float))},
-                title="validation median pose error", xlabel="step", ylabel="error", markers=True)
+                title="validation median pose error (all pairs)", xlabel="step", ylabel="error", markers=True)
             paths.append(plotting.save_png(workdir / "val_pose_error.png", image))
     return paths
 
