@@ -21,6 +21,15 @@ def get_config(arg=None):
     config.model.image_width = 256  # synthetic camera columns
     config.model.match_chunk_size = 2048  # target points per scan step
     config.model.match_stride = 2  # 64x128 target grid: a quarter of the matching cost
+    # 8x8 cells: 512 keypoints at 128x256, near the paper's 768 at 384x512 (16x16 cells would leave 128).
+    # Untrained, on neighbouring frames: 95 RANSAC inliers per pair instead of 24; on stage-1 pairs 11
+    # instead of 2.5 (tau 0.002; BUILD_NOTES, "Stage 2").
+    config.model.cell_size = 8
+    # The paper's tau = 0.01 suits spread-out ZNCC values of ImageNet features; the ZNCC of a randomly
+    # initialised network varies little over the image, and tau = 0.01 gives a soft assignment 25 px
+    # (median) from the true match on neighbouring frames, too far for any RANSAC inlier. tau = 0.002 halves
+    # that and lets the EM loop start.
+    config.model.matching_temperature = 0.002
 
     config.train.lr = 1e-4  # from scratch (no ImageNet weights): 1e-3 and 3e-4 collapsed the matching
     config.train.grad_clip_norm = 1.0  # soft-assignment gradients spike (tau = 0.01); clipping keeps Adam steady

@@ -44,7 +44,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         # Every second repeat frame keeps the whole job within about 45 minutes on 2 cores
         # (--config.evaluate.frame_stride=1 evaluates all of them).
         c.evaluate.frame_stride = 2
-        # Also the classical methods at the learned keypoint budget (one per 16x16 cell: 128 at 128x256).
-        cells = (c.world.camera.height // 16) * (c.world.camera.width // 16)
+        # Also the classical methods at the learned keypoint budget (one per cell: 512 at 128x256, 8x8 cells).
+        cell = c.train.model.cell_size
+        cells = (c.world.camera.height // cell) * (c.world.camera.width // cell)
         c.evaluate.methods = ("learned", "orb", "sift", "akaze", f"orb:{cells}", f"sift:{cells}")
     return c
