@@ -57,9 +57,13 @@ def pair_keys(key: jax.Array, batch_size: int) -> jax.Array:
     return jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(batch_size))
 
 
-def _forward(model: nn.Module, params: Any, batch: Batch, keys: jax.Array,
-             settings: losses.LossSettings):
-    """Network on both images, then per-pair correspondences and E-step."""
+def forward(model: nn.Module, params: Any, batch: Batch, keys: jax.Array,
+            settings: losses.LossSettings):
+    """Network on both images, then per-pair correspondences and E-step (no loss, no update).
+
+    Returns:
+      (corr, estimate): `losses.Correspondences` and `geometry.PoseEstimate` with a leading (B,) axis.
+    """
     b = batch.size
     # Source and target of a pair stay next to each other, so a batch shard holds whole pairs.
     images = jnp.stack([batch.source_image, batch.target_image], axis=1)
@@ -83,7 +87,7 @@ def _forward(model: nn.Module, params: Any, batch: Batch, keys: jax.Array,
 
 def _loss_fn(params, model, batch: Batch, key, settings: losses.LossSettings):
     keys = pair_keys(key, batch.size)
-    corr, estimate = _forward(model, params, batch, keys, settings)
+    corr, estimate = forward(model, params, batch, keys, settings)
     T_gt = batch.T_ts_gt
     if settings.loss == "supervised" and T_gt is None:
         raise ValueError("train.loss='supervised' needs a batch with T_ts_gt (ground-truth poses)")
@@ -145,7 +149,7 @@ def eval_step(params: Any, batch: Batch, key: jax.Array, *, model: nn.Module,
       dict of per-pair arrays: T_ts (B, 4, 4), num_inliers (B,) int32, num_valid (B,) int32,
       success (B,) bool.
     """
-    corr, estimate = _forward(model, params, batch, pair_keys(key, batch.size), settings)
+    corr, estimate = forward(model, params, batch, pair_keys(key, batch.size), settings)
     return {
         "T_ts": estimate.T_ts,
         "num_inliers": estimate.num_inliers,
