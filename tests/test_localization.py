@@ -208,3 +208,70 @@ def test_classical_matches_follow_a_known_shift(method):
     assert correct.mean() > 0.9
     # Mutual: no map keypoint is used twice.
     assert len(set(matches[ok].tolist())) == ok.sum()
+
+
+def _noisy_stereo_correspondences(seed, sigma_px=0.2, n=60):
+    """Live / map 3-D points of a known motion, triangulated from pixels and disparities with noise."""
+    rng = np.random.default_rng(seed)
+    T_map_live = _rot([0.0, 1.0, 0.1], 0.03)
+    T_map_live[:3, 3] = [0.4, 0.0, -1.0]
+    depth = rng.uniform(2.0, 20.0, n)  # disparity 12 px down to 1.2 px
+    uv = rng.uniform([5, 5], [123, 91], (n, 2))
+    p_live = np.stack([(uv[:, 0] - CALIB.cu) * depth / CALIB.fu, (uv[:, 1] - CALIB.cv) * depth / CALIB.fv,
+                       depth], 1)
+    p_map = p_live @ T_map_live[:3, :3].T + T_map_live[:3, 3]
+
+    def triangulate(p):
+        u = CALIB.fu * p[:, 0] / p[:, 2] + CALIB.cu + rng.normal(0, sigma_px, len(p))
+        v = CALIB.fv * p[:, 1] / p[:, 2] + CALIB.cv + rng.normal(0, sigma_px, len(p))
+        d = CALIB.fu * CALIB.baseline / p[:, 2] + rng.normal(0, sigma_px, len(p))
+        z = CALIB.fu * CALIB.baseline / np.maximum(d, 0.05)
+        return np.stack([(u - CALIB.cu) * z / CALIB.fu, (v - CALIB.cv) * z / CALIB.fv, z], 1)
+
+    return triangulate(p_live), triangulate(p_map), T_map_live
+
+
+def _np_weighted_kabsch(src, dst, w):
+    """T with dst ≈ R src + t minimising Σ w |R src + t − dst|² (closed form, SVD of the weighted covariance)."""
+    w = w / w.sum()
+    cs, cd = w @ src, w @ dst
+    H = ((src - cs) * w[:, None]).T @ (dst - cd)
+    U, _, Vt = np.linalg.svd(H)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    R = Vt.T @ D @ U.T
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, cd - R @ cs
+    return T
+
+
+def test_depth_weighting_refit_is_the_inverse_depth_weighted_kabsch():
+    from selfsup_jax.localization.localize import pose_from_matches
+
+    p_live, p_map, _ = _noisy_stereo_correspondences(0)
+    n = len(p_live)
+    settings = LocalizationSettings(threshold_space="metric", threshold=1e3, num_hypotheses=16, chunk_size=16,
+                                    min_inliers=3, depth_weighting=True)
+    est = pose_from_matches(jnp.asarray(p_live, jnp.float32), jnp.ones(n, bool), jnp.asarray(p_map, jnp.float32),
+                            jnp.ones(n, bool), jnp.arange(n), jnp.ones(n), CAMERA, jax.random.key(0), settings)
+    assert bool(est.success) and int(est.num_inliers) == n
+    expected = _np_weighted_kabsch(p_live, p_map, 1.0 / (p_live[:, 2] * p_map[:, 2]))
+    np.testing.assert_allclose(np.asarray(est.T_ts), expected, atol=2e-4)
+
+
+def test_depth_weighting_reduces_pose_error_with_stereo_noise():
+    from selfsup_jax.localization.localize import pose_from_matches
+
+    errors = {True: [], False: []}
+    for seed in range(12):
+        p_live, p_map, T_true = _noisy_stereo_correspondences(seed)
+        n = len(p_live)
+        for weighting in (True, False):
+            settings = LocalizationSettings(threshold_space="stereo", threshold=3.0, num_hypotheses=64,
+                                            chunk_size=32, min_inliers=6, depth_weighting=weighting)
+            est = pose_from_matches(jnp.asarray(p_live, jnp.float32), jnp.ones(n, bool),
+                                    jnp.asarray(p_map, jnp.float32), jnp.ones(n, bool), jnp.arange(n),
+                                    jnp.ones(n), CAMERA, jax.random.key(seed), settings)
+            E = np.linalg.inv(T_true) @ np.asarray(est.T_ts, np.float64)
+            errors[weighting].append(np.linalg.norm(E[:3, 3]))
+    # Far points carry metres of depth noise; weighting by 1 / (z z') keeps them from dominating.
+    assert np.median(errors[True]) < 0.5 * np.median(errors[False]), errors

@@ -40,6 +40,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.localization.refit = True
     c.localization.min_depth = 0.1
     c.localization.max_depth = 400.0
+    c.localization.depth_weighting = True  # weights ÷ (z_live z_map): far points no longer dominate the refit
 
     c.classical = ml_collections.ConfigDict()
     c.classical.max_keypoints = 500       # per frame, strongest first (OpenCV's ORB default)

@@ -4,7 +4,8 @@ The pipeline shared by the learned features and the classical baselines:
   1. 3-D points of the keypoints of both frames from their disparity maps (`keypoint_points`:
      bilinear sample of the disparity, then the inverse stereo model g⁻¹);
   2. matches live → map (learned: mutual nearest neighbours on ZNCC; classical: OpenCV matching);
-  3. RANSAC over the matched 3-D points and a weighted-SVD refit (`geometry.ransac_pose`).
+  3. RANSAC over the matched 3-D points and a weighted-SVD refit (`geometry.ransac_pose`), each
+     correspondence's weight divided by the product of its two depths (`depth_weighting`).
 
 The estimated transform is `T_map_live` (`T_ts` with source = live, target = map): it maps points in
 the live camera frame into the map keyframe's camera frame, so `PoseEstimate.T_ts` is the pose of the
@@ -34,6 +35,12 @@ class LocalizationSettings:
     num_hypotheses, chunk_size, threshold, threshold_space, min_inliers, refit: `ransac_pose` options
       (threshold in pixels for 'stereo', metres for 'metric'; None = the geometry default).
     min_depth, max_depth: valid depth range of a keypoint's 3-D point, metres.
+    depth_weighting: divide each correspondence's weight by z_live · z_map (metres²) before RANSAC
+      and the refit. A stereo point's error grows with depth (z² along the ray for a fixed disparity
+      error), and the SVD refit measures residuals in metres, so with equal weights a few far points
+      dominate it: on the default world this weighting cuts SIFT's lateral RMSE from 0.12 m to 0.015 m
+      and the learned features' from 0.80 m to 0.35 m (BUILD_NOTES). Like the VO's disparity²-weighted
+      refit.
     """
 
     match_threshold: float = 0.0
@@ -45,6 +52,7 @@ class LocalizationSettings:
     refit: bool = True
     min_depth: float = 0.1
     max_depth: float = 400.0
+    depth_weighting: bool = True
 
     @classmethod
     def from_config(cls, config: Any) -> "LocalizationSettings":
@@ -104,7 +112,8 @@ def pose_from_matches(
       live_points: (N, 3), live_valid: (N,) bool — live keypoints' points (`keypoint_points`).
       map_points: (M, 3), map_valid: (M,) bool — map keypoints' points.
       matches: (N,) int, index of each live keypoint's map match, −1 for none.
-      weights: (N,) non-negative correspondence weights (RANSAC tie-break and refit).
+      weights: (N,) non-negative correspondence weights (RANSAC tie-break and refit); divided by
+        z_live · z_map when `settings.depth_weighting`.
       calibration: stereo intrinsics (for the 'stereo' threshold space).
       key: PRNG key.
     Returns:
@@ -114,6 +123,9 @@ def pose_from_matches(
     matched = matches >= 0
     safe = jnp.where(matched, matches, 0)
     valid = matched & live_valid & map_valid[safe]
+    if settings.depth_weighting:
+        depth = lambda p: jnp.maximum(p[:, 2], settings.min_depth)
+        weights = weights / (depth(live_points) * depth(map_points[safe]))
     return ransac_pose(
         live_points,
         map_points[safe],
