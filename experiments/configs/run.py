@@ -44,8 +44,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         # Every second repeat frame keeps the whole job within about 45 minutes on 2 cores
         # (--config.evaluate.frame_stride=1 evaluates all of them).
         c.evaluate.frame_stride = 2
-        # Also the classical methods at the learned keypoint budget (one per cell: 512 at 128x256, 8x8 cells).
+        # The classical methods at the learned keypoint budget too, when that budget is the smaller one
+        # (one keypoint per cell: 512 at 128x256 with 8x8 cells, above the classical 500, so not by default).
         cell = c.train.model.cell_size
         cells = (c.world.camera.height // cell) * (c.world.camera.width // cell)
-        c.evaluate.methods = ("learned", "orb", "sift", "akaze", f"orb:{cells}", f"sift:{cells}")
+        c.evaluate.methods = ("learned", "orb", "sift", "akaze")
+        if cells < c.evaluate.classical.max_keypoints:
+            c.evaluate.methods += (f"orb:{cells}", f"sift:{cells}")
     return c
