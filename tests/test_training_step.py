@@ -212,3 +212,28 @@ def test_ablation_switches_route_the_gradient_to_the_weights():
         g = grad_of(**switches)
         assert np.all(np.isfinite(g)) and float(jnp.abs(g[4:]).max()) > 0, switches
         assert float(jnp.abs(g[:4]).max()) == 0.0  # outliers are not in the loss nor in the refit
+
+
+@pytest.mark.parametrize("depth_weighting", [False, True])
+def test_e_step_refit_uses_the_configured_weights(depth_weighting):
+    """With every point an inlier, T̂_ts is Horn's closed form with w (paper) or w / (z_s z_t)."""
+    from test_geometry_kabsch import _horn
+
+    rng = np.random.default_rng(5)
+    n = 40
+    p_src = np.stack([rng.uniform(-5, 5, n), rng.uniform(-1, 1, n), rng.uniform(2, 30, n)], 1)
+    angle = 0.05
+    C = np.array([[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]])
+    p_trg = p_src @ C.T + [0.3, 0.0, -1.0] + rng.normal(0, 0.05, (n, 3)) * p_src[:, 2:] / 10
+    w = rng.uniform(0.2, 1.0, n)
+    corr = losses.Correspondences(
+        uv_src=jnp.zeros((n, 2)), uv_trg=jnp.zeros((n, 2)), p_src=jnp.asarray(p_src, jnp.float32),
+        p_trg=jnp.asarray(p_trg, jnp.float32), weights=jnp.asarray(w, jnp.float32), valid=jnp.ones(n, bool))
+    settings = losses.LossSettings(ransac_threshold=1e3, ransac_threshold_space="metric", min_inliers=3,
+                                   ransac_hypotheses=16, ransac_chunk_size=16, depth_weighting=depth_weighting)
+    camera = geometry.StereoCamera(fu=100.0, fv=100.0, cu=64.0, cv=48.0, baseline=0.24)
+    estimate = losses.e_step(corr, jax.random.key(0), camera, settings)
+    assert bool(estimate.success) and int(estimate.num_inliers) == n
+    plain, weighted = _horn(p_src, p_trg, w), _horn(p_src, p_trg, w / (p_src[:, 2] * p_trg[:, 2]))
+    assert np.abs(plain - weighted).max() > 1e-2  # the two weightings give different poses here
+    np.testing.assert_allclose(np.asarray(estimate.T_ts), weighted if depth_weighting else plain, atol=2e-4)

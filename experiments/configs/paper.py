@@ -47,6 +47,7 @@ def get_config(arg=None):
     config.train.loss = "selfsup"  # 'selfsup' (EM keypoint loss) or 'supervised' (ground-truth pose, ablation)
     config.train.svd_gradient = False  # ablation: differentiate through the weighted-SVD refit of T_ts
     config.train.weighted_loss = False  # ablation: weight the keypoint loss by the normalised w_i
+    config.train.depth_weighting = False  # E-step weights ÷ (z_src z_trg), like localization (not the paper)
     config.train.loss_space = "metric"  # keypoint-loss error: 'metric' (3-D m, paper), 'stereo' (u,v,d px), 'image' (u,v px)
     config.train.loss_cap = 1.0  # squared errors capped at loss_cap^2 (units of loss_space; 0 = no cap)
     config.train.ransac_hypotheses = 256  # minimal 3-point sets per pair in the E-step

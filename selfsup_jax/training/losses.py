@@ -53,6 +53,8 @@ class LossSettings:
       loss: 'selfsup' (EM keypoint loss, no ground truth) or 'supervised' (ground-truth pose).
       svd_gradient: let the gradient flow through the weighted-SVD refit of T̂_ts.
       weighted_loss: weight each inlier's squared error by its normalised weight w.
+      depth_weighting: divide the E-step's RANSAC and refit weights by z_src · z_trg (metres²), as the
+        localization pipeline does, so far stereo points do not dominate T̂_ts (off = the paper).
       loss_space: where the keypoint loss measures the error: 'metric' (3-D, metres, the paper),
         'stereo' ((u, v, d) pixels) or 'image' ((u, v) pixels).
       loss_cap: squared errors are capped at loss_cap² (units of loss_space; 0 = no cap).
@@ -77,6 +79,7 @@ class LossSettings:
     loss: str = "selfsup"
     svd_gradient: bool = False
     weighted_loss: bool = False
+    depth_weighting: bool = False
     loss_space: str = "metric"
     loss_cap: float = 1.0
     supervised_inlier_threshold: float = 1.0
@@ -193,8 +196,12 @@ def e_step(corr: Correspondences, key: jax.Array, camera: geometry.StereoCamera,
     The hypothesis search never carries gradients; the refit does, and `ransac_pose` returns it with
     its gradient intact, so the caller decides whether T̂_ts is held fixed (EM) or differentiated.
     """
+    weights = corr.weights
+    if settings.depth_weighting:
+        depth = lambda p: jnp.maximum(p[:, 2], settings.min_depth)
+        weights = weights / (depth(corr.p_src) * depth(corr.p_trg))
     return geometry.ransac_pose(
-        corr.p_src, corr.p_trg, corr.weights, corr.valid, key,
+        corr.p_src, corr.p_trg, weights, corr.valid, key,
         num_hypotheses=settings.ransac_hypotheses, chunk_size=settings.ransac_chunk_size,
         threshold=settings.ransac_threshold, threshold_space=settings.ransac_threshold_space,
         calib=camera, min_inliers=settings.min_inliers, refit=True,
@@ -311,6 +318,7 @@ def settings_from_config(config: Any) -> LossSettings:
         loss=str(train.loss),
         svd_gradient=bool(train.svd_gradient),
         weighted_loss=bool(train.weighted_loss),
+        depth_weighting=bool(train.get("depth_weighting", False)),
         loss_space=str(train.loss_space),
         loss_cap=float(train.loss_cap),
         supervised_inlier_threshold=float(train.supervised_inlier_threshold),
