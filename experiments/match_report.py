@@ -25,7 +25,7 @@ from ml_collections import config_flags
 from selfsup_jax import geometry
 from selfsup_jax.data import load_dataset
 from selfsup_jax.data.disparity import DisparityCache
-from selfsup_jax.data.pairs import VAL_FILE, read_pairs
+from selfsup_jax.data.pairs import TRAIN_FILE, VAL_FILE, read_pairs
 from selfsup_jax.training import checkpoints, losses
 from selfsup_jax.training import data as data_lib
 from selfsup_jax.training import step as step_lib
@@ -36,11 +36,12 @@ _DATA = flags.DEFINE_string("data", None, "Dataset folder with ground truth.", r
 _PAIRS = flags.DEFINE_string("pairs", None, "Stage-1 output folder (pairs_val.csv).", required=True)
 _WORKDIR = flags.DEFINE_string("workdir", "", "Training workdir whose best checkpoint is used ('' = untrained).")
 _NUM_PAIRS = flags.DEFINE_integer("num_pairs", 16, "Pairs per set.")
+_BETWEEN = flags.DEFINE_list("between", [], "Experiences: add a set of training pairs joining them to others.")
 _JSON = flags.DEFINE_string("json", "", "Also write the figures to this JSON file.")
 
 
 def _pair_figures(fwd, params, loader, dataset, rows) -> dict:
-    errors, inliers, success = [], [], []
+    errors, inliers, success, pose_error = [], [], [], []
     for start in range(0, len(rows), 2):
         chunk = rows[start:start + 2]
         batch = loader.load_rows(chunk)
@@ -54,10 +55,13 @@ def _pair_figures(fwd, params, loader, dataset, rows) -> dict:
             errors.append(error[corr.valid[b]])
             inliers.append(int(estimate.num_inliers[b]))
             success.append(bool(estimate.success[b]))
-    e = np.concatenate(errors)
+            T_err = np.linalg.inv(T_gt[b]) @ np.asarray(estimate.T_ts[b], np.float64)
+            pose_error.append(np.linalg.norm(T_err[:3, 3]) if success[-1] else np.inf)
+    e, pose_error = np.concatenate(errors), np.array(pose_error)
     return {"pairs": len(rows), "median_error_px": float(np.median(e)), "within_2px": float(np.mean(e < 2)),
             "within_5px": float(np.mean(e < 5)), "median_inliers": float(np.median(inliers)),
-            "success_rate": float(np.mean(success))}
+            "success_rate": float(np.mean(success)),
+            "pose_within_0.5m": float(np.mean(pose_error < 0.5)), "pose_within_2m": float(np.mean(pose_error < 2.0))}
 
 
 def main(argv):
@@ -84,14 +88,28 @@ def main(argv):
         "neighbouring_frames": data_lib.temporal_rows(np.random.default_rng(0), dataset, n, 1),
         "stage1_validation": data_lib.manifest_rows(val_pairs, range(min(n, len(val_pairs)))),
     }
+    if _BETWEEN.value:
+        train_pairs = read_pairs(pathlib.Path(_PAIRS.value) / TRAIN_FILE)
+        chosen = set(_BETWEEN.value)
+        unknown = chosen - {e.name for e in dataset}
+        if unknown:
+            raise ValueError(f"--between: no experience named {sorted(unknown)} in {_DATA.value}")
+        joins = [i for i in range(len(train_pairs))
+                 if (train_pairs.source_experience[i] in chosen) != (train_pairs.target_experience[i] in chosen)]
+        picked = np.random.default_rng(0).choice(joins, min(n, len(joins)), replace=False) if joins else []
+        sets["train_pairs_between"] = data_lib.manifest_rows(train_pairs, sorted(int(i) for i in picked))
     report = {"network": _WORKDIR.value or "untrained", "matching_temperature": settings.match_temperature,
               "cell_size": settings.cell_size}
     for name, rows in sets.items():
+        if not rows:
+            print(f"{name}: no pairs", flush=True)
+            continue
         report[name] = _pair_figures(fwd, state.params, loader, dataset, rows)
         r = report[name]
         print(f"{name}: soft-assignment error median {r['median_error_px']:.1f} px, within 2 px "
               f"{r['within_2px']:.0%}, within 5 px {r['within_5px']:.0%}; RANSAC inliers median "
-              f"{r['median_inliers']:.1f}, success {r['success_rate']:.0%} ({r['pairs']} pairs)", flush=True)
+              f"{r['median_inliers']:.1f}, success {r['success_rate']:.0%}; pose within 0.5 m {r['pose_within_0.5m']:.0%}, "
+              f"within 2 m {r['pose_within_2m']:.0%} ({r['pairs']} pairs)", flush=True)
     if _JSON.value:
         pathlib.Path(_JSON.value).write_text(json.dumps(report, indent=1))
 
