@@ -13,8 +13,6 @@ from __future__ import annotations
 import json
 import os
 import pathlib
-import shutil
-import tempfile
 
 import cv2
 import numpy as np
@@ -23,6 +21,7 @@ from absl import app, flags
 from selfsup_jax import plotting
 from selfsup_jax.data import load_dataset
 from selfsup_jax.data.disparity import compute_disparity
+from selfsup_jax.data.folder import staged_folder
 from selfsup_jax.progress import track
 from selfsup_jax.world import exact_disparity, render_depth, world_from_metadata
 from selfsup_jax.world import report as wr
@@ -176,17 +175,11 @@ def _markdown(r: dict) -> str:
 def main(argv):
     del argv
     out = pathlib.Path(_OUT.value)
-    if out.exists() and not _OVERWRITE.value:
-        raise FileExistsError(f"{out}: already exists (pass --overwrite to replace it)")
-    out.parent.mkdir(parents=True, exist_ok=True)
     # Built in a temporary folder, renamed into place when complete.
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.parent))
-    report = build_report(_DATA.value, tmp)
-    (tmp / "report.json").write_text(json.dumps(report, indent=1))
-    _write_text(tmp / "report.md", _markdown(report))
-    if out.exists():
-        shutil.rmtree(out)
-    os.replace(tmp, out)
+    with staged_folder(out, _OVERWRITE.value) as tmp:
+        report = build_report(_DATA.value, tmp)
+        (tmp / "report.json").write_text(json.dumps(report, indent=1))
+        _write_text(tmp / "report.md", _markdown(report))
     orb, dsp, ph = report["orb_inliers"], report["disparity"], report["photometric"]
     print(f"SGBM vs exact (daylight): median |error| {dsp['day_median_abs_error_px']:.3f} px, "
           f"coverage {dsp['day_coverage']:.2f}")

@@ -144,6 +144,50 @@ def read_folder(root: str | pathlib.Path) -> Dataset:
                    metadata=index.get("metadata", {}))
 
 
+def refuse_existing(out_dir: pathlib.Path, overwrite: bool,
+                    hint: str = "pass --overwrite to replace it") -> None:
+    """FileExistsError naming `out_dir` when it exists and `overwrite` is off."""
+    if out_dir.exists() and not overwrite:
+        raise FileExistsError(f"{out_dir}: already exists ({hint})")
+
+
+@contextlib.contextmanager
+def staged_folder(out_dir: str | pathlib.Path, overwrite: bool = False,
+                  hint: str = "pass --overwrite to replace it") -> Iterator[pathlib.Path]:
+    """A temporary sibling folder that replaces `out_dir` only when the block completes.
+
+    Refuses an existing `out_dir` unless `overwrite` (checked on entry and again before the swap, since
+    another writer may have created it meanwhile). On success the folder is renamed into place; an old
+    `out_dir` is moved aside first and restored if the rename fails. On error, or always afterwards,
+    the temporary folder is removed: no half-written output is ever left at `out_dir`.
+
+        with staged_folder(out, overwrite) as tmp:
+            (tmp / "report.json").write_text(...)
+    """
+    out_dir = pathlib.Path(out_dir)
+    refuse_existing(out_dir, overwrite, hint)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    try:
+        yield tmp
+        refuse_existing(out_dir, overwrite, hint)
+        if out_dir.exists():
+            old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(out_dir, old)
+            try:
+                os.replace(tmp, out_dir)
+            except OSError:
+                os.replace(old, out_dir)
+                raise
+            shutil.rmtree(old)
+        else:
+            os.replace(tmp, out_dir)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+
+
 def _atomic_write_text(path: pathlib.Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     tmp.write_text(text)
@@ -232,15 +276,11 @@ class DatasetWriter:
         self.overwrite = overwrite
         self._entries: list[dict[str, Any]] = []
         self._tmp: pathlib.Path | None = None
-
-    def _refuse_existing(self) -> None:
-        if self.root.exists() and not self.overwrite:
-            raise FileExistsError(f"{self.root}: already exists (pass overwrite=True to replace it)")
+        self._stage = contextlib.ExitStack()
 
     def __enter__(self) -> "DatasetWriter":
-        self._refuse_existing()
-        self.root.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{self.root.name}.", dir=self.root.parent))
+        self._tmp = self._stage.enter_context(
+            staged_folder(self.root, self.overwrite, hint="pass overwrite=True to replace it"))
         return self
 
     @contextlib.contextmanager
@@ -257,33 +297,18 @@ class DatasetWriter:
         writer._close()
         self._entries.append({"name": name, "path": name, "metadata": dict(metadata or {})})
 
-    def __exit__(self, exc_type, exc, tb) -> None:
+    def __exit__(self, exc_type, exc, tb) -> bool | None:
         assert self._tmp is not None
-        try:
-            if exc_type is None:
-                if not self._entries:
-                    raise DataError(f"dataset '{self.name}': no experiences were written")
-                # Another writer may have created the root while this one was busy.
-                self._refuse_existing()
-                index = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "name": self.name,
-                         "metadata": self.metadata, "experiences": self._entries}
-                _atomic_write_text(self._tmp / "dataset.json", json.dumps(index, indent=1))
-                if self.root.exists():
-                    old = self.root.with_name(f".{self.root.name}.old")
-                    shutil.rmtree(old, ignore_errors=True)
-                    os.replace(self.root, old)
-                    try:
-                        os.replace(self._tmp, self.root)
-                    except OSError:
-                        os.replace(old, self.root)
-                        raise
-                    shutil.rmtree(old)
-                else:
-                    os.replace(self._tmp, self.root)
-        finally:
-            if self._tmp.exists():
-                shutil.rmtree(self._tmp)
-            self._tmp = None
+        tmp, self._tmp = self._tmp, None
+        if exc_type is not None:  # the staged folder is removed, nothing is moved into place
+            return self._stage.__exit__(exc_type, exc, tb)
+        with self._stage:  # moves the folder into place unless the index cannot be written
+            if not self._entries:
+                raise DataError(f"dataset '{self.name}': no experiences were written")
+            index = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "name": self.name,
+                     "metadata": self.metadata, "experiences": self._entries}
+            _atomic_write_text(tmp / "dataset.json", json.dumps(index, indent=1))
+        return None
 
 
 def write_dataset(dataset: Dataset, root: str | pathlib.Path, overwrite: bool = False,

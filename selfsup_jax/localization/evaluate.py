@@ -34,10 +34,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
-import os
 import pathlib
-import shutil
-import tempfile
 import time
 from collections.abc import Sequence
 from typing import Any
@@ -49,6 +46,7 @@ import numpy as np
 from selfsup_jax import plotting
 from selfsup_jax.data.disparity import DisparityCache, default_cache_dir
 from selfsup_jax.data.experience import Dataset, Experience
+from selfsup_jax.data.folder import staged_folder
 from selfsup_jax.data.loading import load_dataset
 from selfsup_jax.data.pairs import read_pairs
 from selfsup_jax.data.transforms import invert
@@ -721,26 +719,12 @@ def write_outputs(out_dir: str | pathlib.Path, report: dict, frames: dict[str, n
                   min_inliers: int, plots: bool = True, overwrite: bool = False) -> pathlib.Path:
     """Writes report.md, report.json, frames.npz and the plots atomically into out_dir."""
     out_dir = pathlib.Path(out_dir)
-    if out_dir.exists() and not overwrite:
-        raise FileExistsError(f"{out_dir}: already exists (pass overwrite=True / --overwrite to replace it)")
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
+    with staged_folder(out_dir, overwrite, hint="pass overwrite=True / --overwrite to replace it") as tmp:
         (tmp / REPORT_JSON).write_text(json.dumps(report, indent=2) + "\n")
         (tmp / REPORT_MD).write_text(format_report(report))
         np.savez_compressed(tmp / FRAMES_NPZ, **frames)
         if plots:
             _plots(tmp, frames, report, min_inliers)
-        if out_dir.exists():
-            old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
-            os.replace(out_dir, old)
-            os.replace(tmp, out_dir)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, out_dir)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
     return out_dir
 
 

@@ -25,10 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import pathlib
-import shutil
-import tempfile
 import time
 from typing import Any
 
@@ -38,6 +35,7 @@ import numpy as np
 from selfsup_jax import plotting
 from selfsup_jax.data.disparity import DisparityCache, default_cache_dir
 from selfsup_jax.data.experience import DataError, Dataset
+from selfsup_jax.data.folder import refuse_existing, staged_folder
 from selfsup_jax.data.loading import load_dataset
 from selfsup_jax.data.pairs import TRAIN_FILE, VAL_FILE, Pairs, write_pairs
 from selfsup_jax.odometry.evaluation import odometry_drift
@@ -350,16 +348,11 @@ def _plots(out: pathlib.Path, result: Stage1Result, evaluation: dict[str, Any] |
             title="true distance of sampled training pairs (clipped at 10 m)", xlabel="metres", vline=3.0))
 
 
-def _check_out_dir(out_dir: pathlib.Path, overwrite: bool) -> None:
-    if out_dir.exists() and not overwrite:
-        raise FileExistsError(f"{out_dir}: already exists (pass --overwrite to replace it)")
-
-
 def build_pairs(config: ml_collections.ConfigDict, data_dir: str | pathlib.Path, out_dir: str | pathlib.Path,
                 overwrite: bool = False) -> dict[str, Any]:
     """Runs stage 1 on a dataset and writes its outputs to out_dir; returns the report dict."""
     data_dir, out_dir = pathlib.Path(data_dir), pathlib.Path(out_dir)
-    _check_out_dir(out_dir, overwrite)
+    refuse_existing(out_dir, overwrite)  # before the long computation, not only at the end
     dataset = load_dataset(data_dir)
     result = match_experiences(dataset, config, config.cache_dir or None)
 
@@ -393,9 +386,7 @@ def build_pairs(config: ml_collections.ConfigDict, data_dir: str | pathlib.Path,
         "timings_s": result.timings,
     }
 
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
+    with staged_folder(out_dir, overwrite) as tmp:
         write_pairs(tmp / TRAIN_FILE, result.train)
         write_pairs(tmp / VAL_FILE, result.val)
         _write_correspondences(tmp / CORRESPONDENCES_FILE, result)
@@ -403,15 +394,4 @@ def build_pairs(config: ml_collections.ConfigDict, data_dir: str | pathlib.Path,
             _plots(tmp, result, evaluation, darkest, darkest_seqslam)
         report = _json_ready(report)
         (tmp / REPORT_FILE).write_text(json.dumps(report, indent=2) + "\n")
-        _check_out_dir(out_dir, overwrite)
-        if out_dir.exists():
-            old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
-            os.replace(out_dir, old)
-            os.replace(tmp, out_dir)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, out_dir)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
     return report
