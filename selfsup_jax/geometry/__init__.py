@@ -21,11 +21,17 @@ from selfsup_jax.geometry.se3 import (
     rotation_angle,
     transform_points,
 )
-from selfsup_jax.geometry.stereo import StereoCamera, points_to_stereo, stereo_to_points
+from selfsup_jax.geometry.stereo import (
+    StereoCamera,
+    inverse_depth_weights,
+    points_to_stereo,
+    stereo_to_points,
+)
 
 __all__ = [
     "DEFAULT_THRESHOLDS", "MIN_TOTAL_WEIGHT", "PoseEstimate", "StereoCamera", "compose", "exp",
-    "from_rotation_translation", "hat", "inverse", "kabsch_three_points", "log", "path_errors",
+    "from_rotation_translation", "hat", "inverse", "inverse_depth_weights",
+    "kabsch_three_points", "log", "path_errors",
     "points_to_stereo", "polar_rotation", "ransac_pose", "rotation_angle", "stereo_to_points",
     "transform_points", "weighted_kabsch",
 ]

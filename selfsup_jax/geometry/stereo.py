@@ -100,3 +100,14 @@ def _back_project(uvd, fu, fv, cu, cv, b, min_depth, max_depth):
     depth = points[..., 2]
     valid = positive & (depth >= min_depth) & (depth <= max_depth)
     return jnp.where(valid[..., None], points, jnp.zeros_like(points)), valid
+
+
+def inverse_depth_weights(points_a: jax.Array, points_b: jax.Array, min_depth: float) -> jax.Array:
+    """(N,) 1 / (z_a · z_b) of corresponding camera-frame points, depths floored at `min_depth`.
+
+    A stereo point's error grows with its depth, so a metric-space fit (weighted SVD) that gives every
+    correspondence the same weight is set by its farthest points; multiplying the weights by this
+    (like weighting by disparity²) evens that out.
+    """
+    depth = lambda p: jnp.maximum(p[..., 2], min_depth)
+    return 1.0 / (depth(points_a) * depth(points_b))

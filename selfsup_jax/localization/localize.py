@@ -23,7 +23,8 @@ import jax
 import jax.numpy as jnp
 
 from selfsup_jax.features import matching, sampling
-from selfsup_jax.geometry import PoseEstimate, StereoCamera, ransac_pose, stereo_to_points
+from selfsup_jax.geometry import (PoseEstimate, StereoCamera, inverse_depth_weights, ransac_pose,
+                                  stereo_to_points)
 from selfsup_jax.localization.inference import Features
 
 
@@ -124,8 +125,7 @@ def pose_from_matches(
     safe = jnp.where(matched, matches, 0)
     valid = matched & live_valid & map_valid[safe]
     if settings.depth_weighting:
-        depth = lambda p: jnp.maximum(p[:, 2], settings.min_depth)
-        weights = weights / (depth(live_points) * depth(map_points[safe]))
+        weights = weights * inverse_depth_weights(live_points, map_points[safe], settings.min_depth)
     return ransac_pose(
         live_points,
         map_points[safe],

@@ -198,8 +198,7 @@ def e_step(corr: Correspondences, key: jax.Array, camera: geometry.StereoCamera,
     """
     weights = corr.weights
     if settings.depth_weighting:
-        depth = lambda p: jnp.maximum(p[:, 2], settings.min_depth)
-        weights = weights / (depth(corr.p_src) * depth(corr.p_trg))
+        weights = weights * geometry.inverse_depth_weights(corr.p_src, corr.p_trg, settings.min_depth)
     return geometry.ransac_pose(
         corr.p_src, corr.p_trg, weights, corr.valid, key,
         num_hypotheses=settings.ransac_hypotheses, chunk_size=settings.ransac_chunk_size,

@@ -187,12 +187,13 @@ def write_curves(workdir: pathlib.Path, records: list[dict], loss_space: str = "
     val = [r for r in records if r.get("split") == "val"]
     paths = []
     if train:
-        steps = np.array([r["step"] for r in train], float)
+        train_steps = np.array([r["step"] for r in train], float)
         # A step where no pair reached min_inliers has loss 0 by construction; it is left out.
         loss = np.array([r["loss"] if r.get("pairs_in_loss", 1) > 0 else np.nan for r in train], float)
         window = max(1, len(loss) // 10)
         image = plotting.line_plot(
-            {"loss": (steps, loss), f"running mean ({window} logs)": (steps, _running_mean(loss, window))},
+            {"loss": (train_steps, loss),
+             f"running mean ({window} logs)": (train_steps, _running_mean(loss, window))},
             title=f"training keypoint loss ({_LOSS_UNITS.get(loss_space, '')}), steps with pairs in the loss",
             xlabel="step", ylabel="loss")
         paths.append(plotting.save_png(workdir / "loss.png", image))
@@ -202,8 +203,8 @@ def write_curves(workdir: pathlib.Path, records: list[dict], loss_space: str = "
                   "val mean inliers": (steps, np.array([r["mean_inliers"] for r in val], float))}
         if train:
             inliers = np.array([r["num_inliers"] for r in train], float)
-            series[f"train inliers (running mean, {window} logs)"] = (
-                np.array([r["step"] for r in train], float), _running_mean(inliers, window))
+            series[f"train inliers (running mean, {window} logs)"] = (train_steps,
+                                                                      _running_mean(inliers, window))
         image = plotting.line_plot(series, title="RANSAC inliers per pair", xlabel="step", ylabel="inliers")
         paths.append(plotting.save_png(workdir / "val_inliers.png", image))
         if "median_translation_error_m" in val[0]:
