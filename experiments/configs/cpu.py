@@ -26,15 +26,17 @@ def get_config(arg=None):
     # instead of 2.5 (tau 0.002; BUILD_NOTES, "Stage 2").
     config.model.cell_size = 8
     # The paper's tau = 0.01 suits spread-out ZNCC values of ImageNet features; the ZNCC of a randomly
-    # initialised network varies little over the image, and tau = 0.01 gives a soft assignment 25 px
+    # initialised network varies little over the image, and tau = 0.01 gives a soft assignment 28 px
     # (median) from the true match on neighbouring frames, too far for any RANSAC inlier. tau = 0.002 halves
     # that and lets the EM loop start.
     config.model.matching_temperature = 0.002
 
     config.train.lr = 1e-4  # from scratch (no ImageNet weights): 1e-3 and 3e-4 collapsed the matching
-    config.train.grad_clip_norm = 1.0  # soft-assignment gradients spike (tau = 0.01); clipping keeps Adam steady
+    # Soft-assignment gradients spike (they scale as 1 / tau); clipping keeps Adam steady.
+    config.train.grad_clip_norm = 1.0
     config.train.batch_size = 2  # image pairs per step
-    config.train.num_steps = 800  # optimiser steps (~1.8 CPU-s per step at batch 2: about 25 min on 2 idle cores)
+    # Optimiser steps: 1.15 s each at batch 2 on 2 idle cores, 18 min with validation.
+    config.train.num_steps = 800
     config.train.log_every = 10  # steps between metric log lines
     config.train.eval_every = 200  # steps between validation runs
     config.train.checkpoint_every = 100  # steps between checkpoints
