@@ -30,6 +30,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     config.vo.num_hypotheses = 256
     config.vo.min_inliers = 12  # fewer → constant-velocity fallback
     config.vo.refine_iterations = 5  # Gauss–Newton steps on the stereo reprojection error
+    config.vo.direct = True  # then direct photometric refinement (odometry.direct; key at night)
 
     # SeqSLAM (OpenSeqSLAM defaults).
     config.seqslam = ml_collections.ConfigDict()

@@ -19,6 +19,9 @@ inliers, weights ∝ disparity² since depth error grows with depth²), followed
 steps on the Huber-weighted symmetric stereo reprojection error (`refine_pose`). The pose with most
 inliers among the plausible ones (close to the previous motion: vehicles move smoothly) is kept; when
 there is none, the previous motion is repeated (constant velocity) and the frame is flagged.
+Finally the pose is refined by direct photometric alignment of all textured pixels with a depth
+(`odometry.direct`), which cuts the night-time rotation error several-fold: sparse points there are
+few, noisy and all close to the car.
 
 Ground truth is never read here. Results are cached on disk, keyed by the image contents, the
 calibration and every parameter, so a re-run only reads the images to hash them.
@@ -42,6 +45,7 @@ import numpy as np
 
 from selfsup_jax.data.disparity import DisparityCache
 from selfsup_jax.data.experience import Experience
+from selfsup_jax.odometry.direct import align_direct, select_pixels
 from selfsup_jax.features.sampling import bilinear_sample_finite
 from selfsup_jax.geometry import se3
 from selfsup_jax.geometry.ransac import ransac_pose
@@ -49,7 +53,7 @@ from selfsup_jax.geometry.stereo import StereoCamera, points_to_stereo, stereo_t
 from selfsup_jax.progress import Progress
 
 # Bump when the algorithm changes so that stale cached results are not reused.
-_CACHE_VERSION = 1
+_CACHE_VERSION = 2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,6 +74,9 @@ class VOParams:
       min_inliers: a pose needs this many inliers; with none plausible → constant-velocity fallback.
       refine_iterations: Gauss–Newton steps on the stereo reprojection error (0 = none).
       huber: Huber threshold (pixels) of the refinement.
+      direct: refine each frame's pose by direct photometric alignment (`odometry.direct`), started
+        from the chosen sparse pose (or the constant-velocity guess); kept when it lowers the
+        photometric cost and stays plausible.
       min_depth, max_depth: valid depth range of keypoints (metres).
       guided_radius: from the second frame pair on, match only within this many pixels of where the
         previous motion predicts each keypoint (0 = always unguided); a failed guided pose is retried
@@ -101,6 +108,7 @@ class VOParams:
     min_inliers: int = 12
     refine_iterations: int = 5
     huber: float = 1.0
+    direct: bool = True
     min_depth: float = 0.1
     max_depth: float = 400.0
     guided_radius: float = 20.0
@@ -413,6 +421,7 @@ class _Frame:
     grey: np.ndarray
     grey_right: np.ndarray
     track: np.ndarray
+    track_right: np.ndarray
     disparity: jax.Array
     uv: np.ndarray
     descriptors: np.ndarray | None
@@ -510,7 +519,8 @@ def estimate_odometry(experience: Experience, cache: DisparityCache, *, detector
       vo: (N−1, 4, 4) float64, vo[k] = T_{k+1,k}.
       info: {'num_keypoints': (N,) int, 'num_matches', 'num_valid', 'num_inliers': (N−1,) int,
         'fallback': (N−1,) bool (constant-velocity guess used), 'guided', 'klt': (N−1,) bool (pose
-        from guided matching / from Lucas–Kanade tracks), 'cached': bool}.
+        from guided matching / from Lucas–Kanade tracks), 'direct': (N−1,) bool (refined by direct
+        alignment), 'cached': bool}.
     """
     params = VOParams(detector=detector, **options)
     n = len(experience)
@@ -531,7 +541,7 @@ def estimate_odometry(experience: Experience, cache: DisparityCache, *, detector
     width = params.max_features
     num_keypoints = np.zeros(n, np.int64)
     num_matches, num_valid, num_inliers = (np.zeros(n - 1, np.int64) for _ in range(3))
-    fallback, guided, klt = (np.zeros(n - 1, bool) for _ in range(3))
+    fallback, guided, klt, direct = (np.zeros(n - 1, bool) for _ in range(4))
     vo = np.tile(np.eye(4), (n - 1, 1, 1))
     report = Progress(f"VO {experience.name}", total=n, unit="frames") if progress else None
 
@@ -550,8 +560,9 @@ def estimate_odometry(experience: Experience, cache: DisparityCache, *, detector
         disparity = cache.get(left, right, calibration=calibration)
         grey, grey_right = (cv2.cvtColor(np.ascontiguousarray(x), cv2.COLOR_RGB2GRAY) for x in (left, right))
         uv, desc = detect(grey, params, np.isfinite(disparity) if params.depth_mask else None)
-        track = normalise_illumination(grey, params.illumination_sigma) if params.illumination_sigma > 0 else grey
-        frame = _Frame(grey, grey_right, track, jnp.asarray(disparity), uv, desc, None, None)
+        track, track_right = ((normalise_illumination(x, params.illumination_sigma) if params.illumination_sigma > 0
+                               else x) for x in (grey, grey_right))
+        frame = _Frame(grey, grey_right, track, track_right, jnp.asarray(disparity), uv, desc, None, None)
         frame.uvd, frame.valid = stereo_coordinates(frame, uv)
         return frame
 
@@ -589,6 +600,19 @@ def estimate_odometry(experience: Experience, cache: DisparityCache, *, detector
                                                      jnp.asarray(valid & valid_trg),
                                                      jax.random.fold_in(base_key, k), camera, params)
         return np.asarray(T_ts, np.float64), int(inliers), bool(success), int(usable), int(tracked.sum())
+
+    def refine_direct(k: int) -> bool:
+        """Direct photometric refinement of vo[k] (previous → current); True when it is kept."""
+        uvd = select_pixels(previous.track, np.asarray(previous.disparity), camera)
+        if params.subpixel:
+            uvd, _ = refine_disparity(previous.grey, previous.grey_right, uvd, np.ones(len(uvd), bool),
+                                      params.subpixel_window)
+        result = align_direct(vo[k], (previous.track, previous.track_right), (current.track, current.track_right),
+                              uvd, camera)
+        if not (result.improved and plausible(result.T_ts, prior)):
+            return False
+        vo[k] = result.T_ts
+        return True
 
     previous = load(0)
     num_keypoints[0] = len(previous.uv)
@@ -628,13 +652,15 @@ def estimate_odometry(experience: Experience, cache: DisparityCache, *, detector
             num_inliers[k] = max(c[1][1] for c in candidates)
             fallback[k] = True
             vo[k] = prior if prior is not None else np.eye(4)
+        if params.direct:
+            direct[k] = refine_direct(k)
         previous = current
         if report:
             report.update(extra=f"inliers {num_inliers[k]}")
     if report:
         report.close(extra=f"fallbacks {int(fallback.sum())}")
     info = {"num_keypoints": num_keypoints, "num_matches": num_matches, "num_valid": num_valid,
-            "num_inliers": num_inliers, "fallback": fallback, "guided": guided, "klt": klt}
+            "num_inliers": num_inliers, "fallback": fallback, "guided": guided, "klt": klt, "direct": direct}
     if cache_path is not None:
         _save_cached(cache_path, vo, info)
     info["cached"] = False

@@ -1,0 +1,308 @@
+"""Direct (photometric) refinement of a frame-to-frame stereo pose.
+
+Sparse features see a dark, noisy image through a few hundred keypoints; the pose they give at night
+is off by a degree or more, mostly a yaw traded against lateral translation, since only the lit road
+close to the car has texture. Direct alignment uses every textured pixel with a stereo depth instead:
+source pixels are back-projected with their disparity, moved by the pose, projected into the target
+image, and the pose minimises the Huber norm of the intensity differences (Gauss–Newton, coarse to
+fine on an image pyramid). Each pixel is warped by its own depth, so the strong perspective stretch of
+the near road is modelled exactly, which patch trackers with a translation-only window cannot do, and
+the noise of thousands of pixels averages out.
+
+A last full-resolution stage also estimates each pixel's disparity from its appearance in the source
+right image and in both target images (a two-frame photometric bundle adjustment, the disparities
+eliminated per pixel by a Schur complement). With the stereo disparities held fixed, their noise and
+bias shrink the estimated translation (errors in the variables).
+
+Intensities are those of illumination-normalised images (`stereo_vo.normalise_illumination`): with raw
+night images the headlight pattern, which moves with the camera, pulls the estimate to zero motion.
+An affine brightness change of each image is estimated with the pose.
+
+The refinement starts from a pose close to the truth (a sparse estimate, or the previous motion) and
+only improves it locally: callers keep the start when the photometric cost does not fall.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from selfsup_jax.features.sampling import bilinear_sample
+from selfsup_jax.geometry import se3
+from selfsup_jax.geometry.stereo import StereoCamera, stereo_to_points
+
+
+@dataclasses.dataclass(frozen=True)
+class DirectParams:
+    """Parameters of `align_direct`.
+
+    Attributes:
+      max_pixels: source pixels used (those with the largest intensity gradient; fewer if fewer
+        have a valid disparity and enough gradient).
+      min_gradient: smallest intensity gradient magnitude (grey levels per pixel) of a used pixel.
+      levels: pyramid levels (1 = full resolution only); each halves the image.
+      iterations: Gauss–Newton steps per level.
+      huber: Huber threshold of the intensity residual (grey levels).
+      blur: Gaussian σ (pixels) applied to both images first, against sensor noise.
+      border: pixels this close to the image border are not used as sources.
+      min_depth, max_depth: depth range (metres) of used pixels.
+      refine_depth: estimate each pixel's disparity with the pose, from its appearance in the source
+        right and both target images (otherwise only the target left image is used and the stereo
+        disparities are fixed; their noise then shrinks the estimated translation).
+      disparity_prior_weight: weight (grey levels² per pixel² of disparity change) of the prior that
+        holds each refined disparity to its stereo-matched value.
+    """
+
+    max_pixels: int = 3000
+    min_gradient: float = 4.0
+    levels: int = 2
+    iterations: int = 8
+    huber: float = 8.0
+    blur: float = 1.0
+    border: int = 2
+    min_depth: float = 0.5
+    max_depth: float = 400.0
+    refine_depth: bool = True
+    disparity_prior_weight: float = 5.0
+
+
+@dataclasses.dataclass(frozen=True)
+class DirectResult:
+    """Outcome of `align_direct`.
+
+    T_ts: (4, 4) refined source → target pose; cost_start / cost_end: mean Huber cost per pixel of
+    the pixels that project inside the target at both poses, at full resolution; num_pixels: those
+    pixels; improved: cost_end < cost_start.
+    """
+
+    T_ts: np.ndarray
+    cost_start: float
+    cost_end: float
+    num_pixels: int
+
+    @property
+    def improved(self) -> bool:
+        return bool(np.isfinite(self.cost_end) and self.cost_end < self.cost_start)
+
+
+def pyramid(image: np.ndarray, levels: int) -> list[np.ndarray]:
+    """[full, half, quarter, …] float32 images (Gaussian pyramid, `levels` entries)."""
+    out = [np.asarray(image, np.float32)]
+    for _ in range(levels - 1):
+        out.append(cv2.pyrDown(out[-1]))
+    return out
+
+
+def _blurred(image: np.ndarray, sigma: float) -> np.ndarray:
+    image = np.asarray(image, np.float32)
+    return cv2.GaussianBlur(image, (0, 0), sigma) if sigma > 0 else image
+
+
+def select_pixels(image: np.ndarray, disparity: np.ndarray, camera: StereoCamera,
+                  params: DirectParams = DirectParams()) -> np.ndarray:
+    """(N, 3) float32 (u, v, d) of the source pixels to align: valid depth, largest gradient.
+
+    Args:
+      image: (H, W) source intensities (blurred by params.blur here, as in `align_direct`).
+      disparity: (H, W) disparity with NaN where invalid.
+      camera: stereo intrinsics.
+      params: direct alignment parameters.
+    Returns:
+      (N, 3) with N ≤ params.max_pixels, integer (u, v) pixel positions.
+    """
+    gy, gx = np.gradient(_blurred(image, params.blur))
+    magnitude = np.hypot(gx, gy)
+    disparity = np.asarray(disparity, np.float32)
+    fu, baseline = float(camera.fu), float(camera.baseline)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        depth = fu * baseline / disparity
+    ok = np.isfinite(depth) & (disparity > 0) & (depth >= params.min_depth) & (depth <= params.max_depth)
+    ok &= magnitude >= params.min_gradient
+    b = params.border
+    ok[:b], ok[-b:], ok[:, :b], ok[:, -b:] = False, False, False, False
+    rows, cols = np.nonzero(ok)
+    if len(rows) > params.max_pixels:
+        keep = np.sort(np.argpartition(-magnitude[rows, cols], params.max_pixels - 1)[:params.max_pixels])
+        rows, cols = rows[keep], cols[keep]
+    return np.stack([cols, rows, disparity[rows, cols]], axis=1).astype(np.float32)
+
+
+def _level_coordinates(uv: jax.Array, scale: float) -> jax.Array:
+    """Full-resolution pixel coordinates → those of a pyramid level `scale` times smaller."""
+    return (uv + 0.5) / scale - 0.5
+
+
+def _stereo_photometric(T_ts, ab, disparity, uv, reference, images, grads, camera, scale):
+    """Residuals and Jacobians of each source pixel in the three other images at one pyramid level.
+
+    Image order: source right, target left, target right. A pixel (u, v) of the source left image
+    with disparity d is seen at (u − d, v) in the source right image and, moved by T_ts, at its
+    projection in the target pair. The brightness model of image k is I_k · (1 + a_k) + b_k; the pose
+    is perturbed on the left, T ← exp(ξ) T.
+
+    Args:
+      T_ts: (4, 4); ab: (3, 2) brightness parameters; disparity: (N,) current source disparities.
+      uv: (N, 2) source pixels (full resolution); reference: (N,) their source-left intensities.
+      images, grads: (3, h, w) level images and ((3, h, w), (3, h, w)) their d/du, d/dv.
+      camera: full-resolution intrinsics; scale: the level's downsampling factor.
+    Returns:
+      r: (N, 3) residuals; J_g: (N, 3, 12) w.r.t. (ξ, ab.ravel()); J_d: (N, 3) w.r.t. disparity;
+      inside: (N, 3) bool.
+    """
+    fu, fv, cu, cv, b = camera.fu, camera.fv, camera.cu, camera.cv, camera.baseline
+    d = jnp.maximum(disparity, 1e-3)
+    z = fu * b / d
+    p = jnp.stack([(uv[:, 0] - cu) * z / fu, (uv[:, 1] - cv) * z / fv, z], axis=-1)
+    dp_dd = -p / d[:, None]
+    C, r_t = T_ts[:3, :3], T_ts[:3, 3]
+    q = p @ C.T + r_t
+    dq_dd = dp_dd @ C.T
+    x, y, zq = q[:, 0], q[:, 1], q[:, 2]
+    front = zq > 1e-2
+    inv_z = 1.0 / jnp.where(front, zq, 1.0)
+    zeros = jnp.zeros_like(x)
+    # (N, 2) positions and (N, 2, 3) d position / d q in the target left and right images.
+    left = jnp.stack([fu * x * inv_z + cu, fv * y * inv_z + cv], axis=-1)
+    right = left - jnp.stack([fu * b * inv_z, zeros], axis=-1)
+    dv_dq = jnp.stack([zeros, fv * inv_z, -fv * y * inv_z ** 2], axis=-1)
+    dl_dq = jnp.stack([jnp.stack([fu * inv_z, zeros, -fu * x * inv_z ** 2], axis=-1), dv_dq], axis=1)
+    dr_dq = jnp.stack([jnp.stack([fu * inv_z, zeros, -fu * (x - b) * inv_z ** 2], axis=-1), dv_dq], axis=1)
+    src_right = uv - jnp.stack([d, zeros], axis=-1)
+    positions = jnp.stack([src_right, left, right], axis=1)  # (N, 3, 2)
+    level_uv = (positions + 0.5) / scale - 0.5
+    height, width = images.shape[1:]
+    inside = ((level_uv[..., 0] >= 1) & (level_uv[..., 0] <= width - 2) & (level_uv[..., 1] >= 1)
+              & (level_uv[..., 1] <= height - 2))
+    inside = inside & jnp.stack([jnp.ones_like(front), front, front], axis=1)
+    sample = jax.vmap(bilinear_sample, in_axes=(0, 1), out_axes=1)
+    intensity = sample(images, level_uv)  # (N, 3)
+    g = jnp.stack([sample(grads[0], level_uv), sample(grads[1], level_uv)], axis=-1) / scale  # (N, 3, 2)
+    gain = 1.0 + ab[:, 0]
+    r = intensity * gain + ab[:, 1] - reference[:, None]
+    gq_left = jnp.einsum("nk,nkj->nj", g[:, 1], dl_dq) * gain[1]  # (N, 3) d r / d q
+    gq_right = jnp.einsum("nk,nkj->nj", g[:, 2], dr_dq) * gain[2]
+    def pose_jacobian(gq):  # d r / d ξ = gq · [I | −q^]
+        return jnp.concatenate([gq, jnp.cross(q, gq)], axis=-1)
+    J_pose = jnp.stack([jnp.zeros((len(x), 6), x.dtype), pose_jacobian(gq_left), pose_jacobian(gq_right)], axis=1)
+    J_ab = jnp.zeros((len(x), 3, 3, 2), x.dtype)
+    J_ab = J_ab.at[:, jnp.arange(3), jnp.arange(3), 0].set(intensity).at[:, jnp.arange(3), jnp.arange(3), 1].set(1.0)
+    J_g = jnp.concatenate([J_pose, J_ab.reshape(len(x), 3, 6)], axis=-1)
+    J_d = jnp.stack([-g[:, 0, 0] * gain[0], jnp.sum(gq_left * dq_dd, -1), jnp.sum(gq_right * dq_dd, -1)], axis=1)
+    return r, J_g, J_d, inside
+
+
+def _huber_cost(r, delta):
+    a = jnp.abs(r)
+    return jnp.where(a <= delta, 0.5 * r * r, delta * (a - 0.5 * delta))
+
+
+@functools.partial(jax.jit, static_argnames=("iterations", "refine_depth"))
+def _align_level(T_ts, ab, disparity, disparity_prior, valid, uv, reference, images, grads, camera, scale,
+                 huber, prior_weight, iterations: int, refine_depth: bool):
+    """Gauss–Newton steps of one level on pose, brightness and (optionally) per-pixel disparity.
+
+    With depth refinement the disparities are eliminated per pixel (Schur complement) so each step
+    solves a 12 × 12 system. The disparities keep a prior towards their stereo-matched values, which
+    holds them where the image has no texture along the epipolar line.
+    """
+    # Without depth refinement only the target left image is used (plain direct alignment).
+    use_image = jnp.array([refine_depth, True, refine_depth])
+
+    def step(_, state):
+        T, ab, disp = state
+        r, J_g, J_d, inside = _stereo_photometric(T, ab, disp, uv, reference, images, grads, camera, scale)
+        use = valid[:, None] & inside & use_image[None, :]
+        w = jnp.where(use, jnp.minimum(1.0, huber / jnp.maximum(jnp.abs(r), 1e-6)), 0.0)
+        H_gg = jnp.einsum("nk,nki,nkj->ij", w, J_g, J_g)
+        b_g = jnp.einsum("nk,nki,nk->i", w, J_g, r)
+        if refine_depth:
+            H_dd = jnp.einsum("nk,nk->n", w, J_d * J_d) + prior_weight
+            b_d = jnp.einsum("nk,nk->n", w, J_d * r) + prior_weight * (disp - disparity_prior)
+            H_gd = jnp.einsum("nk,nki,nk->ni", w, J_g, J_d)
+            H_gg = H_gg - jnp.einsum("ni,nj,n->ij", H_gd, H_gd, 1.0 / H_dd)
+            b_g = b_g - jnp.einsum("ni,n->i", H_gd, b_d / H_dd)
+        A = H_gg + 1e-4 * jnp.diag(jnp.diag(H_gg)) + 1e-6 * jnp.eye(12, dtype=H_gg.dtype)
+        delta = -jnp.linalg.solve(A, b_g)
+        ok = jnp.all(jnp.isfinite(delta)) & (jnp.sum(use[:, 1]) >= 8)
+        delta = jnp.where(ok, delta, 0.0)
+        if refine_depth:
+            step_d = -(b_d + H_gd @ delta) / H_dd
+            disp = jnp.where(valid & ok, jnp.maximum(disp + jnp.clip(step_d, -1.0, 1.0), 0.05), disp)
+        return se3.exp(delta[:6]) @ T, ab + delta[6:].reshape(3, 2), disp
+
+    return jax.lax.fori_loop(0, iterations, step, (T_ts, ab, disparity))
+
+
+@jax.jit
+def _cost(T_ts, ab, disparity, valid, uv, reference, images, grads, camera):
+    """(N,) Huber cost of each pixel in the target left image at full resolution, and (N,) use mask."""
+    r, _, _, inside = _stereo_photometric(T_ts, ab, disparity, uv, reference, images, grads, camera, 1.0)
+    return r[:, 1], valid & inside[:, 1]
+
+
+def align_direct(T_init: np.ndarray, source: tuple[np.ndarray, np.ndarray], target: tuple[np.ndarray, np.ndarray],
+                 uvd_src: np.ndarray, camera: StereoCamera, params: DirectParams = DirectParams()) -> DirectResult:
+    """Refines a source → target pose by direct photometric alignment (module docstring).
+
+    Args:
+      T_init: (4, 4) starting T_ts (e.g. from sparse matches, or the previous motion).
+      source, target: (left, right) (H, W) uint8 or float rectified images of each frame, e.g.
+        illumination-normalised (the right images are used only with params.refine_depth).
+      uvd_src: (N, 3) source pixels and their disparities (`select_pixels`, possibly refined); at most
+        params.max_pixels rows are used.
+      camera: stereo intrinsics of the rectified pair.
+      params: alignment parameters.
+    Returns:
+      `DirectResult`; its T_ts equals T_init when fewer than 16 pixels qualify.
+    """
+    T_init = np.asarray(T_init, np.float64)
+    uvd = np.asarray(uvd_src, np.float32)[:params.max_pixels]
+    if len(uvd) < 16:
+        return DirectResult(T_init, np.inf, np.inf, len(uvd))
+    src_left = _blurred(source[0], params.blur)
+    others = [_blurred(x, params.blur) for x in (source[1], target[0], target[1])]
+    # A fixed size keeps one compiled program per image size.
+    padded = np.repeat(uvd[:1], params.max_pixels, axis=0)
+    padded[:len(uvd)] = uvd
+    _, valid = stereo_to_points(jnp.asarray(padded), camera, params.min_depth, params.max_depth)
+    valid = valid & (jnp.arange(params.max_pixels) < len(uvd))
+    uv, prior = jnp.asarray(padded[:, :2]), jnp.asarray(padded[:, 2])
+    src_levels = pyramid(src_left, params.levels)
+    levels = [np.stack(x) for x in zip(*(pyramid(o, params.levels) for o in others))]  # (3, h, w) each
+    T = jnp.asarray(T_init, jnp.float32)
+    ab = jnp.zeros((3, 2), jnp.float32)
+    disparity = prior
+    huber, prior_weight = jnp.float32(params.huber), jnp.float32(params.disparity_prior_weight)
+
+    def level_inputs(level):
+        scale = float(2 ** level)
+        reference = bilinear_sample(jnp.asarray(src_levels[level]), _level_coordinates(uv, scale))
+        gv, gu = np.gradient(levels[level], axis=(1, 2))
+        return scale, reference, jnp.asarray(levels[level]), (jnp.asarray(gu), jnp.asarray(gv))
+
+    # Coarse to fine on the pose alone, then (optionally) pose and disparities at full resolution:
+    # freeing the disparities far from the solution lets them absorb misalignment.
+    schedule = [(level, False) for level in reversed(range(params.levels))]
+    if params.refine_depth:
+        schedule.append((0, True))
+    for level, refine_depth in schedule:
+        scale, reference, images, grads = level_inputs(level)
+        T, ab, disparity = _align_level(T, ab, disparity, prior, valid, uv, reference, images, grads, camera,
+                                        jnp.float32(scale), huber, prior_weight, params.iterations, refine_depth)
+    _, reference, images, grads = level_inputs(0)
+    # Both poses are scored in the target left image with the fitted brightness change, the start with
+    # the stereo-matched disparities, the end with the refined ones.
+    r_start, use_start = _cost(jnp.asarray(T_init, jnp.float32), ab, prior, valid, uv, reference, images, grads,
+                               camera)
+    r_end, use_end = _cost(T, ab, disparity, valid, uv, reference, images, grads, camera)
+    both = np.asarray(use_start & use_end)
+    if both.sum() < 16 or not np.all(np.isfinite(np.asarray(T))):
+        return DirectResult(T_init, np.inf, np.inf, int(both.sum()))
+    start = float(np.asarray(_huber_cost(r_start, huber))[both].mean())
+    end = float(np.asarray(_huber_cost(r_end, huber))[both].mean())
+    return DirectResult(np.asarray(T, np.float64), start, end, int(both.sum()))

@@ -1,0 +1,170 @@
+"""Direct photometric pose refinement: Jacobians, pose recovery, and disparity refinement."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from selfsup_jax.geometry import se3
+from selfsup_jax.geometry.stereo import StereoCamera
+from selfsup_jax.odometry import DirectParams, align_direct, select_pixels
+from selfsup_jax.odometry.direct import _stereo_photometric
+
+# A small rectified rig (pixel centres at integers).
+_FU, _CU, _CV, _B, _W, _H = 64.0, 63.5, 31.5, 0.24, 128, 64
+_CAMERA = StereoCamera(*(jnp.float32(x) for x in (_FU, _FU, _CU, _CV, _B)))
+
+
+def _pose(yaw_deg, pitch_deg, t):
+    """T_ts: rotation about the camera y axis (yaw), then x (pitch), and translation t."""
+    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+    Ry = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    c, s = np.cos(np.radians(pitch_deg)), np.sin(np.radians(pitch_deg))
+    Rx = np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
+    T = np.eye(4)
+    T[:3, :3] = Ry @ Rx
+    T[:3, 3] = t
+    return T
+
+
+def _texture(a, b, seed):
+    """Smooth random intensity of in-plane coordinates (metres), 128 ± 80 grey levels."""
+    rng = np.random.default_rng(seed)
+    value = np.zeros_like(a)
+    for _ in range(12):
+        fa, fb = rng.uniform(-3.0, 3.0, 2)
+        value += np.sin(fa * a + fb * b + rng.uniform(0, 2 * np.pi))
+    return 128.0 + 80.0 * value / 12 ** 0.5 * 0.5
+
+
+def _render(T_cam_world):
+    """Image and depth of a camera in a scene of a textured ground plane (y = 1.2) and wall (z = 14).
+
+    The world frame is the source left camera (x right, y down, z forward).
+    """
+    u, v = np.meshgrid(np.arange(_W, dtype=float), np.arange(_H, dtype=float))
+    rays = np.stack([(u - _CU) / _FU, (v - _CV) / _FU, np.ones_like(u)], -1)
+    C, r = T_cam_world[:3, :3], T_cam_world[:3, 3]
+    origin = -C.T @ r
+    direction = rays @ C  # rows: C^T ray
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_ground = np.where(direction[..., 1] > 1e-6, (1.2 - origin[1]) / direction[..., 1], np.inf)
+        t_wall = np.where(direction[..., 2] > 1e-6, (14.0 - origin[2]) / direction[..., 2], np.inf)
+    t = np.minimum(t_ground, t_wall)
+    point = origin + t[..., None] * direction
+    ground = t_ground <= t_wall
+    image = np.where(ground, _texture(point[..., 0], point[..., 2], 1), _texture(point[..., 0], point[..., 1], 2))
+    depth = t * 1.0  # rays have unit camera z
+    return image.astype(np.float32), depth
+
+
+def _right_of(T_cam_world):
+    T = np.eye(4)
+    T[0, 3] = -_B  # right camera: x_right = x_left − b
+    return T @ T_cam_world
+
+
+def _stereo_frames(T_ts):
+    source = tuple(_render(T)[0] for T in (np.eye(4), _right_of(np.eye(4))))
+    target = tuple(_render(T)[0] for T in (T_ts, _right_of(T_ts)))
+    _, depth = _render(np.eye(4))
+    return source, target, _FU * _B / depth
+
+
+def _errors(T, T_true):
+    diff = np.linalg.inv(T) @ T_true
+    angle = np.degrees(np.arccos(np.clip((np.trace(diff[:3, :3]) - 1) / 2, -1, 1)))
+    return angle, np.linalg.norm(diff[:3, 3])
+
+
+def test_photometric_jacobians_match_finite_differences():
+    # Intensities linear in (u, v) make bilinear sampling and central-difference gradients exact, so
+    # the analytic chain rule must equal finite differences of the residuals.
+    u, v = np.meshgrid(np.arange(_W, dtype=np.float32), np.arange(_H, dtype=np.float32))
+    images = jnp.asarray(np.stack([0.7 * u + 0.3 * v, 0.5 * u - 0.9 * v + 40, -0.4 * u + 0.6 * v + 90]))
+    gv, gu = np.gradient(np.asarray(images), axis=(1, 2))
+    grads = (jnp.asarray(gu), jnp.asarray(gv))
+    rng = np.random.default_rng(0)
+    uv = jnp.asarray(np.stack([rng.uniform(30, 100, 20), rng.uniform(15, 50, 20)], 1), jnp.float32)
+    disparity = jnp.asarray(rng.uniform(3.0, 9.0, 20), jnp.float32)
+    reference = jnp.asarray(rng.uniform(0, 100, 20), jnp.float32)
+    T = jnp.asarray(_pose(1.0, -0.5, [0.05, 0.02, -0.6]), jnp.float32)
+    ab = jnp.asarray([[0.05, 2.0], [-0.03, 1.0], [0.02, -3.0]], jnp.float32)
+
+    def residual(xi, ab_flat, d):
+        r, _, _, _ = _stereo_photometric(se3.exp(xi) @ T, ab_flat.reshape(3, 2), d, uv, reference, images, grads,
+                                         _CAMERA, 1.0)
+        return r
+
+    _, J_g, J_d, inside = _stereo_photometric(T, ab, disparity, uv, reference, images, grads, _CAMERA, 1.0)
+    eps = 1e-3  # float32: residuals are exactly linear in (u, v), so only the geometry curves
+    xi0 = jnp.zeros(6, jnp.float32)
+    numeric = []
+    for i in range(12):
+        e = jnp.zeros(12, jnp.float32).at[i].set(eps)
+        plus = residual(xi0 + e[:6], ab.ravel() + e[6:], disparity)
+        minus = residual(xi0 - e[:6], ab.ravel() - e[6:], disparity)
+        numeric.append((plus - minus) / (2 * eps))
+    numeric = jnp.stack(numeric, -1)
+    numeric_d = (residual(xi0, ab.ravel(), disparity + eps) - residual(xi0, ab.ravel(), disparity - eps)) / (2 * eps)
+    assert np.asarray(inside).all()
+    scale = np.abs(np.asarray(numeric)).max()
+    np.testing.assert_allclose(np.asarray(J_g), np.asarray(numeric), rtol=1e-2, atol=2e-3 * scale)
+    np.testing.assert_allclose(np.asarray(J_d), np.asarray(numeric_d), rtol=1e-2, atol=2e-3 * scale)
+    assert scale > 1.0  # the check is not vacuous
+
+
+def test_align_direct_recovers_the_pose_from_a_perturbed_start():
+    T_true = _pose(1.5, 0.3, [0.06, -0.01, -0.8])
+    source, target, disparity = _stereo_frames(T_true)
+    start = _pose(-0.6, 0.4, [0.1, 0.03, -0.05]) @ T_true
+    uvd = select_pixels(source[0], disparity, _CAMERA)
+    assert len(uvd) > 500
+    result = align_direct(start, source, target, uvd, _CAMERA)
+    angle, translation = _errors(result.T_ts, T_true)
+    start_angle, start_translation = _errors(start, T_true)
+    assert start_angle > 0.5 and start_translation > 0.09
+    assert angle < 0.05 and translation < 0.01
+    assert result.improved and result.cost_end < 0.2 * result.cost_start
+
+
+def test_disparity_refinement_removes_the_scale_bias_of_biased_disparities():
+    T_true = _pose(0.5, 0.0, [0.0, 0.0, -1.0])
+    source, target, disparity = _stereo_frames(T_true)
+    biased = disparity - 0.4  # stereo matching that underestimates every disparity
+    uvd = select_pixels(source[0], biased, _CAMERA)
+    fixed = align_direct(T_true, source, target, uvd, _CAMERA, DirectParams(refine_depth=False))
+    refined = align_direct(T_true, source, target, uvd, _CAMERA, DirectParams(refine_depth=True))
+    scale = lambda r: np.linalg.norm(r.T_ts[:3, 3]) / np.linalg.norm(T_true[:3, 3])
+    # Depths too large (by 6 % on the road, 50 % on the wall) make the fixed-disparity alignment
+    # overestimate the translation; the disparity prior keeps a little of the bias after refinement.
+    assert abs(scale(fixed) - 1) > 0.2
+    assert abs(scale(refined) - 1) < 0.1 * abs(scale(fixed) - 1)
+    assert _errors(refined.T_ts, T_true)[0] < 0.05
+
+
+def test_align_direct_keeps_the_start_without_enough_pixels():
+    T = _pose(1.0, 0.0, [0.0, 0.0, -1.0])
+    flat = np.full((_H, _W), 100.0, np.float32)
+    disparity = np.full((_H, _W), 5.0, np.float32)
+    uvd = select_pixels(flat, disparity, _CAMERA)
+    assert len(uvd) == 0  # no gradient anywhere
+    result = align_direct(T, (flat, flat), (flat, flat), uvd, _CAMERA)
+    np.testing.assert_array_equal(result.T_ts, T)
+    assert not result.improved
+
+
+def test_select_pixels_respects_validity_border_and_budget():
+    source, _, disparity = _stereo_frames(np.eye(4))
+    disparity = disparity.copy()
+    disparity[:, :40] = np.nan
+    params = DirectParams(max_pixels=300)
+    uvd = select_pixels(source[0], disparity, _CAMERA, params)
+    assert len(uvd) == 300
+    assert (uvd[:, 0] >= 40).all() and (uvd[:, 0] < _W - params.border).all()
+    assert (uvd[:, 1] >= params.border).all() and (uvd[:, 1] < _H - params.border).all()
+    np.testing.assert_allclose(uvd[:, 2], disparity[uvd[:, 1].astype(int), uvd[:, 0].astype(int)])
+
+
+if __name__ == "__main__":
+    pytest.main([__file__])
