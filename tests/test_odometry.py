@@ -10,7 +10,8 @@ import pytest
 from experiments.configs.world import get_config as get_world_config
 from selfsup_jax.data import DisparityCache, Experience, StereoCalibration, load_dataset, write_image
 from selfsup_jax.geometry.stereo import StereoCamera
-from selfsup_jax.odometry import chain_odometry, estimate_odometry, match_ratio, odometry_drift, refine_pose
+from selfsup_jax.odometry import (chain_odometry, estimate_odometry, match_ratio, odometry_drift, per_frame_errors,
+                                  refine_pose)
 from selfsup_jax.odometry.stereo_vo import descriptor_distances, refine_disparity, track_klt
 from selfsup_jax.world.generate import generate_world
 
@@ -119,6 +120,22 @@ def test_odometry_drift_of_a_scaled_straight_line():
     yawed = vo @ _pose([0, 1, 0], 0.01, [0, 0, 0])
     assert odometry_drift(yawed, T_world_cam)["end_rotation_drift_deg_per_m"] == pytest.approx(
         np.degrees(0.5) / 25.0, rel=1e-6)
+
+
+def test_per_frame_errors_of_known_perturbations():
+    n, step = 6, 1.0
+    T_world_cam = np.tile(np.eye(4), (n, 1, 1))
+    T_world_cam[:, 2, 3] = step * np.arange(n)
+    true = np.linalg.inv(T_world_cam[1:]) @ T_world_cam[:-1]
+    vo = true.copy()
+    vo[1, :3, 3] *= 0.9  # 10 % short: 0.1 m error, scale 0.9
+    vo[3] = true[3] @ _pose([0, 1, 0], np.radians(2.0), [0, 0, 0])  # 2° yaw error
+    errors = per_frame_errors(vo, T_world_cam)
+    np.testing.assert_allclose(errors["scale"], [1, 0.9, 1, 1, 1], atol=1e-12)
+    np.testing.assert_allclose(errors["translation_m"], [0, 0.1, 0, 0, 0], atol=1e-12)
+    np.testing.assert_allclose(errors["rotation_deg"], [0, 0, 0, 2.0, 0], atol=1e-6)
+    with pytest.raises(ValueError, match="ground truth"):
+        per_frame_errors(vo[:3], T_world_cam)
 
 
 def test_static_euroc_frames_give_near_identity_odometry(shared_data, tmp_path):

@@ -141,6 +141,10 @@ def test_disparity_refinement_removes_the_scale_bias_of_biased_disparities():
     assert abs(scale(fixed) - 1) > 0.2
     assert abs(scale(refined) - 1) < 0.1 * abs(scale(fixed) - 1)
     assert _errors(refined.T_ts, T_true)[0] < 0.05
+    # The refined disparities move back towards the truth.
+    truth = disparity[uvd[:, 1].astype(int), uvd[:, 0].astype(int)]
+    assert np.median(np.abs(refined.disparity - truth)) < 0.5 * np.median(np.abs(uvd[:, 2] - truth))
+    np.testing.assert_array_equal(fixed.disparity, uvd[:, 2])
 
 
 def test_align_direct_keeps_the_start_without_enough_pixels():

@@ -77,13 +77,15 @@ class DirectResult:
 
     T_ts: (4, 4) refined source → target pose; cost_start / cost_end: mean Huber cost per pixel of
     the pixels that project inside the target at both poses, at full resolution; num_pixels: those
-    pixels; improved: cost_end < cost_start.
+    pixels; disparity: (N,) refined disparities of the N source pixels given (their input values
+    without depth refinement); improved: cost_end < cost_start.
     """
 
     T_ts: np.ndarray
     cost_start: float
     cost_end: float
     num_pixels: int
+    disparity: np.ndarray | None = None
 
     @property
     def improved(self) -> bool:
@@ -305,4 +307,4 @@ def align_direct(T_init: np.ndarray, source: tuple[np.ndarray, np.ndarray], targ
         return DirectResult(T_init, np.inf, np.inf, int(both.sum()))
     start = float(np.asarray(_huber_cost(r_start, huber))[both].mean())
     end = float(np.asarray(_huber_cost(r_end, huber))[both].mean())
-    return DirectResult(np.asarray(T, np.float64), start, end, int(both.sum()))
+    return DirectResult(np.asarray(T, np.float64), start, end, int(both.sum()), np.asarray(disparity)[:len(uvd)])

@@ -62,3 +62,26 @@ def odometry_drift(vo: np.ndarray, T_world_cam: np.ndarray,
         out["segment_translation_drift_pct"] = float(100.0 * np.mean(t_errors))
         out["segment_rotation_drift_deg_per_m"] = float(np.degrees(np.mean(r_errors)))
     return out
+
+
+def per_frame_errors(vo: np.ndarray, T_world_cam: np.ndarray) -> dict[str, np.ndarray]:
+    """Error of each frame-to-frame estimate against the ground-truth relative pose.
+
+    Args:
+      vo: (N−1, 4, 4) vo[k] = T_{k+1,k}.
+      T_world_cam: (N, 4, 4) ground-truth poses.
+    Returns:
+      {'rotation_deg': (N−1,) angle of vo[k]⁻¹ T_{k+1,k}^true, 'translation_m': (N−1,) norm of its
+      translation, 'scale': (N−1,) |t_vo| ÷ |t_true| (NaN where the true step is zero)}.
+    """
+    T_world_cam = np.asarray(T_world_cam, np.float64)
+    vo = np.asarray(vo, np.float64)
+    if len(vo) != len(T_world_cam) - 1:
+        raise ValueError(f"vo has {len(vo)} steps but ground truth has {len(T_world_cam)} poses")
+    true = np.linalg.inv(T_world_cam[1:]) @ T_world_cam[:-1]
+    error = np.linalg.inv(vo) @ true
+    step = np.linalg.norm(true[:, :3, 3], axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.where(step > 0, np.linalg.norm(vo[:, :3, 3], axis=1) / step, np.nan)
+    return {"rotation_deg": np.degrees(_rotation_angle(error[:, :3, :3])),
+            "translation_m": np.linalg.norm(error[:, :3, 3], axis=1), "scale": scale}

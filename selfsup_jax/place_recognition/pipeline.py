@@ -38,7 +38,7 @@ from selfsup_jax.data.experience import DataError, Dataset
 from selfsup_jax.data.folder import refuse_existing, staged_folder
 from selfsup_jax.data.loading import load_dataset
 from selfsup_jax.data.pairs import TRAIN_FILE, VAL_FILE, Pairs, write_pairs
-from selfsup_jax.odometry.evaluation import odometry_drift
+from selfsup_jax.odometry.evaluation import odometry_drift, per_frame_errors
 from selfsup_jax.odometry.stereo_vo import estimate_odometry
 from selfsup_jax.place_recognition.graph import ExperienceGraph
 from selfsup_jax.place_recognition.pairs import sample_pairs
@@ -261,9 +261,19 @@ def evaluate(result: Stage1Result, thresholds=(1.0, 3.0, 5.0), darkest: int | No
         report[f"{split}_pairs"]["per_hops"] = {
             int(h): _precision(d[pairs.hops == h], (3.0,))["within_3m"] for h in np.unique(pairs.hops)}
         report[f"_{split}_distances"] = d
-    report["vo_drift"] = {dataset[i].name: odometry_drift(result.vo[i], poses[i])
+    report["vo_drift"] = {dataset[i].name: _vo_errors(result.vo[i], poses[i])
                           for i in range(len(dataset)) if np.all(np.isfinite(poses[i]))}
     return report
+
+
+def _vo_errors(vo: np.ndarray, T_world_cam: np.ndarray) -> dict[str, float]:
+    """`odometry_drift` plus medians of the per-frame errors (`per_frame_errors`)."""
+    steps = per_frame_errors(vo, T_world_cam)
+    return {**odometry_drift(vo, T_world_cam),
+            "median_step_rotation_error_deg": float(np.median(steps["rotation_deg"])),
+            "median_step_translation_error_m": float(np.median(steps["translation_m"])),
+            "median_step_scale": (float(np.nanmedian(steps["scale"])) if np.isfinite(steps["scale"]).any()
+                                  else float("nan"))}
 
 
 def _json_ready(value):
