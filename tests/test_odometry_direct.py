@@ -158,6 +158,18 @@ def test_align_direct_keeps_the_start_without_enough_pixels():
     assert not result.improved
 
 
+def test_select_pixels_skips_depth_edges():
+    source, _, disparity = _stereo_frames(np.eye(4))
+    stepped = disparity.copy()
+    stepped[:, 64:] += 3.0  # a depth edge between columns 63 and 64
+    keep_all = select_pixels(source[0], stepped, _CAMERA, DirectParams(max_disparity_step=0))
+    skip = select_pixels(source[0], stepped, _CAMERA, DirectParams(max_disparity_step=1.0))
+    columns = lambda uvd: set(uvd[:, 0].astype(int).tolist())
+    assert {63, 64} & columns(keep_all)
+    assert not {63, 64} & columns(skip)
+    assert len(skip) > 0.8 * len(keep_all)  # smooth ground and wall stay
+
+
 def test_select_pixels_respects_validity_border_and_budget():
     source, _, disparity = _stereo_frames(np.eye(4))
     disparity = disparity.copy()

@@ -51,6 +51,9 @@ class DirectParams:
       blur: Gaussian σ (pixels) applied to both images first, against sensor noise.
       border: pixels this close to the image border are not used as sources.
       min_depth, max_depth: depth range (metres) of used pixels.
+      max_disparity_step, edge_radius: pixels whose valid disparities in their (2r + 1)² neighbourhood
+        span more than this many pixels are depth edges and not used (0 = keep them); flat ground
+        changes by baseline ÷ camera height per row, 0.16 px on the default rig.
       refine_depth: estimate each pixel's disparity with the pose, from its appearance in the source
         right and both target images (otherwise only the target left image is used and the stereo
         disparities are fixed; their noise then shrinks the estimated translation).
@@ -67,6 +70,8 @@ class DirectParams:
     border: int = 2
     min_depth: float = 0.5
     max_depth: float = 400.0
+    max_disparity_step: float = 1.0
+    edge_radius: int = 1
     refine_depth: bool = True
     disparity_prior_weight: float = 5.0
 
@@ -125,6 +130,15 @@ def select_pixels(image: np.ndarray, disparity: np.ndarray, camera: StereoCamera
         depth = fu * baseline / disparity
     ok = np.isfinite(depth) & (disparity > 0) & (depth >= params.min_depth) & (depth <= params.max_depth)
     ok &= magnitude >= params.min_gradient
+    if params.max_disparity_step > 0:
+        # Depth edges: stereo matching fattens the nearer surface there, and a pixel whose neighbours
+        # disagree is as likely to belong to either side. Invalid neighbours are ignored.
+        size = 2 * params.edge_radius + 1
+        kernel = np.ones((size, size), np.uint8)
+        finite = np.isfinite(disparity)
+        highest = cv2.dilate(np.where(finite, disparity, np.float32(-1e6)).astype(np.float32), kernel)
+        lowest = cv2.erode(np.where(finite, disparity, np.float32(1e6)).astype(np.float32), kernel)
+        ok &= highest - lowest <= params.max_disparity_step
     b = params.border
     ok[:b], ok[-b:], ok[:, :b], ok[:, -b:] = False, False, False, False
     rows, cols = np.nonzero(ok)

@@ -53,7 +53,7 @@ from selfsup_jax.geometry.stereo import StereoCamera, points_to_stereo, stereo_t
 from selfsup_jax.progress import Progress
 
 # Bump when the algorithm changes so that stale cached results are not reused.
-_CACHE_VERSION = 2
+_CACHE_VERSION = 3
 
 
 @dataclasses.dataclass(frozen=True)
