@@ -190,7 +190,7 @@ def _stereo_photometric(T_ts, ab, disparity, uv, reference, images, grads, camer
     dr_dq = jnp.stack([jnp.stack([fu * inv_z, zeros, -fu * (x - b) * inv_z ** 2], axis=-1), dv_dq], axis=1)
     src_right = uv - jnp.stack([d, zeros], axis=-1)
     positions = jnp.stack([src_right, left, right], axis=1)  # (N, 3, 2)
-    level_uv = (positions + 0.5) / scale - 0.5
+    level_uv = _level_coordinates(positions, scale)
     height, width = images.shape[1:]
     inside = ((level_uv[..., 0] >= 1) & (level_uv[..., 0] <= width - 2) & (level_uv[..., 1] >= 1)
               & (level_uv[..., 1] <= height - 2))
@@ -256,7 +256,7 @@ def _align_level(T_ts, ab, disparity, disparity_prior, valid, uv, reference, ima
 
 @jax.jit
 def _cost(T_ts, ab, disparity, valid, uv, reference, images, grads, camera):
-    """(N,) Huber cost of each pixel in the target left image at full resolution, and (N,) use mask."""
+    """(N,) residuals of each pixel in the target left image at full resolution, and (N,) use mask."""
     r, _, _, inside = _stereo_photometric(T_ts, ab, disparity, uv, reference, images, grads, camera, 1.0)
     return r[:, 1], valid & inside[:, 1]
 
@@ -301,16 +301,19 @@ def align_direct(T_init: np.ndarray, source: tuple[np.ndarray, np.ndarray], targ
         gv, gu = np.gradient(levels[level], axis=(1, 2))
         return scale, reference, jnp.asarray(levels[level]), (jnp.asarray(gu), jnp.asarray(gv))
 
+    # Full resolution serves the last pose-only stage, the depth stage and the final scoring.
+    inputs = [level_inputs(level) for level in range(params.levels)]
+
     # Coarse to fine on the pose alone, then (optionally) pose and disparities at full resolution:
     # freeing the disparities far from the solution lets them absorb misalignment.
     schedule = [(level, False) for level in reversed(range(params.levels))]
     if params.refine_depth:
         schedule.append((0, True))
     for level, refine_depth in schedule:
-        scale, reference, images, grads = level_inputs(level)
+        scale, reference, images, grads = inputs[level]
         T, ab, disparity = _align_level(T, ab, disparity, prior, valid, uv, reference, images, grads, camera,
                                         jnp.float32(scale), huber, prior_weight, params.iterations, refine_depth)
-    _, reference, images, grads = level_inputs(0)
+    _, reference, images, grads = inputs[0]
     # Both poses are scored in the target left image with the fitted brightness change, the start with
     # the stereo-matched disparities, the end with the refined ones.
     r_start, use_start = _cost(jnp.asarray(T_init, jnp.float32), ab, prior, valid, uv, reference, images, grads,

@@ -45,11 +45,11 @@ import numpy as np
 
 from selfsup_jax.data.disparity import DisparityCache
 from selfsup_jax.data.experience import Experience
-from selfsup_jax.odometry.direct import align_direct, select_pixels
 from selfsup_jax.features.sampling import bilinear_sample_finite
 from selfsup_jax.geometry import se3
 from selfsup_jax.geometry.ransac import ransac_pose
 from selfsup_jax.geometry.stereo import StereoCamera, points_to_stereo, stereo_to_points
+from selfsup_jax.odometry.direct import align_direct, select_pixels
 from selfsup_jax.progress import Progress
 
 # Bump when the algorithm changes so that stale cached results are not reused.
