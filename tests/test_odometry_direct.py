@@ -8,7 +8,7 @@ import pytest
 from selfsup_jax.geometry import se3
 from selfsup_jax.geometry.stereo import StereoCamera
 from selfsup_jax.odometry import DirectParams, align_direct, select_pixels
-from selfsup_jax.odometry.direct import _stereo_photometric
+from selfsup_jax.odometry.direct import _stereo_photometric, stereo_scale
 
 # A small rectified rig (pixel centres at integers).
 _FU, _CU, _CV, _B, _W, _H = 64.0, 63.5, 31.5, 0.24, 128, 64
@@ -133,8 +133,9 @@ def test_disparity_refinement_removes_the_scale_bias_of_biased_disparities():
     source, target, disparity = _stereo_frames(T_true)
     biased = disparity - 0.4  # stereo matching that underestimates every disparity
     uvd = select_pixels(source[0], biased, _CAMERA)
-    fixed = align_direct(T_true, source, target, uvd, _CAMERA, DirectParams(refine_depth=False))
-    refined = align_direct(T_true, source, target, uvd, _CAMERA, DirectParams(refine_depth=True))
+    # The rescale would fit the slope of these biased stereo disparities; this test is of the refinement.
+    fixed = align_direct(T_true, source, target, uvd, _CAMERA, DirectParams(refine_depth=False, rescale=False))
+    refined = align_direct(T_true, source, target, uvd, _CAMERA, DirectParams(refine_depth=True, rescale=False))
     scale = lambda r: np.linalg.norm(r.T_ts[:3, 3]) / np.linalg.norm(T_true[:3, 3])
     # Depths too large (by 6 % on the road, 50 % on the wall) make the fixed-disparity alignment
     # overestimate the translation; the disparity prior keeps a little of the bias after refinement.
@@ -145,6 +146,47 @@ def test_disparity_refinement_removes_the_scale_bias_of_biased_disparities():
     truth = disparity[uvd[:, 1].astype(int), uvd[:, 0].astype(int)]
     assert np.median(np.abs(refined.disparity - truth)) < 0.5 * np.median(np.abs(uvd[:, 2] - truth))
     np.testing.assert_array_equal(fixed.disparity, uvd[:, 2])
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_rescale_undoes_part_of_the_translation_shrinkage_from_noisy_disparities(seed):
+    T_true = _pose(0.5, 0.0, [0.0, 0.0, -1.0])
+    source, target, disparity = _stereo_frames(T_true)
+    rng = np.random.default_rng(seed)
+    # Zero-mean noise (truncated at 2 σ, so no disparity turns negative) in the stereo disparities.
+    noisy = disparity + np.clip(0.4 * rng.standard_normal(disparity.shape), -0.8, 0.8).astype(np.float32)
+    uvd = select_pixels(source[0], noisy, _CAMERA)
+    scale = lambda r: np.linalg.norm(r.T_ts[:3, 3]) / np.linalg.norm(T_true[:3, 3])
+    fixed = align_direct(T_true, source, target, uvd, _CAMERA, DirectParams(refine_depth=False, rescale=False))
+    rescaled = align_direct(T_true, source, target, uvd, _CAMERA, DirectParams(refine_depth=False))
+    # Errors in the variables: noisy depths shrink the fitted translation.
+    assert scale(fixed) < 0.93
+    assert abs(scale(rescaled) - 1) < 0.7 * abs(scale(fixed) - 1)
+    assert rescaled.scale_correction == pytest.approx(scale(fixed) / scale(rescaled), rel=1e-6)
+    np.testing.assert_allclose(rescaled.T_ts[:3, :3], fixed.T_ts[:3, :3], atol=1e-9)  # rotation untouched
+    # With noise-free images the disparity refinement already removes most of the shrinkage; the
+    # rescale after it does not make the scale worse.
+    refined = align_direct(T_true, source, target, uvd, _CAMERA, DirectParams(rescale=False))
+    both = align_direct(T_true, source, target, uvd, _CAMERA)
+    assert abs(scale(refined) - 1) < 0.05
+    assert abs(scale(both) - 1) <= abs(scale(refined) - 1) + 0.005
+
+
+def test_stereo_scale_is_not_attenuated_by_stereo_noise_and_ignores_outliers():
+    rng = np.random.default_rng(3)
+    c = 0.97
+    truth = rng.uniform(1.0, 12.0, 4000)
+    motion = truth / c + 0.02 * rng.standard_normal(4000)  # precise
+    stereo = truth + 1.0 * rng.standard_normal(4000)  # noisy, as stereo at night
+    stereo[:400] = rng.uniform(0.5, 20.0, 400)  # 10 % gross mismatches
+    keep = stereo > 0
+    assert stereo_scale(stereo[keep], motion[keep]) == pytest.approx(c, abs=0.01)
+    # The reverse fit, motion on stereo (noise in the regressor), is attenuated: its slope is far
+    # from 1 / c.
+    good = slice(400, None)
+    reverse = np.sum(stereo[good] * motion[good]) / np.sum(stereo[good] ** 2)
+    assert abs(reverse * c - 1) > 0.01
+    assert np.isnan(stereo_scale(np.zeros(0), np.zeros(0)))
 
 
 def test_align_direct_keeps_the_start_without_enough_pixels():

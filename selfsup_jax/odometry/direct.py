@@ -14,6 +14,13 @@ right image and in both target images (a two-frame photometric bundle adjustment
 eliminated per pixel by a Schur complement). With the stereo disparities held fixed, their noise and
 bias shrink the estimated translation (errors in the variables).
 
+Where the images are too noisy for that (at night), the stereo disparities stay noisy, and as
+regressors of the pose fit they still shrink the translation. A last step therefore fits, with the
+pose fixed, each pixel's disparity from the target left image alone (the "motion disparity", over a
+small patch; the temporal baseline is several times the stereo one) and divides the translation by
+the robust slope of the stereo disparities against these (`stereo_scale`), a fit in which the stereo
+noise sits in the response and biases nothing.
+
 Intensities are those of illumination-normalised images (`stereo_vo.normalise_illumination`): with raw
 night images the headlight pattern, which moves with the camera, pulls the estimate to zero motion.
 An affine brightness change of each image is estimated with the pose.
@@ -59,6 +66,14 @@ class DirectParams:
         disparities are fixed; their noise then shrinks the estimated translation).
       disparity_prior_weight: weight (grey levels² per pixel² of disparity change) of the prior that
         holds each refined disparity to its stereo-matched value.
+      rescale: correct the translation's length last, from a regression of the stereo disparities on
+        the disparities that the temporal image motion alone implies (`motion_disparity`).
+      rescale_radius: the motion disparity of a pixel is fitted over its (2r + 1)² neighbourhood.
+      rescale_iterations: Gauss–Newton steps of each pixel's motion disparity.
+      rescale_min_information: pixels whose motion disparity has less Gauss–Newton information
+        (grey levels² per pixel² of disparity) than this are not used for the scale.
+      rescale_min_pixels, max_rescale: the scale is corrected only with at least this many pixels and
+        when the correction factor lies within [1 / max_rescale, max_rescale].
     """
 
     max_pixels: int = 3000
@@ -74,6 +89,12 @@ class DirectParams:
     edge_radius: int = 1
     refine_depth: bool = True
     disparity_prior_weight: float = 5.0
+    rescale: bool = True
+    rescale_radius: int = 1
+    rescale_iterations: int = 10
+    rescale_min_information: float = 100.0
+    rescale_min_pixels: int = 100
+    max_rescale: float = 1.25
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,7 +104,12 @@ class DirectResult:
     T_ts: (4, 4) refined source → target pose; cost_start / cost_end: mean Huber cost per pixel of
     the pixels that project inside the target at both poses, at full resolution; num_pixels: those
     pixels; disparity: (N,) refined disparities of the N source pixels given (their input values
-    without depth refinement); improved: cost_end < cost_start.
+    without depth refinement); scale_correction: the factor the translation was divided by
+    (`stereo_scale`; 1 when not rescaled); improved: cost_end < cost_start.
+
+    Rescaling leaves cost_end as it is: the warp of a pixel depends on its disparity and the
+    translation only through their product, so (T with t ÷ s, disparities × s) moves every pixel as
+    (T, disparities) does.
     """
 
     T_ts: np.ndarray
@@ -91,6 +117,7 @@ class DirectResult:
     cost_end: float
     num_pixels: int
     disparity: np.ndarray | None = None
+    scale_correction: float = 1.0
 
     @property
     def improved(self) -> bool:
@@ -254,6 +281,71 @@ def _align_level(T_ts, ab, disparity, disparity_prior, valid, uv, reference, ima
     return jax.lax.fori_loop(0, iterations, step, (T_ts, ab, disparity))
 
 
+def _pattern(radius: int) -> np.ndarray:
+    """(P, 2) float32 offsets of the (2 radius + 1)² neighbourhood of a pixel."""
+    steps = np.arange(-radius, radius + 1, dtype=np.float32)
+    return np.stack(np.meshgrid(steps, steps), axis=-1).reshape(-1, 2)
+
+
+@functools.partial(jax.jit, static_argnames=("image", "group", "iterations"))
+def _pixel_disparity(T_ts, ab, disparity, valid, uv, reference, images, grads, camera, huber, image: int,
+                     group: int, iterations: int):
+    """Each source pixel's disparity from one other image alone, the pose held fixed.
+
+    image 0 (source right) gives a stereo disparity, image 1 (target left) the disparity that the
+    motion implies. Each of the N source pixels is fitted over `group` neighbourhood pixels (uv,
+    reference: (N · group,) rows, pixel-major) that share its disparity; Gauss–Newton steps are
+    clipped to 1 px. Returns the (N,) disparities and their (N,) Gauss–Newton information Σ w J²
+    (grey levels² per pixel²: the inverse variance per unit intensity noise variance).
+    """
+    n = disparity.shape[0]
+    use_pixel = jnp.repeat(valid, group)
+
+    def normal_equations(d):
+        r, _, J_d, inside = _stereo_photometric(T_ts, ab, jnp.repeat(d, group), uv, reference, images, grads,
+                                                camera, 1.0)
+        r, J_d = r[:, image].reshape(n, group), J_d[:, image].reshape(n, group)
+        use = (inside[:, image] & use_pixel).reshape(n, group)
+        w = jnp.where(use, jnp.minimum(1.0, huber / jnp.maximum(jnp.abs(r), 1e-6)), 0.0)
+        return jnp.sum(w * J_d * J_d, axis=1), jnp.sum(w * J_d * r, axis=1)
+
+    def step(_, d):
+        H, b = normal_equations(d)
+        moved = jnp.maximum(d - jnp.clip(b / jnp.maximum(H, 1e-6), -1.0, 1.0), 0.05)
+        return jnp.where(valid & (H > 1e-6), moved, d)
+
+    d = jax.lax.fori_loop(0, iterations, step, disparity)
+    return d, normal_equations(d)[0]
+
+
+def stereo_scale(stereo: np.ndarray, motion: np.ndarray, iterations: int = 10) -> float:
+    """Slope c of stereo disparities against motion disparities (robust fit through the origin).
+
+    With the translation estimated short by a factor c, the disparities that the image motion implies
+    are the true ones ÷ c (the warp depends on disparity × translation only), so stereo ≈ c · motion.
+    Noise in the stereo disparities sits in the response of this fit and does not bias its slope,
+    while, as regressors of the pose fit, it shrinks the translation. Noise in the motion disparities
+    biases c low (the translation is then over-corrected); they come from a patch and the temporal
+    baseline, which is several times the stereo one. Iteratively reweighted least squares with a
+    Huber weight at 1.5 robust standard deviations, started at the median ratio.
+
+    Args:
+      stereo, motion: (M,) positive disparities of the same pixels.
+    Returns:
+      c (NaN when M = 0).
+    """
+    stereo, motion = np.asarray(stereo, np.float64), np.asarray(motion, np.float64)
+    if len(stereo) == 0:
+        return float("nan")
+    slope = float(np.median(stereo / motion))
+    for _ in range(iterations):
+        residual = stereo - slope * motion
+        sigma = 1.4826 * np.median(np.abs(residual)) + 1e-12
+        w = np.minimum(1.0, 1.5 * sigma / np.maximum(np.abs(residual), 1e-12))
+        slope = float(np.sum(w * motion * stereo) / np.sum(w * motion * motion))
+    return slope
+
+
 @jax.jit
 def _cost(T_ts, ab, disparity, valid, uv, reference, images, grads, camera):
     """(N,) residuals of each pixel in the target left image at full resolution, and (N,) use mask."""
@@ -314,6 +406,19 @@ def align_direct(T_init: np.ndarray, source: tuple[np.ndarray, np.ndarray], targ
         T, ab, disparity = _align_level(T, ab, disparity, prior, valid, uv, reference, images, grads, camera,
                                         jnp.float32(scale), huber, prior_weight, params.iterations, refine_depth)
     _, reference, images, grads = inputs[0]
+    scale_correction = 1.0
+    if params.rescale:
+        offsets = jnp.asarray(_pattern(params.rescale_radius))
+        patch_uv = (uv[:, None, :] + offsets[None]).reshape(-1, 2)
+        patch_reference = bilinear_sample(jnp.asarray(src_levels[0]), patch_uv)
+        motion, information = (np.asarray(x)[:len(uvd)] for x in _pixel_disparity(
+            T, ab, prior, valid, patch_uv, patch_reference, images, grads, camera, huber, 1, len(offsets),
+            params.rescale_iterations))
+        use = np.asarray(valid)[:len(uvd)] & (motion > 0.1) & (information >= params.rescale_min_information)
+        if use.sum() >= params.rescale_min_pixels:
+            c = stereo_scale(uvd[use, 2], motion[use])
+            if 1.0 / params.max_rescale <= c <= params.max_rescale:
+                scale_correction = c
     # Both poses are scored in the target left image with the fitted brightness change, the start with
     # the stereo-matched disparities, the end with the refined ones.
     r_start, use_start = _cost(jnp.asarray(T_init, jnp.float32), ab, prior, valid, uv, reference, images, grads,
@@ -324,4 +429,6 @@ def align_direct(T_init: np.ndarray, source: tuple[np.ndarray, np.ndarray], targ
         return DirectResult(T_init, np.inf, np.inf, int(both.sum()))
     start = float(np.asarray(_huber_cost(r_start, huber))[both].mean())
     end = float(np.asarray(_huber_cost(r_end, huber))[both].mean())
-    return DirectResult(np.asarray(T, np.float64), start, end, int(both.sum()), np.asarray(disparity)[:len(uvd)])
+    T_ts = np.asarray(T, np.float64)
+    T_ts[:3, 3] /= scale_correction
+    return DirectResult(T_ts, start, end, int(both.sum()), np.asarray(disparity)[:len(uvd)], scale_correction)

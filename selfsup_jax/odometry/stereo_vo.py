@@ -53,7 +53,7 @@ from selfsup_jax.odometry.direct import align_direct, select_pixels
 from selfsup_jax.progress import Progress
 
 # Bump when the algorithm changes so that stale cached results are not reused.
-_CACHE_VERSION = 3
+_CACHE_VERSION = 4
 
 
 @dataclasses.dataclass(frozen=True)
