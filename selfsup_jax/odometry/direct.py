@@ -67,7 +67,7 @@ class DirectParams:
       disparity_prior_weight: weight (grey levels² per pixel² of disparity change) of the prior that
         holds each refined disparity to its stereo-matched value.
       rescale: correct the translation's length last, from a regression of the stereo disparities on
-        the disparities that the temporal image motion alone implies (`motion_disparity`).
+        the disparities that the temporal image motion alone implies (`_pixel_disparity`, `stereo_scale`).
       rescale_radius: the motion disparity of a pixel is fitted over its (2r + 1)² neighbourhood.
       rescale_iterations: Gauss–Newton steps of each pixel's motion disparity.
       rescale_min_information: pixels whose motion disparity has less Gauss–Newton information
