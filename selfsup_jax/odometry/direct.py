@@ -67,7 +67,7 @@ class DirectParams:
       disparity_prior_weight: weight (grey levels² per pixel² of disparity change) of the prior that
         holds each refined disparity to its stereo-matched value.
       rescale: correct the translation's length last, from a regression of the stereo disparities on
-        the disparities that the temporal image motion alone implies (`_pixel_disparity`, `stereo_scale`).
+        the disparities that the temporal image motion alone implies (`_motion_disparity`, `stereo_scale`).
       rescale_radius: the motion disparity of a pixel is fitted over its (2r + 1)² neighbourhood.
       rescale_iterations: Gauss–Newton steps of each pixel's motion disparity.
       rescale_min_information: pixels whose motion disparity has less Gauss–Newton information
@@ -180,6 +180,34 @@ def _level_coordinates(uv: jax.Array, scale: float) -> jax.Array:
     return (uv + 0.5) / scale - 0.5
 
 
+def _warp(T_ts, disparity, uv, camera):
+    """Source pixels (N, 2) with disparities (N,) moved into the target camera by T_ts.
+
+    Returns the disparities as used (floored at 1e-3), the (N, 3) target-camera points q and their
+    (N, 3) derivative with respect to the disparity.
+    """
+    fu, fv, cu, cv, b = camera.fu, camera.fv, camera.cu, camera.cv, camera.baseline
+    d = jnp.maximum(disparity, 1e-3)
+    z = fu * b / d
+    p = jnp.stack([(uv[:, 0] - cu) * z / fu, (uv[:, 1] - cv) * z / fv, z], axis=-1)
+    C, r_t = T_ts[:3, :3], T_ts[:3, 3]
+    return d, p @ C.T + r_t, (-p / d[:, None]) @ C.T
+
+
+def _project_left(q, camera):
+    """(N, 2) positions of target-camera points q in the target left image, (N, 2, 3) d position / d q,
+    (N,) bool in front of the camera, and (N,) 1 / depth (1 behind it)."""
+    fu, fv, cu, cv = camera.fu, camera.fv, camera.cu, camera.cv
+    x, y, zq = q[:, 0], q[:, 1], q[:, 2]
+    front = zq > 1e-2
+    inv_z = 1.0 / jnp.where(front, zq, 1.0)
+    zeros = jnp.zeros_like(x)
+    left = jnp.stack([fu * x * inv_z + cu, fv * y * inv_z + cv], axis=-1)
+    dl_dq = jnp.stack([jnp.stack([fu * inv_z, zeros, -fu * x * inv_z ** 2], axis=-1),
+                       jnp.stack([zeros, fv * inv_z, -fv * y * inv_z ** 2], axis=-1)], axis=1)
+    return left, dl_dq, front, inv_z
+
+
 def _stereo_photometric(T_ts, ab, disparity, uv, reference, images, grads, camera, scale):
     """Residuals and Jacobians of each source pixel in the three other images at one pyramid level.
 
@@ -197,24 +225,14 @@ def _stereo_photometric(T_ts, ab, disparity, uv, reference, images, grads, camer
       r: (N, 3) residuals; J_g: (N, 3, 12) w.r.t. (ξ, ab.ravel()); J_d: (N, 3) w.r.t. disparity;
       inside: (N, 3) bool.
     """
-    fu, fv, cu, cv, b = camera.fu, camera.fv, camera.cu, camera.cv, camera.baseline
-    d = jnp.maximum(disparity, 1e-3)
-    z = fu * b / d
-    p = jnp.stack([(uv[:, 0] - cu) * z / fu, (uv[:, 1] - cv) * z / fv, z], axis=-1)
-    dp_dd = -p / d[:, None]
-    C, r_t = T_ts[:3, :3], T_ts[:3, 3]
-    q = p @ C.T + r_t
-    dq_dd = dp_dd @ C.T
-    x, y, zq = q[:, 0], q[:, 1], q[:, 2]
-    front = zq > 1e-2
-    inv_z = 1.0 / jnp.where(front, zq, 1.0)
+    fu, b = camera.fu, camera.baseline
+    d, q, dq_dd = _warp(T_ts, disparity, uv, camera)
+    left, dl_dq, front, inv_z = _project_left(q, camera)
+    x = q[:, 0]
     zeros = jnp.zeros_like(x)
-    # (N, 2) positions and (N, 2, 3) d position / d q in the target left and right images.
-    left = jnp.stack([fu * x * inv_z + cu, fv * y * inv_z + cv], axis=-1)
+    # The target right image sees q shifted by the baseline along x.
     right = left - jnp.stack([fu * b * inv_z, zeros], axis=-1)
-    dv_dq = jnp.stack([zeros, fv * inv_z, -fv * y * inv_z ** 2], axis=-1)
-    dl_dq = jnp.stack([jnp.stack([fu * inv_z, zeros, -fu * x * inv_z ** 2], axis=-1), dv_dq], axis=1)
-    dr_dq = jnp.stack([jnp.stack([fu * inv_z, zeros, -fu * (x - b) * inv_z ** 2], axis=-1), dv_dq], axis=1)
+    dr_dq = dl_dq.at[:, 0, 2].set(-fu * (x - b) * inv_z ** 2)
     src_right = uv - jnp.stack([d, zeros], axis=-1)
     positions = jnp.stack([src_right, left, right], axis=1)  # (N, 3, 2)
     level_uv = _level_coordinates(positions, scale)
@@ -287,25 +305,32 @@ def _pattern(radius: int) -> np.ndarray:
     return np.stack(np.meshgrid(steps, steps), axis=-1).reshape(-1, 2)
 
 
-@functools.partial(jax.jit, static_argnames=("image", "group", "iterations"))
-def _pixel_disparity(T_ts, ab, disparity, valid, uv, reference, images, grads, camera, huber, image: int,
-                     group: int, iterations: int):
-    """Each source pixel's disparity from one other image alone, the pose held fixed.
+@functools.partial(jax.jit, static_argnames=("group", "iterations"))
+def _motion_disparity(T_ts, ab, disparity, valid, uv, reference, image, grads, camera, huber, group: int,
+                      iterations: int):
+    """Each source pixel's disparity from the target left image alone, the pose held fixed.
 
-    image 0 (source right) gives a stereo disparity, image 1 (target left) the disparity that the
-    motion implies. Each of the N source pixels is fitted over `group` neighbourhood pixels (uv,
-    reference: (N · group,) rows, pixel-major) that share its disparity; Gauss–Newton steps are
-    clipped to 1 px. Returns the (N,) disparities and their (N,) Gauss–Newton information Σ w J²
-    (grey levels² per pixel²: the inverse variance per unit intensity noise variance).
+    Each of the N source pixels is fitted over `group` neighbourhood pixels (uv, reference:
+    (N · group,) rows, pixel-major) that share its disparity; Gauss–Newton steps are clipped to 1 px.
+    image, grads: the full-resolution target left image and its (d/du, d/dv); ab: the fitted
+    brightness parameters (row 1 is the target left image's). Returns the (N,) disparities and their
+    (N,) Gauss–Newton information Σ w J² (grey levels² per pixel²: the inverse variance per unit
+    intensity noise variance).
     """
     n = disparity.shape[0]
     use_pixel = jnp.repeat(valid, group)
+    height, width = image.shape
+    gain = 1.0 + ab[1, 0]
 
     def normal_equations(d):
-        r, _, J_d, inside = _stereo_photometric(T_ts, ab, jnp.repeat(d, group), uv, reference, images, grads,
-                                                camera, 1.0)
-        r, J_d = r[:, image].reshape(n, group), J_d[:, image].reshape(n, group)
-        use = (inside[:, image] & use_pixel).reshape(n, group)
+        _, q, dq_dd = _warp(T_ts, jnp.repeat(d, group), uv, camera)
+        left, dl_dq, front, _ = _project_left(q, camera)
+        inside = (front & (left[:, 0] >= 1) & (left[:, 0] <= width - 2) & (left[:, 1] >= 1)
+                  & (left[:, 1] <= height - 2))
+        g = jnp.stack([bilinear_sample(grads[0], left), bilinear_sample(grads[1], left)], axis=-1)
+        r = (bilinear_sample(image, left) * gain + ab[1, 1] - reference).reshape(n, group)
+        J_d = (gain * jnp.einsum("nk,nkj,nj->n", g, dl_dq, dq_dd)).reshape(n, group)
+        use = (inside & use_pixel).reshape(n, group)
         w = jnp.where(use, jnp.minimum(1.0, huber / jnp.maximum(jnp.abs(r), 1e-6)), 0.0)
         return jnp.sum(w * J_d * J_d, axis=1), jnp.sum(w * J_d * r, axis=1)
 
@@ -411,9 +436,9 @@ def align_direct(T_init: np.ndarray, source: tuple[np.ndarray, np.ndarray], targ
         offsets = jnp.asarray(_pattern(params.rescale_radius))
         patch_uv = (uv[:, None, :] + offsets[None]).reshape(-1, 2)
         patch_reference = bilinear_sample(jnp.asarray(src_levels[0]), patch_uv)
-        motion, information = (np.asarray(x)[:len(uvd)] for x in _pixel_disparity(
-            T, ab, prior, valid, patch_uv, patch_reference, images, grads, camera, huber, 1, len(offsets),
-            params.rescale_iterations))
+        motion, information = (np.asarray(x)[:len(uvd)] for x in _motion_disparity(
+            T, ab, prior, valid, patch_uv, patch_reference, images[1], (grads[0][1], grads[1][1]), camera, huber,
+            len(offsets), params.rescale_iterations))
         use = np.asarray(valid)[:len(uvd)] & (motion > 0.1) & (information >= params.rescale_min_information)
         if use.sum() >= params.rescale_min_pixels:
             c = stereo_scale(uvd[use, 2], motion[use])
