@@ -9,6 +9,15 @@ checkpoint of --workdir — and prints, per set: the median distance in pixels b
 target point and the ground-truth projection of its source point, the fraction within 2 and 5 pixels,
 the median RANSAC inlier count and the RANSAC success rate. This is the figure that decides whether
 EM can start from a network: RANSAC needs inliers at its pixel threshold before any loss exists.
+
+Source points without a true match are left out of the pixel error, and counted: those whose
+projection leaves the target image (or lies behind the camera), and those occluded in the target
+(projected depth more than 5 % + 0.1 m beyond the target's own stereo depth at that pixel;
+`localization.metrics.target_visibility`). Against the trivial "no motion" answer it also prints the
+E-step pose's lateral slope against the true lateral offset over the pairs (least squares through
+the origin over the successful pairs, vehicle frame; 1 = right, 0 = the identity's answer) and the
+share of pairs whose E-step translation error is below the identity's, |t_true| (failures count as
+not below).
 """
 
 from __future__ import annotations
@@ -26,6 +35,7 @@ from selfsup_jax import geometry
 from selfsup_jax.data import load_dataset
 from selfsup_jax.data.disparity import DisparityCache
 from selfsup_jax.data.pairs import TRAIN_FILE, VAL_FILE, read_pairs
+from selfsup_jax.localization import metrics
 from selfsup_jax.training import checkpoints, losses
 from selfsup_jax.training import data as data_lib
 from selfsup_jax.training import step as step_lib
@@ -38,10 +48,14 @@ _WORKDIR = flags.DEFINE_string("workdir", "", "Training workdir whose best check
 _NUM_PAIRS = flags.DEFINE_integer("num_pairs", 16, "Pairs per set.")
 _BETWEEN = flags.DEFINE_list("between", [], "Experiences: add a set of training pairs joining them to others.")
 _JSON = flags.DEFINE_string("json", "", "Also write the figures to this JSON file.")
+# A source point is hidden in the target when it lies more than 5 % + 0.1 m beyond the target's own depth.
+_OCCLUSION_TOLERANCE, _OCCLUSION_MARGIN_M = 0.05, 0.1
 
 
 def _pair_figures(fwd, params, loader, dataset, rows) -> dict:
     errors, inliers, success, pose_error = [], [], [], []
+    T_est, T_true, T_sv = [], [], []
+    counts = {"points": 0, "outside_view": 0, "occluded": 0}
     for start in range(0, len(rows), 2):
         chunk = rows[start:start + 2]
         batch = loader.load_rows(chunk)
@@ -49,19 +63,39 @@ def _pair_figures(fwd, params, loader, dataset, rows) -> dict:
         corr, estimate = jax.device_get(fwd(params, batch, jax.random.key(start)))
         for b in range(len(chunk)):
             camera = jax.tree.map(lambda x: x[b], batch.camera)
-            projected = geometry.points_to_stereo(
-                geometry.transform_points(jnp.asarray(T_gt[b], jnp.float32), corr.p_src[b]), camera)
-            error = np.linalg.norm(np.asarray(projected)[:, :2] - corr.uv_trg[b], axis=-1)
-            errors.append(error[corr.valid[b]])
+            p_trg = geometry.transform_points(jnp.asarray(T_gt[b], jnp.float32), corr.p_src[b])
+            projected = np.asarray(geometry.points_to_stereo(p_trg, camera))
+            # Source points the target cannot see have no true match: leave them out of the error.
+            in_view, occluded = metrics.target_visibility(
+                projected[:, :2], np.asarray(p_trg)[:, 2], batch.target_disparity[b], batch.target_valid[b],
+                float(camera.fu), float(camera.baseline), _OCCLUSION_TOLERANCE, _OCCLUSION_MARGIN_M)
+            valid = np.asarray(corr.valid[b], bool)
+            counts["points"] += int(valid.sum())
+            counts["outside_view"] += int((valid & ~in_view).sum())
+            counts["occluded"] += int((valid & occluded).sum())
+            error = np.linalg.norm(projected[:, :2] - corr.uv_trg[b], axis=-1)
+            errors.append(error[valid & in_view & ~occluded])
             inliers.append(int(estimate.num_inliers[b]))
             success.append(bool(estimate.success[b]))
             T_err = np.linalg.inv(T_gt[b]) @ np.asarray(estimate.T_ts[b], np.float64)
             pose_error.append(np.linalg.norm(T_err[:3, 3]) if success[-1] else np.inf)
+            T_est.append(np.asarray(estimate.T_ts[b], np.float64))
+            T_true.append(T_gt[b])
+            T_sv.append(dataset[chunk[b][0]].calibration.T_sv)
     e, pose_error = np.concatenate(errors), np.array(pose_error)
-    return {"pairs": len(rows), "median_error_px": float(np.median(e)), "within_2px": float(np.mean(e < 2)),
-            "within_5px": float(np.mean(e < 5)), "median_inliers": float(np.median(inliers)),
-            "success_rate": float(np.mean(success)),
-            "pose_within_0.5m": float(np.mean(pose_error < 0.5)), "pose_within_2m": float(np.mean(pose_error < 2.0))}
+    T_est, T_true, T_sv, ok = np.stack(T_est), np.stack(T_true), np.stack(T_sv), np.array(success)
+    _, true_lateral, _ = metrics.vehicle_offsets(T_true, T_sv)
+    _, estimated_lateral, _ = metrics.vehicle_offsets(T_est, T_sv)
+    median = lambda x: float(np.median(x)) if x.size else None
+    return {"pairs": len(rows), "median_error_px": median(e),
+            "within_2px": float(np.mean(e < 2)) if e.size else None,
+            "within_5px": float(np.mean(e < 5)) if e.size else None,
+            "points": counts["points"], "points_measured": int(e.size),
+            "left_out_outside_view": counts["outside_view"], "left_out_occluded": counts["occluded"],
+            "median_inliers": float(np.median(inliers)), "success_rate": float(np.mean(success)),
+            "pose_within_0.5m": float(np.mean(pose_error < 0.5)), "pose_within_2m": float(np.mean(pose_error < 2.0)),
+            "lateral_slope": metrics.slope_through_origin(estimated_lateral, true_lateral, ok),
+            **metrics.identity_comparison(T_est, T_true, ok)}
 
 
 def main(argv):
@@ -106,10 +140,16 @@ def main(argv):
             continue
         report[name] = _pair_figures(fwd, state.params, loader, dataset, rows)
         r = report[name]
-        print(f"{name}: soft-assignment error median {r['median_error_px']:.1f} px, within 2 px "
-              f"{r['within_2px']:.0%}, within 5 px {r['within_5px']:.0%}; RANSAC inliers median "
+        fmt = lambda x, spec: "n/a" if x is None else format(x, spec)
+        print(f"{name}: soft-assignment error median {fmt(r['median_error_px'], '.1f')} px, within 2 px "
+              f"{fmt(r['within_2px'], '.0%')}, within 5 px {fmt(r['within_5px'], '.0%')} over "
+              f"{r['points_measured']} of {r['points']} source points (left out: {r['left_out_outside_view']} "
+              f"outside the target view, {r['left_out_occluded']} occluded in the target); RANSAC inliers median "
               f"{r['median_inliers']:.1f}, success {r['success_rate']:.0%}; pose within 0.5 m {r['pose_within_0.5m']:.0%}, "
-              f"within 2 m {r['pose_within_2m']:.0%} ({r['pairs']} pairs)", flush=True)
+              f"within 2 m {r['pose_within_2m']:.0%}; E-step lateral slope against the true lateral offset "
+              f"{fmt(r['lateral_slope'], '.2f')} (1 = right, 0 = no motion), beats the identity (translation error "
+              f"below |t_true|, median {fmt(r['median_identity_translation_error_m'], '.2f')} m) on "
+              f"{fmt(r['share_beats_identity'], '.0%')} of the pairs ({r['pairs']} pairs)", flush=True)
     if _JSON.value:
         pathlib.Path(_JSON.value).write_text(json.dumps(report, indent=1))
 

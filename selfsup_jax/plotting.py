@@ -1,4 +1,4 @@
-"""Small OpenCV-only plotting: heat maps, line plots, histograms, image grids and graphs.
+"""Small OpenCV-only plotting: heat maps, line plots, scatter plots, histograms, image grids and graphs.
 
 Every function returns an (H, W, 3) uint8 RGB image; `save_png` writes one atomically. The aim is
 figures a person can read at a glance, not publication quality.
@@ -48,7 +48,8 @@ def _nice_ticks(lo: float, hi: float, count: int = 5) -> np.ndarray:
         if (hi - lo) / (step * m) <= count:
             step *= m
             break
-    return np.arange(math.ceil(lo / step) * step, hi + 1e-9 * step, step)
+    ticks = np.arange(math.ceil(lo / step) * step, hi + 1e-9 * step, step)
+    return np.where(np.abs(ticks) < 1e-9 * step, 0.0, ticks)  # 0, not a rounding residue such as 7e-18
 
 
 def _format_tick(x: float) -> str:
@@ -138,6 +139,35 @@ def line_plot(series: Mapping[str, tuple[Sequence[float], Sequence[float]]], tit
                 for j in run:
                     cv2.circle(axes.image, (int(px[j]), int(py[j])), 2, color, -1)
     axes.legend(list(series))
+    return axes.image
+
+
+def scatter_plot(series: Mapping[str, tuple[Sequence[float], Sequence[float]]], title: str = "",
+                 xlabel: str = "", ylabel: str = "", size: tuple[int, int] = (480, 560),
+                 diagonal: bool = False) -> np.ndarray:
+    """One dot per finite (x, y) point of each named series; `diagonal` draws the line y = x on equal axes.
+
+    With `diagonal` both axes share one range (the union of x and y, and 0), so the line is the
+    square's diagonal and a point's distance from it reads the same along either axis.
+    """
+    xs = [np.asarray(s[0], float) for s in series.values()]
+    ys = [np.asarray(s[1], float) for s in series.values()]
+    xlim, ylim = _finite_range(xs), _finite_range(ys)
+    if diagonal:
+        lo, hi = min(xlim[0], ylim[0], 0.0), max(xlim[1], ylim[1], 0.0)
+        pad = 0.05 * (hi - lo)
+        xlim = ylim = (lo - pad, hi + pad)
+    axes = _Axes(size, xlim, ylim, title, xlabel, ylabel)
+    if diagonal:
+        lo, hi = axes.xlim[0], axes.xlim[1]
+        cv2.line(axes.image, (int(axes.x(lo)), int(axes.y(lo))), (int(axes.x(hi)), int(axes.y(hi))),
+                 PALETTE[len(xs) % len(PALETTE)], 1, cv2.LINE_AA)  # the legend's colour for its entry
+    for i, (x, y) in enumerate(zip(xs, ys)):
+        color = PALETTE[i % len(PALETTE)]
+        px, py = axes.x(x), axes.y(y)
+        for j in np.flatnonzero(np.isfinite(px) & np.isfinite(py)):
+            cv2.circle(axes.image, (int(round(px[j])), int(round(py[j]))), 2, color, -1, cv2.LINE_AA)
+    axes.legend(list(series) + (["y = x"] if diagonal else []))
     return axes.image
 
 

@@ -44,5 +44,22 @@ def get_config(arg=None):
     config.train.loss_space = "image"  # (u, v) pixel error: 3-D errors of far points are stereo noise
     config.train.loss_cap = 10.0  # pixels
     config.train.temporal_fraction = 0.5  # bootstrap: random init finds too few inliers on stage-1 pairs alone
-    config.train.temporal_max_gap = 1  # consecutive frames: the untrained net matches 1-frame gaps best
+    # Ties the descriptors to real motion from the first step: temporal pairs train against the stage-1
+    # VO pose of their drive (no ground truth), which is exact to ~1 %, instead of the E-step's.
+    config.train.temporal_target = "vo"
+    config.train.temporal_max_gap = 3  # 1..3 frames apart: with the VO teacher larger gaps need no E-step
+    # A teacher that beats identity: depth-weighted E-step, enough hypotheses for inlier ratios of 10 %
+    # (1024 minimal sets: 64 % chance of an all-inlier set), inliers re-scored after the refit, and a
+    # pair in the loss only with a well-supported pose.
+    config.train.depth_weighting = True
+    config.train.ransac_hypotheses = 1024
+    config.train.rescore = True
+    config.train.min_inliers = 10
+    config.train.min_inlier_ratio = 0.05
+    # A loss that sharpens matches: the assignment's spread around the teacher's projection, a score
+    # head that learns where matches land, and no assignment mass on pixels without depth.
+    config.train.spread_weight = 1.0
+    config.train.spread_cap = 10.0
+    config.train.score_weight = 1.0
+    config.model.match_valid_only = True
     return config

@@ -18,7 +18,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # 'teach:repeat' entries (experience names or indices), e.g. ('exp05_1200:exp12_2200',).
     c.pairs = ()
     c.num_pairs = 6                       # keep the first N pairs (0 = all)
-    c.methods = ("learned", "orb", "sift", "akaze")  # 'orb:128' = ORB with a 128-keypoint budget
+    # 'orb:128' = ORB with a 128-keypoint budget; 'learned_sparse' = the learned rows with sparse matching
+    c.methods = ("learned", "learned_sparse", "orb", "sift", "akaze")
     c.associations = ("ground_truth", "stage1")      # keyframe association(s) to report
     c.checkpoint = "best"                 # 'best' or 'latest' checkpoint of the workdir
     c.export = True                       # write the jax.export extractor next to that checkpoint
@@ -41,6 +42,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.localization.min_depth = 0.1
     c.localization.max_depth = 400.0
     c.localization.depth_weighting = True  # weights ÷ (z_live z_map): far points no longer dominate the refit
+    c.localization.depth_edge_px = 1.0    # no 3-D point where the 4 disparities of the bilinear cell span > 1 px
+    # Learned features: 'dense' searches each live keypoint over the map frame's descriptor map (as the
+    # training soft assignment does), 'sparse' matches the two frames' keypoints (mutual NN).
+    c.localization.matcher = "dense"
+    c.localization.dense_stride = 2       # coarse search grid (pixels)
+    c.localization.dense_radius = 2       # full-resolution soft-argmax window half-width (pixels)
 
     c.classical = ml_collections.ConfigDict()
     c.classical.max_keypoints = 500       # per frame, strongest first (OpenCV's ORB default)

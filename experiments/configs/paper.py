@@ -32,6 +32,7 @@ def get_config(arg=None):
     config.model.match_chunk_size = 4096  # target pixels per scan step (memory ~ keypoints x chunk)
     config.model.match_stride = 1  # target grid stride of the soft assignment; 1 = every pixel
     config.model.descriptor_eps = 1e-6  # variance guard of the per-pixel descriptor normalisation
+    config.model.match_valid_only = False  # soft assignment over target pixels with a valid disparity only
 
     config.train = ml_collections.ConfigDict()
     config.train.lr = 1e-5  # Adam learning rate (paper)
@@ -57,6 +58,16 @@ def get_config(arg=None):
     config.train.min_inliers = 6  # fewer RANSAC inliers: the pair is left out of the loss
     config.train.temporal_fraction = 0.0  # share of batch pairs replaced by neighbouring frames of one drive
     config.train.temporal_max_gap = 3  # those neighbours are 1..temporal_max_gap frames apart
+    # Levers beyond the paper (all off here; experiments/configs/cpu.py turns them on, BUILD_NOTES has
+    # the ablation): temporal pairs' teacher, E-step re-scoring and gating, spread and score terms.
+    config.train.temporal_target = "estep"  # temporal pairs train against 'estep' (the paper) or 'vo' (stage-1 VO)
+    config.train.rescore = False  # E-step inliers re-scored with the refit pose, then refit again
+    config.train.min_inlier_ratio = 0.0  # an E-step pair counts only with inliers >= this share of valid matches
+    config.train.spread_weight = 0.0  # weight of E_p[min(|q - t|^2, spread_cap^2)], the assignment's spread
+    config.train.spread_cap = 10.0  # pixels
+    config.train.score_weight = 0.0  # weight of the score head's cross-entropy (hit = match within score_threshold)
+    config.train.score_threshold = 2.0  # pixels
+    config.train.visibility_threshold = 1.0  # prior pairs: |projected - target disparity| <= this (px) to count
     config.train.min_depth = 0.1  # valid depth range of 3-D points (m)
     config.train.max_depth = 400.0
     config.train.supervised_inlier_threshold = 1.0  # supervised: inliers within this of T_gt p_s (m)

@@ -38,17 +38,23 @@ def _streaming_soft_assign(
     chunks,
     chunk_fn: Callable,
     temperature: float,
-) -> jnp.ndarray:
-    """Online-softmax weighted mean of target coordinates.
+    targets: jnp.ndarray | None = None,
+    cap: float = 0.0,
+):
+    """Online-softmax weighted mean of target coordinates (and, optionally, the spread around a target).
 
     Args:
       src_desc: (N, C) normalised descriptors.
       chunks: pytree with a leading axis over chunks, scanned over.
       chunk_fn: one element of `chunks` -> (desc (K, C), coords (K, 2), valid (K,) bool).
       temperature: softmax temperature tau on ZNCC.
+      targets: optional (N, 2) points t_i; then the expected capped squared distance
+        sum_j p_ij min(|q_j - t_i|^2, cap^2) is accumulated in the same pass.
+      cap: cap of that squared distance in pixels (0 = no cap).
 
     Returns:
-      (N, 2) float32; (0, 0) for a source whose targets are all invalid.
+      (N, 2) float32 expected coordinates; (0, 0) for a source whose targets are all invalid. With
+      `targets`, a tuple (coordinates, (N,) expected capped squared distances; 0 where all invalid).
     """
     num_src, channels = src_desc.shape
     # Folding 1 / (C * tau) into the source descriptors makes the chunk logits one matmul.
@@ -56,11 +62,15 @@ def _streaming_soft_assign(
     # A finite floor for the running max: a fully invalid chunk then gives exp(-inf - floor) = 0
     # instead of exp(-inf + inf) = NaN.
     floor = jnp.float32(-1e30)
+    with_spread = targets is not None
+    if with_spread:
+        targets = targets.astype(jnp.float32)
 
     @jax.checkpoint
     def body(carry, chunk):
-        running_max, total, weighted = carry
+        running_max, total, weighted, spread = carry
         desc, coords, valid = chunk_fn(chunk)
+        coords = coords.astype(jnp.float32)
         logits = jnp.dot(src, desc.astype(jnp.float32).T)
         logits = jnp.where(valid[None, :], logits, -jnp.inf)
         # The result does not depend on the shift, so it carries no gradient.
@@ -68,16 +78,24 @@ def _streaming_soft_assign(
         weights = jnp.exp(logits - new_max[:, None])
         rescale = jnp.exp(running_max - new_max)
         total = total * rescale + weights.sum(axis=-1)
-        weighted = weighted * rescale[:, None] + jnp.dot(weights, coords.astype(jnp.float32))
-        return (new_max, total, weighted), None
+        weighted = weighted * rescale[:, None] + jnp.dot(weights, coords)
+        if with_spread:
+            d2 = jnp.sum(jnp.square(coords[None, :, :] - targets[:, None, :]), axis=-1)
+            if cap > 0:
+                d2 = jnp.minimum(d2, cap * cap)
+            spread = spread * rescale + jnp.sum(weights * d2, axis=-1)
+        return (new_max, total, weighted, spread), None
 
     init = (
         jnp.full((num_src,), floor),
         jnp.zeros((num_src,), jnp.float32),
         jnp.zeros((num_src, 2), jnp.float32),
+        jnp.zeros((num_src,), jnp.float32),
     )
-    (_, total, weighted), _ = jax.lax.scan(body, init, chunks)
-    return weighted / jnp.where(total > 0, total, 1.0)[:, None]
+    (_, total, weighted, spread), _ = jax.lax.scan(body, init, chunks)
+    safe_total = jnp.where(total > 0, total, 1.0)
+    mean = weighted / safe_total[:, None]
+    return (mean, spread / safe_total) if with_spread else mean
 
 
 def soft_assign(
@@ -139,7 +157,10 @@ def soft_assign_maps(
     chunk_size: int = 4096,
     stride: int = 1,
     eps: float = 1e-6,
-) -> jnp.ndarray:
+    trg_valid: jnp.ndarray | None = None,
+    targets: jnp.ndarray | None = None,
+    cap: float = 0.0,
+):
     """Soft assignment over the target's descriptor grid, built chunk by chunk from the block maps.
 
     Equal to `soft_assign(src_desc, *dense_descriptors(trg_descriptor_maps, stride))` without ever
@@ -155,9 +176,14 @@ def soft_assign_maps(
       chunk_size: approximate number of target points per scan step (whole grid rows, at least one).
       stride: target grid stride in pixels; 1 = every pixel (the paper).
       eps: descriptor normalisation guard.
+      trg_valid: optional (H, W) bool full-resolution mask (e.g. valid disparity); a grid point takes
+        part only when every pixel of its stride x stride cell is valid.
+      targets, cap: optional (N, 2) points and cap: also return the expected capped squared distance
+        of each source's assignment from its target (`_streaming_soft_assign`).
 
     Returns:
-      (N, 2) float32 (u, v) pixels, differentiable in src_desc and the block maps.
+      (N, 2) float32 (u, v) pixels, differentiable in src_desc and the block maps; with `targets`, the
+      tuple (uv, (N,) expected capped squared distance).
     """
     image_hw = trg_descriptor_maps[0].shape[:2]
     rows, cols = descriptors_lib.grid_coordinates(image_hw, stride)
@@ -165,20 +191,25 @@ def soft_assign_maps(
     rows_per_chunk = max(1, min(num_rows, chunk_size // num_cols))
     num_chunks = math.ceil(num_rows / rows_per_chunk)
     pad = num_chunks * rows_per_chunk - num_rows
+    if trg_valid is None:
+        grid_valid = jnp.ones((num_rows, num_cols), bool)
+    else:
+        if tuple(trg_valid.shape) != tuple(image_hw):
+            raise ValueError(f"soft_assign_maps: trg_valid must be {tuple(image_hw)}, got {trg_valid.shape}")
+        grid_valid = trg_valid.astype(bool).reshape(num_rows, stride, num_cols, stride).all(axis=(1, 3))
     chunks = (
         jnp.pad(rows, (0, pad), mode="edge").reshape(num_chunks, rows_per_chunk),
-        jnp.pad(jnp.ones((num_rows,), bool), (0, pad)).reshape(num_chunks, rows_per_chunk),
+        jnp.pad(grid_valid, ((0, pad), (0, 0))).reshape(num_chunks, rows_per_chunk, num_cols),
     )
 
     def chunk_fn(chunk):
-        chunk_rows, row_valid = chunk
+        chunk_rows, valid = chunk
         desc = descriptors_lib.descriptors_on_grid(trg_descriptor_maps, chunk_rows, cols, eps)
         u, v = jnp.meshgrid(cols, chunk_rows, indexing="xy")
         coords = jnp.stack([u, v], axis=-1).reshape(-1, 2)
-        valid = jnp.repeat(row_valid, num_cols)
-        return desc.reshape(-1, desc.shape[-1]), coords, valid
+        return desc.reshape(-1, desc.shape[-1]), coords, valid.reshape(-1)
 
-    return _streaming_soft_assign(src_desc, chunks, chunk_fn, temperature)
+    return _streaming_soft_assign(src_desc, chunks, chunk_fn, temperature, targets, cap)
 
 
 @flax.struct.dataclass
@@ -204,6 +235,7 @@ def soft_match(
     chunk_size: int = 4096,
     stride: int = 1,
     eps: float = 1e-6,
+    trg_valid: jnp.ndarray | None = None,
 ) -> SoftMatch:
     """`soft_assign_maps`, then the target descriptor and score at each soft-assigned point.
 
@@ -211,14 +243,115 @@ def soft_match(
       src_desc: (N, C) normalised source descriptors.
       trg_descriptor_maps: target block maps of one image (see `soft_assign_maps`).
       trg_scores: (H, W) target score map.
-      temperature, chunk_size, stride, eps: as in `soft_assign_maps`.
+      temperature, chunk_size, stride, eps, trg_valid: as in `soft_assign_maps`.
     """
-    uv = soft_assign_maps(src_desc, trg_descriptor_maps, temperature, chunk_size, stride, eps)
+    uv = soft_assign_maps(src_desc, trg_descriptor_maps, temperature, chunk_size, stride, eps, trg_valid)
     return SoftMatch(
         uv=uv,
         descriptors=descriptors_lib.sample_descriptors(trg_descriptor_maps, uv, eps),
         scores=sampling.bilinear_sample(trg_scores, uv),
     )
+
+
+@flax.struct.dataclass
+class DenseMatch:
+    """Matches of N source descriptors searched over a whole target image.
+
+    Attributes:
+      uv: (N, 2) float32 sub-pixel target points (u, v), the soft-argmax inside the window.
+      similarity: (N,) float32 ZNCC of the source descriptor with the target descriptor at uv.
+      valid: (N,) bool, the search found a valid target point (False when every candidate was masked).
+    """
+
+    uv: jnp.ndarray
+    similarity: jnp.ndarray
+    valid: jnp.ndarray
+
+
+def dense_match(
+    src_desc: jnp.ndarray,
+    trg_descriptor_maps,
+    temperature: float = 0.01,
+    coarse_stride: int = 2,
+    radius: int = 2,
+    chunk_size: int = 4096,
+    eps: float = 1e-6,
+    trg_valid: jnp.ndarray | None = None,
+) -> DenseMatch:
+    """Each source descriptor against every target pixel: coarse argmax, then a windowed soft-argmax.
+
+    The coarse search takes the most similar point of the target grid with stride `coarse_stride`
+    (streamed over grid rows, like `soft_assign_maps`); the fine step evaluates the descriptors of the
+    (2 radius + 1)^2 full-resolution pixels around it and returns their softmax(zncc / tau)-weighted
+    mean, the same estimator as the training soft assignment restricted to the neighbourhood of its
+    mode, so a second, far mode cannot pull the point away.
+
+    Args:
+      src_desc: (N, C) normalised source descriptors.
+      trg_descriptor_maps: target block maps of one image (`NetOutput.descriptor_maps`, no batch).
+      temperature: tau of the windowed softmax.
+      coarse_stride: grid stride of the coarse search (divides the image size).
+      radius: half-width of the full-resolution window in pixels.
+      chunk_size: approximate number of grid points per coarse scan step.
+      eps: descriptor normalisation guard.
+      trg_valid: optional (H, W) bool, target pixels that may be matched (e.g. valid disparity).
+
+    Returns:
+      DenseMatch.
+    """
+    height, width = trg_descriptor_maps[0].shape[:2]
+    rows, cols = descriptors_lib.grid_coordinates((height, width), coarse_stride)
+    num_rows, num_cols = rows.shape[0], cols.shape[0]
+    num_src = src_desc.shape[0]
+    src = src_desc.astype(jnp.float32)
+    if trg_valid is None:
+        trg_valid = jnp.ones((height, width), bool)
+    trg_valid = trg_valid.astype(bool)
+    grid_valid = trg_valid.reshape(num_rows, coarse_stride, num_cols, coarse_stride).any(axis=(1, 3))
+    rows_per_chunk = max(1, min(num_rows, chunk_size // num_cols))
+    num_chunks = math.ceil(num_rows / rows_per_chunk)
+    pad = num_chunks * rows_per_chunk - num_rows
+    chunks = (
+        jnp.pad(rows, (0, pad), mode="edge").reshape(num_chunks, rows_per_chunk),
+        jnp.pad(grid_valid, ((0, pad), (0, 0))).reshape(num_chunks, rows_per_chunk, num_cols),
+    )
+
+    def coarse(carry, chunk):
+        best_sim, best_uv = carry
+        chunk_rows, valid = chunk
+        desc = descriptors_lib.descriptors_on_grid(trg_descriptor_maps, chunk_rows, cols, eps)
+        sim = jnp.dot(src, desc.reshape(-1, desc.shape[-1]).T) / src.shape[-1]
+        sim = jnp.where(valid.reshape(-1)[None, :], sim, -2.0)
+        k = jnp.argmax(sim, axis=-1)
+        u, v = jnp.meshgrid(cols, chunk_rows, indexing="xy")
+        coords = jnp.stack([u, v], axis=-1).reshape(-1, 2)
+        top = jnp.take_along_axis(sim, k[:, None], axis=-1)[:, 0]
+        better = top > best_sim
+        return (jnp.where(better, top, best_sim), jnp.where(better[:, None], coords[k], best_uv)), None
+
+    init = (jnp.full((num_src,), -2.0, jnp.float32), jnp.zeros((num_src, 2), jnp.float32))
+    (coarse_sim, coarse_uv), _ = jax.lax.scan(coarse, init, chunks)
+    found = coarse_sim > -2.0
+
+    # Full-resolution window around the coarse point (whole pixels, clipped to the image).
+    offsets = jnp.arange(-radius, radius + 1, dtype=jnp.float32)
+    du, dv = jnp.meshgrid(offsets, offsets, indexing="xy")
+    window = jnp.stack([du.reshape(-1), dv.reshape(-1)], axis=-1)  # (K, 2)
+    centre = jnp.floor(coarse_uv + 0.5)
+    limits = jnp.array([width - 1, height - 1], jnp.float32)
+    points = jnp.clip(centre[:, None, :] + window[None], 0.0, limits)  # (N, K, 2)
+    k = window.shape[0]
+    desc = descriptors_lib.sample_descriptors(trg_descriptor_maps, points.reshape(-1, 2), eps)
+    sim = jnp.einsum("nc,nkc->nk", src, desc.reshape(num_src, k, -1)) / src.shape[-1]
+    pixel_ok = trg_valid[points[..., 1].astype(jnp.int32), points[..., 0].astype(jnp.int32)]
+    logits = jnp.where(pixel_ok, sim / temperature, -jnp.inf)
+    any_ok = pixel_ok.any(axis=-1)
+    weights = jax.nn.softmax(jnp.where(any_ok[:, None], logits, 0.0), axis=-1)
+    uv = jnp.einsum("nk,nkd->nd", weights, points)
+    final = descriptors_lib.sample_descriptors(trg_descriptor_maps, uv, eps)
+    valid = found & any_ok
+    similarity = jnp.where(valid, zncc(src, final), -1.0)
+    return DenseMatch(uv=uv, similarity=similarity, valid=valid)
 
 
 def mutual_nearest_neighbours(

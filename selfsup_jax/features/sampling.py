@@ -107,6 +107,23 @@ def bilinear_sample_finite(image: jnp.ndarray, uv: jnp.ndarray):
     return jnp.where(mask, values, jnp.zeros_like(values)), valid
 
 
+def cell_spread(image: jnp.ndarray, uv: jnp.ndarray) -> jnp.ndarray:
+    """Max minus min of the four pixels that a bilinear sample at each point mixes.
+
+    Args:
+      image: (H, W) finite values (e.g. disparity with unknowns set to 0).
+      uv: (N, 2) float, (u, v) pixels.
+
+    Returns:
+      (N,) float, same dtype as the image; large across an edge of the image's values.
+    """
+    height, width = image.shape[:2]
+    u0, u1, _ = _axis_weights(uv[:, 0], width)
+    v0, v1, _ = _axis_weights(uv[:, 1], height)
+    corners = jnp.stack([image[v0, u0], image[v0, u1], image[v1, u0], image[v1, u1]], axis=-1)
+    return corners.max(axis=-1) - corners.min(axis=-1)
+
+
 def resample_rows_cols(image: jnp.ndarray, rows: jnp.ndarray, cols: jnp.ndarray) -> jnp.ndarray:
     """Sample an image on the grid rows x cols (separable bilinear, clamped at the border).
 

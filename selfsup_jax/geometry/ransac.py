@@ -95,6 +95,7 @@ def ransac_pose(
     calib: Any = None,
     min_inliers: int = 6,
     refit: bool = True,
+    rescore: bool = False,
 ) -> PoseEstimate:
     """Robust pose of 3-D correspondences: RANSAC on minimal sets, weighted SVD refit on the inliers.
 
@@ -117,6 +118,9 @@ def ransac_pose(
       calib: stereo intrinsics (`StereoCamera`, `StereoCalibration`, ...), required for 'stereo'.
       min_inliers: success needs at least this many inliers (static).
       refit: refit on the inliers (True) or return the best minimal-set pose (False).
+      rescore: after the refit, take the inliers of the refit pose (a minimal-set pose is noisy, so
+        its inlier set misses good points and keeps loose ones) and refit once more on them; the
+        returned inliers are then that second set. Needs `refit`.
     Returns:
       PoseEstimate. With fewer than three valid correspondences, or no well-shaped minimal set:
       identity, no inliers, success False.
@@ -134,15 +138,17 @@ def ransac_pose(
     return _ransac_pose(
         p_src, p_trg, weights, valid, key, threshold, calib, num_hypotheses=num_hypotheses,
         chunk_size=chunk_size, threshold_space=threshold_space, min_inliers=min_inliers, refit=refit,
+        rescore=rescore,
     )
 
 
 @functools.partial(
-    jax.jit, static_argnames=("num_hypotheses", "chunk_size", "threshold_space", "min_inliers", "refit")
+    jax.jit,
+    static_argnames=("num_hypotheses", "chunk_size", "threshold_space", "min_inliers", "refit", "rescore"),
 )
 def _ransac_pose(
     p_src, p_trg, weights, valid, key, threshold, calib, *, num_hypotheses, chunk_size, threshold_space,
-    min_inliers, refit,
+    min_inliers, refit, rescore=False,
 ) -> PoseEstimate:
     dtype = jnp.result_type(p_src, p_trg, jnp.float32)
     valid = (
@@ -205,12 +211,22 @@ def _ransac_pose(
     inliers = inliers_of(T_hyp) & found
     num_inliers = jnp.sum(inliers, dtype=jnp.int32)
     T_ts = T_hyp
-    if refit:
+    def refit_on(inliers, T_fallback):
         refit_weights = weights * inliers
         T_refit = weighted_kabsch(p_src, p_trg, refit_weights)
-        # All inliers may carry zero weight; the minimal-set pose is then the better answer.
+        # All inliers may carry zero weight; the fallback pose is then the better answer.
         use_refit = (jnp.sum(refit_weights) > MIN_TOTAL_WEIGHT) & jnp.all(jnp.isfinite(T_refit))
-        T_ts = jnp.where(use_refit, T_refit, T_hyp)
+        return jnp.where(use_refit, T_refit, T_fallback)
+
+    if refit:
+        T_ts = refit_on(inliers, T_hyp)
+        if rescore:
+            rescored = inliers_of(jax.lax.stop_gradient(T_ts)) & found
+            # Keep the first set when the refit pose explains fewer points (a degenerate refit).
+            better = jnp.sum(rescored) >= num_inliers
+            inliers = jnp.where(better, rescored, inliers)
+            num_inliers = jnp.sum(inliers, dtype=jnp.int32)
+            T_ts = jnp.where(better, refit_on(inliers, T_ts), T_ts)
     T_ts = jnp.where(found, T_ts, jnp.eye(4, dtype=dtype))
     success = found & (num_inliers >= min_inliers) & jnp.all(jnp.isfinite(T_ts))
     return PoseEstimate(T_ts, inliers, num_inliers, success)

@@ -18,15 +18,24 @@ Keyframe association (`config.associations`):
 
 Methods: 'learned' (the workdir's checkpoint), 'orb', 'sift', 'akaze' — the classical ones through
 the same disparity, 3-D points and `ransac_pose` settings; 'orb:500' sets a keypoint budget.
+Always evaluated next to them, with no configuration, features or OpenCV: 'identity' ("identity (no
+motion)" in the tables), the trivial estimate T_map_live = I on every frame (success on every frame,
+0 inliers). A figure the identity also reaches shows nothing about a method. It is listed under
+report.json's `reference_methods`, not `methods`.
 
 Metrics per pair and method: lateral error Δy (m) and heading error Δθ (deg) as RMSE over the
 successfully localized frames (median absolute values are in report.json too), median inlier count
-over all evaluated frames, success rate (RANSAC success: at least `min_inliers` inliers). When the
-training manifest is given, the same metrics are also reported on the frames whose teach and repeat
-images never appeared in a training pair ('held-out').
+over all evaluated frames, success rate (RANSAC success: at least `min_inliers` inliers), and against
+the identity: the slopes of estimated against true lateral offset and heading (least squares through
+the origin over the successful frames; offsets of T_map_live in the vehicle frame, `metrics`; 1 is
+perfect, 0 is the identity), the share of all frames whose |Δy| is below the identity's on the same
+frame, and Δy RMSE ÷ the identity's Δy RMSE. When the training manifest is given, the same metrics are
+also reported on the frames whose teach and repeat images never appeared in a training pair
+('held-out').
 
 Outputs in OUT (written to a temporary folder, then renamed): report.md, report.json, frames.npz (per
-frame results), inliers_<assoc>_<teach>_<repeat>.png, errors_<assoc>_{lateral,heading}.png.
+frame results), inliers_<assoc>_<teach>_<repeat>.png, errors_<assoc>_{lateral,heading}.png,
+offsets_<assoc>_<teach>_<repeat>_<method>.png (estimated against true lateral offset).
 """
 
 from __future__ import annotations
@@ -51,11 +60,12 @@ from selfsup_jax.data.loading import load_dataset
 from selfsup_jax.data.pairs import read_pairs
 from selfsup_jax.data.transforms import invert
 from selfsup_jax.geometry import StereoCamera, path_errors
-from selfsup_jax.localization import classical
+from selfsup_jax.localization import classical, metrics
 from selfsup_jax.localization.localize import (
     LocalizationSettings,
     keypoint_points,
     localize,
+    localize_dense,
     pose_from_matches,
 )
 from selfsup_jax.progress import Progress
@@ -66,6 +76,8 @@ from selfsup_jax.progress import Progress
 TABLE_I_HOURS = ((9.7, 6.73), (12.48, 21.97), (20.73, 12.48), (21.8, 21.97), (21.97, 5.57), (6.73, 11.43))
 ASSOCIATIONS = ("ground_truth", "stage1")
 REPORT_MD, REPORT_JSON, FRAMES_NPZ = "report.md", "report.json", "frames.npz"
+# The trivial "no motion" answer, evaluated on every pair and association next to the methods.
+IDENTITY, IDENTITY_LABEL = "identity", "identity (no motion)"
 
 
 class EvaluationError(ValueError):
@@ -184,6 +196,13 @@ def _localize_batch(map_f, live_f, map_d, live_d, camera, keys, *, settings):
     return jax.vmap(one)(map_f, live_f, map_d, live_d, keys)
 
 
+@functools.partial(jax.jit, static_argnames=("settings", "temperature", "eps"))
+def _localize_dense_batch(map_f, live_f, map_d, live_d, camera, keys, *, settings, temperature, eps):
+    """`localize_dense` over a batch of (map, live) frames (leading (B,) on all but camera)."""
+    one = lambda m, l, md, ld, k: localize_dense(m, l, md, ld, camera, k, settings, temperature, eps)
+    return jax.vmap(one)(map_f, live_f, map_d, live_d, keys)
+
+
 @functools.partial(jax.jit, static_argnames=("settings",))
 def _classical_batch(map_kp, live_kp, matches, map_d, live_d, camera, keys, *, settings):
     """Classical matches through the shared pipeline, batched: (B, K, 2) keypoints, (B, K) matches."""
@@ -197,31 +216,48 @@ def _classical_batch(map_kp, live_kp, matches, map_d, live_d, camera, keys, *, s
     return jax.vmap(one)(map_kp, live_kp, matches, map_d, live_d, keys)
 
 
+LEARNED_SPECS = ("learned", "learned_sparse")
+
+
 class LearnedMethod:
-    """The network's features (`inference.make_extractor`) and `localize.localize`."""
+    """The network's features (`inference.make_extractor`), matched by `settings.matcher`.
+
+    'dense' (`localize.localize_dense`): map frames keep their descriptor block maps
+    (`inference.DenseFeatures`) and every live keypoint is searched over them; 'sparse'
+    (`localize.localize`): mutual nearest neighbours between the two frames' keypoints.
+    """
 
     name = "learned"
 
     def __init__(self, params: Any, model_config: Any, settings: LocalizationSettings, batch_size: int):
         from selfsup_jax.localization.inference import make_extractor
 
+        self.dense = settings.matcher == "dense"
         self.extractor = make_extractor(params, model_config)
+        self.dense_extractor = make_extractor(params, model_config, dense=True) if self.dense else None
+        self.temperature = float(model_config.get("matching_temperature", 0.01))
+        self.eps = float(model_config.get("descriptor_eps", 1e-6))
         self.settings, self.batch_size = settings, batch_size
 
     def features(self, images: Sequence[np.ndarray], keys: Sequence[Any] = ()) -> list:
+        # Map keyframes (keys ('map', k)) keep their block maps for dense matching.
+        extractor = self.dense_extractor if (self.dense and keys and keys[0][0] == "map") else self.extractor
         out = []
         for start in range(0, len(images), self.batch_size):
             chunk = images[start:start + self.batch_size]
-            f = jax.device_get(self.extractor(_pad_batch(chunk, self.batch_size)))
+            f = jax.device_get(extractor(_pad_batch(chunk, self.batch_size)))
             out.extend(jax.tree_util.tree_map(lambda x, i=i: x[i], f) for i in range(len(chunk)))
         return out
 
     def localize(self, map_features, live_features, map_disp, live_disp, camera, keys):
         b = self.batch_size
         stack = lambda fs: jax.tree_util.tree_map(lambda *xs: _pad_batch(xs, b), *fs)
-        return jax.device_get(_localize_batch(
-            stack(map_features), stack(live_features), _pad_batch(map_disp, b), _pad_batch(live_disp, b),
-            camera, _pad_batch(keys, b), settings=self.settings))
+        args = (stack(map_features), stack(live_features), _pad_batch(map_disp, b), _pad_batch(live_disp, b),
+                camera, _pad_batch(keys, b))
+        if self.dense:
+            return jax.device_get(_localize_dense_batch(*args, settings=self.settings,
+                                                        temperature=self.temperature, eps=self.eps))
+        return jax.device_get(_localize_batch(*args, settings=self.settings))
 
 
 class ClassicalMethod:
@@ -267,8 +303,29 @@ class ClassicalMethod:
 # Metrics and report
 
 
-def summarize(success: np.ndarray, num_inliers: np.ndarray, lateral: np.ndarray, heading: np.ndarray) -> dict:
-    """Table I metrics of one pair and method from per-frame results (heading in radians)."""
+def summarize(success: np.ndarray, num_inliers: np.ndarray, lateral: np.ndarray, heading: np.ndarray, *,
+              true_offset: tuple[np.ndarray, np.ndarray] | None = None,
+              estimated_offset: tuple[np.ndarray, np.ndarray] | None = None,
+              identity_lateral: np.ndarray | None = None) -> dict:
+    """Table I metrics of one pair and method from per-frame results (heading in radians).
+
+    Args:
+      success, num_inliers: (F,) per-frame RANSAC success and inlier count.
+      lateral, heading: (F,) path errors (`frame_errors`), metres and radians.
+      true_offset: optional ((F,) lateral m, (F,) yaw rad) of the true relative poses in the vehicle
+        frame (`metrics.vehicle_offsets`); with `estimated_offset`, gives the slopes.
+      estimated_offset: optional, the same of the estimates.
+      identity_lateral: optional (F,) lateral errors of the identity estimate on the same frames; gives
+        the share of frames better than the identity and the RMSE ratio.
+    Returns:
+      dict of frames, successes, success_rate, median_inliers, lateral_rmse_m, heading_rmse_deg,
+      lateral_median_abs_m, heading_median_abs_deg and (None where undefined or not given)
+      lateral_slope / heading_slope (least squares through the origin of estimated against true
+      lateral offset / yaw over the successful frames: 1 is perfect, 0 is the identity),
+      share_lateral_below_identity (share of all frames, failed ones counting as not below, whose
+      |lateral error| is below the identity's) and lateral_rmse_over_identity (lateral_rmse_m ÷ the
+      identity's lateral RMSE over all frames).
+    """
     n = int(success.size)
     ok = success.astype(bool)
     lat, head = lateral[ok], np.degrees(heading[ok])
@@ -279,6 +336,15 @@ def summarize(success: np.ndarray, num_inliers: np.ndarray, lateral: np.ndarray,
     def median_abs(x):
         return float(np.median(np.abs(x))) if x.size else None
 
+    lateral_slope = heading_slope = share = ratio = None
+    if true_offset is not None and estimated_offset is not None:
+        lateral_slope = metrics.slope_through_origin(estimated_offset[0], true_offset[0], ok)
+        heading_slope = metrics.slope_through_origin(estimated_offset[1], true_offset[1], ok)
+    if identity_lateral is not None:
+        share = metrics.share_below(lateral, identity_lateral, ok)
+        identity_rmse = rmse(np.asarray(identity_lateral, np.float64))
+        if rmse(lat) is not None and identity_rmse:
+            ratio = rmse(lat) / identity_rmse
     return {
         "frames": n,
         "successes": int(ok.sum()),
@@ -288,6 +354,10 @@ def summarize(success: np.ndarray, num_inliers: np.ndarray, lateral: np.ndarray,
         "heading_rmse_deg": rmse(head),
         "lateral_median_abs_m": median_abs(lat),
         "heading_median_abs_deg": median_abs(head),
+        "lateral_slope": lateral_slope,
+        "heading_slope": heading_slope,
+        "share_lateral_below_identity": share,
+        "lateral_rmse_over_identity": ratio,
     }
 
 
@@ -299,12 +369,13 @@ def format_tables(report: dict, association: str, subset: str = "all") -> str:
     """Markdown: a Table I layout (methods × pairs) and a long layout (one row per pair and method)."""
     results = report["results"][association][subset]
     pairs = report["pairs"]
-    methods = report["methods"]
+    # The reference rows (the identity) first, under their labels; reports written before them have none.
+    labels = dict(report.get("reference_methods", {})) | {m: m for m in report["methods"]}
     header = "| method | " + " | ".join(
-        f"{p['teach']}→{p['repeat']} ({p['teach_label']}→{p['repeat_label']}) Δy / Δθ / inl / succ"
+        f"{p['teach']}→{p['repeat']} ({p['teach_label']}→{p['repeat_label']}) Δy / Δθ / inliers / success"
         for p in pairs) + " |"
     lines = [header, "|" + "---|" * (len(pairs) + 1)]
-    for m in methods:
+    for m, label in labels.items():
         cells = []
         for p in pairs:
             r = results[p["key"]].get(m)
@@ -314,19 +385,25 @@ def format_tables(report: dict, association: str, subset: str = "all") -> str:
             succ = None if r["success_rate"] is None else 100 * r["success_rate"]
             cells.append(f"{_fmt(r['lateral_rmse_m'], '.3f')} / {_fmt(r['heading_rmse_deg'], '.2f')} / "
                          f"{_fmt(r['median_inliers'], '.0f')} / {_fmt(succ, '.0f')}%")
-        lines.append(f"| {m} | " + " | ".join(cells) + " |")
-    long = ["| pair | method | frames | Δy RMSE (m) | Δθ RMSE (deg) | median inliers | success |",
-            "|---|---|---|---|---|---|---|"]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    long = ["| pair | method | frames | Δy RMSE (m) | Δy RMSE ÷ identity's | Δθ RMSE (deg) | Δy slope | "
+            "Δθ slope | share Δy below identity | median inliers | success |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
     for p in pairs:
-        for m in methods:
+        for m, label in labels.items():
             r = results[p["key"]].get(m)
             if r is None:
-                long.append(f"| {p['teach']}→{p['repeat']} | {m} | – | n/a | n/a | n/a | n/a |")
+                long.append(f"| {p['teach']}→{p['repeat']} | {label} | – |" + " n/a |" * 8)
                 continue
             succ = None if r["success_rate"] is None else 100 * r["success_rate"]
-            long.append(f"| {p['teach']}→{p['repeat']} | {m} | {r['frames']} | {_fmt(r['lateral_rmse_m'], '.3f')} | "
-                        f"{_fmt(r['heading_rmse_deg'], '.2f')} | {_fmt(r['median_inliers'], '.0f')} | "
-                        f"{_fmt(succ, '.1f')}% |")
+            share = r.get("share_lateral_below_identity")
+            share = "–" if share is None else f"{100 * share:.0f}%"
+            long.append(f"| {p['teach']}→{p['repeat']} | {label} | {r['frames']} | "
+                        f"{_fmt(r['lateral_rmse_m'], '.3f')} | "
+                        f"{_fmt(r.get('lateral_rmse_over_identity'), '.2f')} | {_fmt(r['heading_rmse_deg'], '.2f')} | "
+                        f"{_fmt(r.get('lateral_slope'), '.2f')} | {_fmt(r.get('heading_slope'), '.2f')} | "
+                        f"{share} | "
+                        f"{_fmt(r['median_inliers'], '.0f')} | {_fmt(succ, '.1f')}% |")
     return "\n".join(lines) + "\n\n" + "\n".join(long) + "\n"
 
 
@@ -335,7 +412,12 @@ def format_report(report: dict) -> str:
     out = ["# Teach & repeat localization", "",
            f"Data: `{report['data']}`; checkpoint: `{report.get('checkpoint') or 'none'}`; "
            f"frames per repeat: every {report['frame_stride']}. Δy, Δθ: RMSE over successful frames; "
-           "inl: median inliers over all frames; succ: RANSAC success rate.", ""]
+           "inliers: median inliers over all frames; success: RANSAC success rate. "
+           f"'{IDENTITY_LABEL}' is the trivial estimate T_map_live = I on every frame: a figure it also "
+           "reaches says nothing about a method. Δy / Δθ slope: least squares through the origin of the "
+           "estimated against the true lateral offset / heading of T_map_live in the vehicle frame, over the "
+           "successful frames (1 = right, 0 = the identity's answer); share Δy below identity: frames, out of "
+           "all (failures count as not below), whose |Δy| is below the identity's on the same frame.", ""]
     for note in report.get("notes", []):
         out.append(f"- {note}")
     if report.get("notes"):
@@ -348,21 +430,45 @@ def format_report(report: dict) -> str:
     return "\n".join(out)
 
 
+def _file_part(name: str) -> str:
+    """A method name as part of a file name ('orb:500' → 'orb_500')."""
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name)
+
+
+def _offset_plot(out: pathlib.Path, frames: dict, report: dict, association: str, pair: dict, method: str) -> None:
+    """offsets_<assoc>_<pair>_<method>.png: estimated against true lateral offset of the successful frames."""
+    prefix = f"{association}/{pair['key']}"
+    if f"{prefix}/true_lateral" not in frames or f"{prefix}/{method}/estimated_lateral" not in frames:
+        return  # frames.npz from before the offsets were stored
+    ok = frames[f"{prefix}/{method}/success"].astype(bool)
+    result = report["results"][association]["all"].get(pair["key"], {}).get(method, {})
+    label = f"successes {int(ok.sum())}/{ok.size}, slope {_fmt(result.get('lateral_slope'), '.2f')}"
+    plotting.save_png(out / f"offsets_{association}_{pair['key']}_{_file_part(method)}.png", plotting.scatter_plot(
+        {label: (frames[f"{prefix}/true_lateral"][ok], frames[f"{prefix}/{method}/estimated_lateral"][ok])},
+        f"lateral offset: {method}, {pair['teach']}->{pair['repeat']} ({association})",
+        "true lateral offset (m, vehicle y)", "estimated lateral offset (m)", diagonal=True))
+
+
 def _plots(out: pathlib.Path, frames: dict, report: dict, min_inliers: int) -> None:
     methods = report["methods"]
+    references = list(report.get("reference_methods", {}))
     for association in report["associations"]:
         lateral, heading = {}, {}
         for p in report["pairs"]:
             series = {}
-            for m in methods:
+            for m in references + methods:
                 key = f"{association}/{p['key']}/{m}"
                 if f"{key}/num_inliers" not in frames:
                     continue
+                ok = frames[f"{key}/success"]
+                label = report["reference_methods"][m] if m in references else m
+                lateral.setdefault(label, []).append(np.abs(frames[f"{key}/lateral"][ok]))
+                heading.setdefault(label, []).append(np.abs(np.degrees(frames[f"{key}/heading"][ok])))
+                if m in references:
+                    continue  # no inliers and its offsets are 0
                 x = frames[f"{association}/{p['key']}/frames"]
                 series[m] = (x, frames[f"{key}/num_inliers"])
-                ok = frames[f"{key}/success"]
-                lateral.setdefault(m, []).append(np.abs(frames[f"{key}/lateral"][ok]))
-                heading.setdefault(m, []).append(np.abs(np.degrees(frames[f"{key}/heading"][ok])))
+                _offset_plot(out, frames, report, association, p, m)
             if series:
                 x = frames[f"{association}/{p['key']}/frames"]
                 series["min inliers"] = (x, np.full(len(x), float(min_inliers)))
@@ -505,24 +611,29 @@ def build_methods(config: Any, settings: LocalizationSettings, learned: dict[str
     """Method objects by name, in table order (unavailable ones map to the reason, a str), and the
     detection caches shared by the variants of each classical detector ({method: {...}}).
 
-    'learned' in `config.methods` stands for every entry of `learned` ({name: (params, model config)}).
+    'learned' in `config.methods` stands for every entry of `learned` ({name: (params, model config)}),
+    matched with `settings.matcher`; 'learned_sparse' adds a row '<name>_sparse' per entry with
+    mutual-nearest-neighbour matching of the two frames' own keypoints.
     """
     methods: dict[str, Any] = {}
     budgets: dict[str, int] = {}
     for spec in config.methods:
         method, _, budget = spec.partition(":")
-        if spec != "learned":
+        if spec not in LEARNED_SPECS:
             if method not in classical.METHODS:
                 raise EvaluationError(f"config field 'methods': unknown method {spec!r} (known: learned, "
                                       f"{', '.join(classical.METHODS)}, optionally 'name:budget')")
             budgets[method] = max(budgets.get(method, 0), int(budget) if budget else int(config.classical.max_keypoints))
     shared = {method: {"budget": b, "cache": {}} for method, b in budgets.items()}
     for spec in config.methods:
-        if spec == "learned":
+        if spec in LEARNED_SPECS:
             if not learned:
-                raise EvaluationError("method 'learned' needs trained parameters (a workdir with a checkpoint)")
+                raise EvaluationError(f"method '{spec}' needs trained parameters (a workdir with a checkpoint)")
+            sparse = spec == "learned_sparse"
             for name, (params, model_config) in learned.items():
-                methods[name] = LearnedMethod(params, model_config, settings, int(config.batch_size))
+                methods[f"{name}_sparse" if sparse else name] = LearnedMethod(
+                    params, model_config, dataclasses.replace(settings, matcher="sparse") if sparse else settings,
+                    int(config.batch_size))
             continue
         method = spec.partition(":")[0]
         if not classical.available(method):
@@ -548,6 +659,55 @@ def frame_errors(T_map_live: np.ndarray, T_world_map: np.ndarray, T_world_live: 
     errors = path_errors(jnp.asarray(T_map_live, jnp.float32), jnp.asarray(T_gt, jnp.float32),
                          jnp.asarray(T_sv, jnp.float32))
     return tuple(np.asarray(x, np.float64) for x in errors)
+
+
+def true_offsets(T_world_map: np.ndarray, T_world_live: np.ndarray,
+                 T_sv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Lateral offset (m) and yaw (rad) of the true T_map_live = T_world_map⁻¹ T_world_live, vehicle frame.
+
+    Args:
+      T_world_map, T_world_live: (F, 4, 4) true camera poses of the map keyframes and live frames.
+      T_sv: (4, 4) vehicle → sensor.
+    Returns:
+      (lateral, yaw), each (F,) float64 (`metrics.vehicle_offsets`).
+    """
+    _, lateral, yaw = metrics.vehicle_offsets(invert(T_world_map) @ T_world_live, T_sv)
+    return lateral, yaw
+
+
+def identity_estimates(num_frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The "no motion" answer for `num_frames` frames: (T_map_live = I (F, 4, 4), success (F,) True, inliers (F,) 0)."""
+    return (np.tile(np.eye(4), (num_frames, 1, 1)), np.ones(num_frames, bool), np.zeros(num_frames, np.int64))
+
+
+def _record_method(frames_out: dict, results: dict, held_out_mask: np.ndarray | None, prefix: str,
+                   name: str, T_est: np.ndarray, success: np.ndarray, num_inliers: np.ndarray,
+                   T_world_map: np.ndarray, T_world_live: np.ndarray, T_sv: np.ndarray) -> None:
+    """Errors, offsets and summaries of one method's estimates on one pair and association.
+
+    Writes '<prefix>/<name>/<field>' into `frames_out` (T_map_live, success, num_inliers, longitudinal,
+    lateral, heading, estimated_lateral, estimated_heading) and the summaries into
+    `results[subset][pair][name]`. Needs '<prefix>/true_lateral' and '<prefix>/true_heading' in
+    `frames_out`, and the identity's lateral errors there unless `name` is the identity itself.
+    """
+    pair = prefix.split("/", 1)[1]
+    longitudinal, lateral, heading = frame_errors(T_est, T_world_map, T_world_live, T_sv)
+    _, estimated_lateral, estimated_heading = metrics.vehicle_offsets(T_est, T_sv)
+    for field, value in (("T_map_live", T_est), ("success", success), ("num_inliers", num_inliers),
+                         ("longitudinal", longitudinal), ("lateral", lateral), ("heading", heading),
+                         ("estimated_lateral", estimated_lateral), ("estimated_heading", estimated_heading)):
+        frames_out[f"{prefix}/{name}/{field}"] = value
+    true = (frames_out[f"{prefix}/true_lateral"], frames_out[f"{prefix}/true_heading"])
+    estimated = (estimated_lateral, estimated_heading)
+    identity_lateral = lateral if name == IDENTITY else frames_out[f"{prefix}/{IDENTITY}/lateral"]
+    results["all"].setdefault(pair, {})[name] = summarize(
+        success, num_inliers, lateral, heading, true_offset=true, estimated_offset=estimated,
+        identity_lateral=identity_lateral)
+    if held_out_mask is not None:
+        m = held_out_mask
+        results["held_out"].setdefault(pair, {})[name] = summarize(
+            success[m], num_inliers[m], lateral[m], heading[m], true_offset=(true[0][m], true[1][m]),
+            estimated_offset=(estimated[0][m], estimated[1][m]), identity_lateral=identity_lateral[m])
 
 
 def _keyframes(associations, dataset: Dataset, teach_index: int, repeat_index: int, live_frames: np.ndarray,
@@ -613,8 +773,12 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
       cache_root: root of the disparity / VO caches.
       checkpoint, data_label: recorded in the report.
     Returns:
-      report: JSON-ready dict (pairs, methods, results[association][subset][pair][method] metrics, ...).
-      frames: per-frame arrays keyed '<association>/<pair>/<method>/<field>' (see `write_outputs`).
+      report: JSON-ready dict (pairs, methods, reference_methods, results[association][subset][pair][method]
+        metrics (`summarize`; the identity under 'identity'), ...).
+      frames: per-frame arrays keyed '<association>/<pair>/<field>' (frames, teach_frames, distance,
+        true_lateral, true_heading) and '<association>/<pair>/<method>/<field>' (T_map_live, success,
+        num_inliers, longitudinal, lateral, heading, estimated_lateral, estimated_heading), the identity
+        included; angles in radians.
     """
     start_time = time.perf_counter()
     settings = LocalizationSettings.from_config(config.localization)
@@ -671,6 +835,18 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
             frames_out[f"{association}/{key}/teach_frames"] = assoc
             frames_out[f"{association}/{key}/distance"] = np.linalg.norm(
                 T_world_map[assoc, :3, 3] - T_world_live[live_frames, :3, 3], axis=-1)
+        held_out_masks = {a: held_out[repeat.name][live_frames] & held_out[teach.name][assoc]
+                          for a, assoc in keyframes.items()} if held_out is not None else {}
+        # The trivial reference first: every method's share of frames better than it needs its errors.
+        tick = time.perf_counter()
+        for association, assoc in keyframes.items():
+            prefix = f"{association}/{key}"
+            frames_out[f"{prefix}/true_lateral"], frames_out[f"{prefix}/true_heading"] = true_offsets(
+                T_world_map[assoc], T_world_live[live_frames], calib.T_sv)
+            _record_method(frames_out, results[association], held_out_masks.get(association), prefix, IDENTITY,
+                           *identity_estimates(len(live_frames)), T_world_map[assoc], T_world_live[live_frames],
+                           calib.T_sv)
+        timings[f"{key}/{IDENTITY}"] = time.perf_counter() - tick
         for name, method in methods.items():
             if isinstance(method, str):
                 continue
@@ -683,17 +859,9 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
                 T_est, success, num_inliers = _localize_frames(
                     method, map_features, live_features, map_disparity, live_disparity, assoc, live_frames, camera,
                     keys, int(config.batch_size), f"localize {key} {name} ({association})")
-                longitudinal, lateral, heading = frame_errors(
-                    T_est, T_world_map[assoc], T_world_live[live_frames], calib.T_sv)
-                for field, value in (("T_map_live", T_est), ("success", success), ("num_inliers", num_inliers),
-                                     ("longitudinal", longitudinal), ("lateral", lateral), ("heading", heading)):
-                    frames_out[f"{association}/{key}/{name}/{field}"] = value
-                results[association]["all"].setdefault(key, {})[name] = summarize(
-                    success, num_inliers, lateral, heading)
-                if held_out is not None:
-                    mask = held_out[repeat.name][live_frames] & held_out[teach.name][assoc]
-                    results[association]["held_out"].setdefault(key, {})[name] = summarize(
-                        success[mask], num_inliers[mask], lateral[mask], heading[mask])
+                _record_method(frames_out, results[association], held_out_masks.get(association),
+                               f"{association}/{key}", name, T_est, success, num_inliers, T_world_map[assoc],
+                               T_world_live[live_frames], calib.T_sv)
             timings[f"{key}/{name}"] = time.perf_counter() - tick
         for shared in detections.values():
             shared["cache"].clear()  # detections are per pair of experiences
@@ -703,6 +871,8 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
         "checkpoint": checkpoint,
         "pairs": pair_info,
         "methods": list(methods),
+        # Evaluated on every pair and association next to `methods` (results and frames.npz hold them too).
+        "reference_methods": {IDENTITY: IDENTITY_LABEL},
         "unavailable": {n: m for n, m in methods.items() if isinstance(m, str)},
         "associations": list(associations),
         "frame_stride": int(config.frame_stride),

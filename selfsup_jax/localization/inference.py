@@ -38,6 +38,20 @@ class Features(NamedTuple):
     scores: jax.Array
 
 
+class DenseFeatures(NamedTuple):
+    """Sparse features plus what dense matching against this image needs (a pytree).
+
+    features: the image's `Features` (its own keypoints, used when it is the live frame).
+    descriptor_maps: the encoder block maps (H / s_b, W / s_b, C_b), from which a descriptor at any
+      sub-pixel point is `descriptors.sample_descriptors(descriptor_maps, uv)`.
+    score_map: (H, W) float32 scores in (0, 1).
+    """
+
+    features: Features
+    descriptor_maps: tuple
+    score_map: jax.Array
+
+
 class ImageSizeError(ValueError):
     """An image does not have the size that the extractor was built for."""
 
@@ -77,24 +91,14 @@ def check_image(image_hw: tuple[int, ...], config: Any, where: str = "extract_fe
         )
 
 
-def extract_features(params: Any, image: jax.Array, config: Any) -> Features:
-    """Keypoints, descriptors and scores of one image.
-
-    Args:
-      params: the network's parameters (the `params` collection, as in `FeatureNet.init(...)['params']`).
-      image: (H, W, 3) uint8, or float in [0, 1]; RGB. H and W must match the config's
-        image_height / image_width when the config has them, and be multiples of 16.
-      config: model config (mapping or ConfigDict, the `model` section of experiments/configs/paper.py):
-        width, decoder_width, dtype, imagenet_normalize, cell_size (default 16), softmax_temperature
-        (default 1.0), descriptor_eps (default 1e-6), image_height, image_width.
-    Returns:
-      Features with N = (H / cell) · (W / cell) keypoints and C = `unet.descriptor_dim(width)`.
-    """
+def _network_outputs(params: Any, image: jax.Array, config: Any):
     if image.ndim != 3 or image.shape[-1] != 3:
         raise ValueError(f"extract_features: image must be (H, W, 3), got shape {image.shape}")
     check_image(image.shape[:2], config)
-    model = build_model(config)
-    out = model.apply({"params": params}, _as_float_image(image)[None])
+    return build_model(config).apply({"params": params}, _as_float_image(image)[None])
+
+
+def _sparse(out, config: Any) -> Features:
     keypoints = keypoints_lib.spatial_softmax_keypoints(
         out.keypoint_logits[0],
         cell_size=int(_get(config, "cell_size", 16)),
@@ -109,14 +113,43 @@ def extract_features(params: Any, image: jax.Array, config: Any) -> Features:
     )
 
 
-def make_extractor(params: Any, config: Any) -> Callable[[Any], Features]:
+def extract_dense_features(params: Any, image: jax.Array, config: Any) -> DenseFeatures:
+    """`extract_features` plus the block maps and score map, for matching other images against this one.
+
+    Same arguments as `extract_features`. The block maps take about 4 MB per 128x256 image at width ¼.
+    """
+    out = _network_outputs(params, image, config)
+    return DenseFeatures(features=_sparse(out, config),
+                         descriptor_maps=tuple(m[0].astype(jnp.float32) for m in out.descriptor_maps),
+                         score_map=out.scores[0])
+
+
+def extract_features(params: Any, image: jax.Array, config: Any) -> Features:
+    """Keypoints, descriptors and scores of one image.
+
+    Args:
+      params: the network's parameters (the `params` collection, as in `FeatureNet.init(...)['params']`).
+      image: (H, W, 3) uint8, or float in [0, 1]; RGB. H and W must match the config's
+        image_height / image_width when the config has them, and be multiples of 16.
+      config: model config (mapping or ConfigDict, the `model` section of experiments/configs/paper.py):
+        width, decoder_width, dtype, imagenet_normalize, cell_size (default 16), softmax_temperature
+        (default 1.0), descriptor_eps (default 1e-6), image_height, image_width.
+    Returns:
+      Features with N = (H / cell) · (W / cell) keypoints and C = `unet.descriptor_dim(width)`.
+    """
+    return _sparse(_network_outputs(params, image, config), config)
+
+
+def make_extractor(params: Any, config: Any, dense: bool = False) -> Callable[[Any], Features]:
     """A jitted `image -> Features` for one image (H, W, 3) or a batch (B, H, W, 3).
 
+    With `dense`, the extractor returns `DenseFeatures` (`extract_dense_features`) instead.
     The size check happens before tracing, so a wrong-sized image is an `ImageSizeError` naming both
     sizes, not a shape error from inside the network. Returns NumPy-convertible JAX arrays.
     """
-    single = jax.jit(lambda p, x: extract_features(p, x, config))
-    batched = jax.jit(jax.vmap(lambda p, x: extract_features(p, x, config), in_axes=(None, 0)))
+    fn = extract_dense_features if dense else extract_features
+    single = jax.jit(lambda p, x: fn(p, x, config))
+    batched = jax.jit(jax.vmap(lambda p, x: fn(p, x, config), in_axes=(None, 0)))
 
     def extractor(image) -> Features:
         image = jnp.asarray(image) if not isinstance(image, np.ndarray) else image

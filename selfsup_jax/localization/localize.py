@@ -25,7 +25,9 @@ import jax.numpy as jnp
 from selfsup_jax.features import matching, sampling
 from selfsup_jax.geometry import (PoseEstimate, StereoCamera, inverse_depth_weights, ransac_pose,
                                   stereo_to_points)
-from selfsup_jax.localization.inference import Features
+from selfsup_jax.localization.inference import DenseFeatures, Features
+
+MATCHERS = ("dense", "sparse")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,6 +44,15 @@ class LocalizationSettings:
       dominate it: on the default world this weighting cuts SIFT's lateral RMSE from 0.12 m to 0.015 m
       and the learned features' from 0.80 m to 0.35 m (BUILD_NOTES). Like the VO's disparity²-weighted
       refit.
+    depth_edge_px: a keypoint's disparity is interpolated from its four neighbouring pixels only when
+      they differ by at most this many pixels; otherwise it lies on a depth edge, where interpolation
+      would invent a depth between foreground and background, and has no 3-D point (0 = no check).
+    matcher: how the learned features are matched (classical methods use their own matcher):
+      'dense': each live keypoint's descriptor is searched over the map frame's whole descriptor map
+        (`matching.dense_match`: coarse argmax on a grid of stride `dense_stride`, then a soft-argmax
+        in the full-resolution window of radius `dense_radius`), as the training soft assignment
+        searches the target image; the map 3-D point is read at that sub-pixel point.
+      'sparse': mutual nearest neighbours between the two frames' own keypoints.
     """
 
     match_threshold: float = 0.0
@@ -54,6 +65,16 @@ class LocalizationSettings:
     min_depth: float = 0.1
     max_depth: float = 400.0
     depth_weighting: bool = True
+    depth_edge_px: float = 0.0
+    matcher: str = "sparse"
+    dense_stride: int = 2
+    dense_radius: int = 2
+
+    def __post_init__(self):
+        if self.matcher not in MATCHERS:
+            raise ValueError(f"localization setting 'matcher' must be one of {MATCHERS}, got {self.matcher!r}")
+        if self.depth_edge_px < 0:
+            raise ValueError(f"localization setting 'depth_edge_px' must be >= 0 (0 = off), got {self.depth_edge_px}")
 
     @classmethod
     def from_config(cls, config: Any) -> "LocalizationSettings":
@@ -90,8 +111,11 @@ def keypoint_points(
     # A zero or negative disparity means "unknown"; interpolating it with its neighbours would
     # invent a depth, so it is treated like NaN.
     disparity = jnp.where(disparity > 0, disparity, jnp.nan)
-    d, known = sampling.bilinear_sample_finite(disparity, keypoints.astype(jnp.float32))
-    uvd = jnp.concatenate([keypoints.astype(jnp.float32), d[:, None]], axis=-1)
+    uv = keypoints.astype(jnp.float32)
+    d, known = sampling.bilinear_sample_finite(disparity, uv)
+    if settings.depth_edge_px > 0:
+        known = known & (sampling.cell_spread(jnp.nan_to_num(disparity), uv) <= settings.depth_edge_px)
+    uvd = jnp.concatenate([uv, d[:, None]], axis=-1)
     points, valid = stereo_to_points(uvd, _camera(calibration), settings.min_depth, settings.max_depth)
     return points, valid & known
 
@@ -192,6 +216,49 @@ def localize(
     )
     map_scores = map_features.scores[jnp.where(matches >= 0, matches, 0)]
     weights = 0.5 * (similarity + 1.0) * live_features.scores * map_scores
+    return pose_from_matches(
+        live_points, live_valid, map_points, map_valid, matches, weights, calibration, key, settings
+    )
+
+
+def localize_dense(
+    map_dense: DenseFeatures,
+    live_features: Features,
+    map_disparity: jax.Array,
+    live_disparity: jax.Array,
+    calibration: Any,
+    key: jax.Array,
+    settings: LocalizationSettings = LocalizationSettings(),
+    temperature: float = 0.01,
+    eps: float = 1e-6,
+) -> PoseEstimate:
+    """Pose of a live frame in a map keyframe by dense matching of the live keypoints.
+
+    Each live keypoint's descriptor is searched over the map frame's descriptor map
+    (`matching.dense_match`, restricted to map pixels with a known disparity); its map 3-D point comes
+    from the disparity at the matched sub-pixel point (`keypoint_points`, depth-edge rule included).
+    Weights follow the E-step: w = ½ (zncc + 1) · s_live · s_map(matched point); a match needs
+    zncc ≥ `settings.match_threshold`.
+
+    Args:
+      map_dense: `DenseFeatures` of the map keyframe; live_features: `Features` of the live frame (N).
+      map_disparity, live_disparity: (H, W) disparity maps (NaN / ≤ 0 unknown).
+      calibration, key, settings: as in `localize`.
+      temperature: tau of the windowed soft-argmax (the model's matching temperature).
+      eps: descriptor normalisation guard (the model's).
+    Returns:
+      PoseEstimate with T_ts = T_map_live and inliers over live keypoints.
+    """
+    map_disparity = jnp.asarray(map_disparity, jnp.float32)
+    known = jnp.isfinite(map_disparity) & (map_disparity > 0)
+    match = matching.dense_match(live_features.descriptors, map_dense.descriptor_maps, temperature,
+                                 settings.dense_stride, settings.dense_radius, eps=eps, trg_valid=known)
+    live_points, live_valid = keypoint_points(live_features.keypoints, live_disparity, calibration, settings)
+    map_points, map_valid = keypoint_points(match.uv, map_disparity, calibration, settings)
+    matched = match.valid & (match.similarity >= settings.match_threshold)
+    matches = jnp.where(matched, jnp.arange(match.uv.shape[0]), -1)
+    map_scores = sampling.bilinear_sample(map_dense.score_map, match.uv)
+    weights = 0.5 * (match.similarity + 1.0) * live_features.scores * map_scores
     return pose_from_matches(
         live_points, live_valid, map_points, map_valid, matches, weights, calibration, key, settings
     )

@@ -10,6 +10,7 @@ is replaced by 0 plus a validity mask here, before anything reaches the device.
 
 from __future__ import annotations
 
+import pathlib
 import queue
 import threading
 from collections.abc import Sequence
@@ -95,9 +96,36 @@ def relative_ground_truth(dataset: Dataset, rows: Sequence[Row]) -> np.ndarray:
     return np.stack([invert(pose(trg, kt)) @ pose(src, ks) for src, ks, trg, kt in rows])
 
 
+def read_odometry(path: str | pathlib.Path) -> dict[str, np.ndarray]:
+    """{experience name: (N−1, 4, 4) VO, vo[k] = T_{k+1,k}} from a stage-1 correspondences.npz."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise DataError(f"{path}: missing; the VO prior of temporal pairs (train.temporal_target='vo') "
+                        f"comes from the stage-1 output (build_pairs)")
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            names = [str(n) for n in f["names"]]
+            odometry = {name: np.asarray(f[f"vo_{i}"], np.float64) for i, name in enumerate(names)}
+    except (KeyError, ValueError, OSError, EOFError) as e:
+        raise DataError(f"{path}: cannot read the stage-1 VO ({type(e).__name__}: {e})") from None
+    for name, vo in odometry.items():
+        if vo.ndim != 3 or vo.shape[1:] != (4, 4) or not np.all(np.isfinite(vo)):
+            raise DataError(f"{path}: field 'vo' of experience '{name}' must be finite (N-1, 4, 4), got {vo.shape}")
+    return odometry
+
+
+def odometry_pose(vo: np.ndarray, source: int, target: int) -> np.ndarray:
+    """(4, 4) T_ts of frames `source` → `target` of one drive, composed from vo[k] = T_{k+1,k}."""
+    T = np.eye(4)
+    for k in range(min(source, target), max(source, target)):
+        T = vo[k] @ T
+    return T if target >= source else invert(T)
+
+
 def make_batch(source_image: np.ndarray, target_image: np.ndarray, source_disparity: np.ndarray,
                target_disparity: np.ndarray, intrinsics: np.ndarray,
-               T_ts_gt: np.ndarray | None = None) -> Batch:
+               T_ts_gt: np.ndarray | None = None, T_ts_prior: np.ndarray | None = None,
+               prior_valid: np.ndarray | None = None) -> Batch:
     """Host `Batch` from images and NaN-marked disparity; NaN never leaves this function.
 
     Args:
@@ -105,6 +133,7 @@ def make_batch(source_image: np.ndarray, target_image: np.ndarray, source_dispar
       source_disparity, target_disparity: (B, H, W) float pixels, NaN (or inf) where invalid.
       intrinsics: (B, 5) float (fu, fv, cu, cv, baseline) of each pair's camera.
       T_ts_gt: optional (B, 4, 4) ground truth (supervised ablation only).
+      T_ts_prior, prior_valid: optional (B, 4, 4) prior poses and (B,) bool, which of them to use.
     """
     def image(x):
         x = np.asarray(x)
@@ -123,6 +152,8 @@ def make_batch(source_image: np.ndarray, target_image: np.ndarray, source_dispar
         source_disparity=src_d, target_disparity=trg_d, source_valid=src_v, target_valid=trg_v,
         camera=geometry.StereoCamera(*intrinsics.T),
         T_ts_gt=None if T_ts_gt is None else np.asarray(T_ts_gt, np.float32),
+        T_ts_prior=None if T_ts_prior is None else np.asarray(T_ts_prior, np.float32),
+        prior_valid=None if T_ts_prior is None else np.asarray(prior_valid, bool),
     )
 
 
@@ -140,12 +171,23 @@ class PairLoader:
       cache: disparity cache.
       with_ground_truth: attach T_ts_gt (the supervised ablation only).
       source: name used in error messages (the manifest file).
+      odometry: optional {experience: (N−1, 4, 4) VO} (`read_odometry`); then every batch carries
+        T_ts_prior, the VO pose of each pair within one drive (a temporal pair), prior_valid marking
+        those pairs.
     """
 
     def __init__(self, dataset: Dataset, pairs: Pairs, cache: DisparityCache,
-                 with_ground_truth: bool = False, source: str = "pairs"):
+                 with_ground_truth: bool = False, source: str = "pairs",
+                 odometry: dict[str, np.ndarray] | None = None):
         pairs.validate(dataset, source)
         self.dataset, self.pairs, self.cache = dataset, pairs, cache
+        self.odometry = odometry
+        if odometry is not None:
+            for e in dataset:
+                vo = odometry.get(e.name)
+                if vo is not None and len(vo) != len(e) - 1:
+                    raise DataError(f"{source}: the stage-1 VO of experience '{e.name}' has {len(vo)} steps, "
+                                    f"the experience {len(e)} frames")
         self.with_ground_truth = with_ground_truth
         self.source = source
         shapes = {dataset[str(n)].calibration.image_shape
@@ -182,9 +224,15 @@ class PairLoader:
             for side, (image, disparity, _) in (("source", src), ("target", trg)):
                 fields[f"{side}_image"].append(image)
                 fields[f"{side}_disparity"].append(disparity)
+        prior = valid = None
+        if self.odometry is not None:
+            valid = np.array([s == t and s in self.odometry for s, _, t, _ in rows], bool)
+            prior = np.stack([odometry_pose(self.odometry[s], ks, kt) if ok else np.eye(4)
+                              for (s, ks, t, kt), ok in zip(rows, valid)])
         return make_batch(
             **{k: np.stack(v) for k, v in fields.items()}, intrinsics=np.asarray(cameras),
             T_ts_gt=relative_ground_truth(self.dataset, rows) if self.with_ground_truth else None,
+            T_ts_prior=prior, prior_valid=valid,
         )
 
 

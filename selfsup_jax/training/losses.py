@@ -61,6 +61,21 @@ class LossSettings:
       supervised_inlier_threshold: ground-truth outlier rejection, ‖T_gt p_s − p̂_t‖ < threshold (m).
       supervised_keypoint_weight, supervised_rotation_weight, supervised_translation_weight: weights
         of the predecessor's keypoint loss and pose loss terms.
+      rescore: E-step inliers re-scored with the refit pose and refit once more (`ransac_pose`).
+      min_inlier_ratio: an E-step pair counts only when its inliers are at least this share of its
+        valid correspondences (a loose consensus among wrong matches has a low ratio).
+      spread_weight: weight of the spread term E_p[min(‖q_j − t_i‖², spread_cap²)], the soft
+        assignment's expected capped squared distance (pixels) from the teacher's projection t_i of
+        each source point; the keypoint loss constrains only the mean q̂ = E_p[q_j], this term makes the
+        assignment peak at t_i (0 = off, the paper).
+      score_weight: weight of a binary cross-entropy that trains the source score to predict whether
+        the soft match lands within `score_threshold` pixels of t_i (0 = off: the score head gets no
+        gradient, as in the paper's default).
+      match_valid_only: the soft assignment only takes target pixels with a valid disparity (a match
+        without depth is no use to the E-step).
+      visibility_threshold: with a prior pose (temporal pairs, `Teacher`), a source point is in the
+        loss when its projection t_i lies in the target image and the target disparity there agrees
+        with its projected disparity within this many pixels (not occluded).
     """
 
     cell_size: int = 16
@@ -86,6 +101,20 @@ class LossSettings:
     supervised_keypoint_weight: float = 1.0
     supervised_rotation_weight: float = 10.0
     supervised_translation_weight: float = 1.0
+    rescore: bool = False
+    min_inlier_ratio: float = 0.0
+    spread_weight: float = 0.0
+    spread_cap: float = 10.0
+    score_weight: float = 0.0
+    score_threshold: float = 2.0
+    match_valid_only: bool = False
+    visibility_threshold: float = 1.0
+
+    @property
+    def uses_teacher(self) -> bool:
+        """Whether the self-supervised loss needs `make_teacher` / `teacher_loss` (any lever beyond the
+        paper's keypoint loss is on)."""
+        return self.spread_weight > 0 or self.score_weight > 0 or self.min_inlier_ratio > 0
 
     def __post_init__(self):
         if self.loss not in LOSSES:
@@ -101,6 +130,11 @@ class LossSettings:
         if self.loss_space not in LOSS_SPACES:
             raise ValueError(f"config field 'train.loss_space' must be one of {LOSS_SPACES}, "
                              f"got {self.loss_space!r}")
+        if not 0 <= self.min_inlier_ratio <= 1:
+            raise ValueError(f"config field 'train.min_inlier_ratio' must be in [0, 1], got {self.min_inlier_ratio}")
+        for name in ("spread_weight", "score_weight", "spread_cap"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"config field 'train.{name}' must be >= 0, got {getattr(self, name)}")
         if self.loss_cap < 0:
             raise ValueError(f"config field 'train.loss_cap' must be >= 0 (0 = off), got {self.loss_cap}")
 
@@ -116,6 +150,10 @@ class Correspondences:
       p_trg: (N, 3) float32 target camera-frame points p̂_t (metres), 0 where invalid.
       weights: (N,) float32 w in [0, 1], 0 where invalid.
       valid: (N,) bool, both points have valid disparity and depth.
+      valid_src: (N,) bool, the source point has a valid disparity and depth.
+      desc_src: (N, C) float32 normalised source descriptors.
+      score_src: (N,) float32 source scores at the keypoints.
+      (The last three are always set by `correspondences`; the teacher and its loss terms need them.)
     """
 
     uv_src: jax.Array
@@ -124,6 +162,9 @@ class Correspondences:
     p_trg: jax.Array
     weights: jax.Array
     valid: jax.Array
+    valid_src: jax.Array | None = None
+    desc_src: jax.Array | None = None
+    score_src: jax.Array | None = None
 
 
 def sample_disparity(disparity: jax.Array, valid: jax.Array, uv: jax.Array):
@@ -174,7 +215,7 @@ def correspondences(
     score_src = sampling.bilinear_sample(src_scores, uv_src)
     match = matching.soft_match(
         desc_src, trg_maps, trg_scores, settings.match_temperature, settings.match_chunk_size,
-        settings.match_stride, settings.descriptor_eps,
+        settings.match_stride, settings.descriptor_eps, trg_valid if settings.match_valid_only else None,
     )
     d_src, ok_src = sample_disparity(src_disparity, src_valid, uv_src)
     d_trg, ok_trg = sample_disparity(trg_disparity, trg_valid, match.uv)
@@ -185,7 +226,8 @@ def correspondences(
     weights = 0.5 * (matching.zncc(desc_src, match.descriptors) + 1.0) * score_src * match.scores
     return Correspondences(
         uv_src=uv_src, uv_trg=match.uv, p_src=p_src, p_trg=p_trg,
-        weights=jnp.where(valid, weights, 0.0), valid=valid,
+        weights=jnp.where(valid, weights, 0.0), valid=valid, valid_src=ok_src & in_src,
+        desc_src=desc_src, score_src=score_src,
     )
 
 
@@ -203,8 +245,124 @@ def e_step(corr: Correspondences, key: jax.Array, camera: geometry.StereoCamera,
         corr.p_src, corr.p_trg, weights, corr.valid, key,
         num_hypotheses=settings.ransac_hypotheses, chunk_size=settings.ransac_chunk_size,
         threshold=settings.ransac_threshold, threshold_space=settings.ransac_threshold_space,
-        calib=camera, min_inliers=settings.min_inliers, refit=True,
+        calib=camera, min_inliers=settings.min_inliers, refit=True, rescore=settings.rescore,
     )
+
+
+@flax.struct.dataclass
+class Teacher:
+    """The pose a pair's M-step trains against, and which source points take part.
+
+    Attributes:
+      T_ts: (4, 4) source → target pose, held fixed (no gradient).
+      mask: (N,) bool, source points in the loss.
+      counts: () bool, the pair takes part in the loss.
+      from_prior: () bool, T_ts is the prior (stage-1 VO) pose rather than the E-step's.
+    """
+
+    T_ts: jax.Array
+    mask: jax.Array
+    counts: jax.Array
+    from_prior: jax.Array
+
+
+def visible_projections(T_ts: jax.Array, corr: Correspondences, trg_disparity: jax.Array,
+                        trg_valid: jax.Array, camera, threshold: float) -> tuple[jax.Array, jax.Array]:
+    """Projections t_i = g(T_ts p_src) into the target and whether the target sees them.
+
+    A point is visible when its source point is valid, it lies in front of the target camera and
+    inside the image, and the target disparity at t_i (valid at all four interpolation pixels) is
+    within `threshold` pixels of its projected disparity (otherwise something nearer hides it, or it
+    lies on a depth edge).
+
+    Returns:
+      uv: (N, 2) float32 projections (differentiable through p_src); visible: (N,) bool.
+    """
+    p = geometry.transform_points(T_ts, corr.p_src)
+    in_front = p[..., 2] > 1e-3
+    uvd = geometry.points_to_stereo(jnp.where(in_front[..., None], p, 1.0), camera)
+    d_trg, ok = sample_disparity(trg_disparity, trg_valid, jax.lax.stop_gradient(uvd[:, :2]))
+    consistent = jnp.abs(d_trg - jax.lax.stop_gradient(uvd[:, 2])) <= threshold
+    return uvd[:, :2], corr.valid_src & in_front & ok & consistent
+
+
+def make_teacher(corr: Correspondences, estimate: geometry.PoseEstimate, settings: LossSettings, camera,
+                 trg_disparity: jax.Array, trg_valid: jax.Array, T_prior: jax.Array | None = None,
+                 use_prior: jax.Array | None = None) -> Teacher:
+    """The E-step's pose and inliers, or, where `use_prior`, the prior pose and its visible points.
+
+    An E-step pair counts when RANSAC succeeds and its inliers make up at least
+    `settings.min_inlier_ratio` of the valid correspondences; a prior pair counts when at least
+    `settings.min_inliers` source points are visible under the prior (`visible_projections`).
+    """
+    num_valid = jnp.sum(corr.valid)
+    ratio_ok = estimate.num_inliers >= settings.min_inlier_ratio * num_valid
+    e_mask = estimate.inliers & corr.valid
+    e_counts = estimate.success & ratio_ok
+    T_e = jax.lax.stop_gradient(estimate.T_ts)
+    if T_prior is None:
+        return Teacher(T_e, e_mask, e_counts, jnp.array(False))
+    T_prior = jax.lax.stop_gradient(T_prior.astype(T_e.dtype))
+    _, visible = visible_projections(T_prior, corr, trg_disparity, trg_valid, camera,
+                                     settings.visibility_threshold)
+    p_counts = jnp.sum(visible) >= settings.min_inliers
+    return Teacher(
+        T_ts=jnp.where(use_prior, T_prior, T_e),
+        mask=jnp.where(use_prior, visible, e_mask),
+        counts=jnp.where(use_prior, p_counts, e_counts),
+        from_prior=jnp.asarray(use_prior, bool),
+    )
+
+
+def spread_targets(corr: Correspondences, teacher: Teacher, camera) -> jax.Array:
+    """(N, 2) teacher projections t_i of the source points, without gradient (the spread term's)."""
+    p = geometry.transform_points(teacher.T_ts, jax.lax.stop_gradient(corr.p_src))
+    uvd = geometry.points_to_stereo(jnp.where(p[..., 2:] > 1e-3, p, 1.0), camera)
+    return jax.lax.stop_gradient(uvd[:, :2])
+
+
+def teacher_loss(corr: Correspondences, teacher: Teacher, settings: LossSettings, camera,
+                 spread: jax.Array | None = None) -> tuple[jax.Array, dict]:
+    """M-step loss of one pair against its teacher: keypoint term (+ spread and score terms).
+
+    keypoint: mean over the mask of min(‖t_i − q̂_i‖², cap²) in settings.loss_space ('image': t_i =
+      g(T p_src) in pixels against the soft-assigned q̂_i; other spaces as `keypoint_loss`);
+    spread: settings.spread_weight × mean over the mask of the given (N,) expected capped squared
+      distances (`matching.soft_assign_maps` with targets t_i);
+    score: settings.score_weight × mean binary cross-entropy of the source score against
+      1[‖t_i − q̂_i‖ < score_threshold] over the mask.
+
+    Returns:
+      (loss () float32, 0 where the pair does not count; dict of the terms).
+    """
+    mask = teacher.mask
+    count = jnp.sum(mask)
+    denom = jnp.maximum(count, 1).astype(jnp.float32)
+    if settings.loss_space == "image":
+        t, front = _project(geometry.transform_points(teacher.T_ts, corr.p_src), camera, "image")
+        mask = mask & front
+        error = jnp.sum(jnp.square(t - corr.uv_trg), axis=-1)
+        if settings.loss_cap > 0:
+            error = jnp.minimum(error, settings.loss_cap ** 2)
+        keypoint = jnp.sum(jnp.where(mask, error, 0.0)) / denom
+    else:
+        keypoint = keypoint_loss(teacher.T_ts, corr.p_src, corr.p_trg, mask, None, settings.loss_cap,
+                                 settings.loss_space, camera)
+    terms = {"keypoint": keypoint}
+    loss = keypoint
+    if spread is not None and settings.spread_weight > 0:
+        terms["spread"] = jnp.sum(jnp.where(mask, spread, 0.0)) / denom
+        loss = loss + settings.spread_weight * terms["spread"]
+    if settings.score_weight > 0:
+        target_uv = spread_targets(corr, teacher, camera)
+        hit = jnp.sum(jnp.square(jax.lax.stop_gradient(corr.uv_trg) - target_uv), -1) < settings.score_threshold ** 2
+        s = jnp.clip(corr.score_src, 1e-6, 1 - 1e-6)
+        bce = -jnp.where(hit, jnp.log(s), jnp.log1p(-s))
+        terms["score"] = jnp.sum(jnp.where(mask, bce, 0.0)) / denom
+        terms["score_hit_rate"] = jnp.sum(mask & hit) / denom
+        loss = loss + settings.score_weight * terms["score"]
+    terms = {k: jnp.where(teacher.counts, v, 0.0) for k, v in terms.items()}
+    return jnp.where(teacher.counts, loss, 0.0), terms
 
 
 def _project(points: jax.Array, camera, space: str) -> tuple[jax.Array, jax.Array]:
@@ -324,4 +482,12 @@ def settings_from_config(config: Any) -> LossSettings:
         supervised_keypoint_weight=float(train.supervised_keypoint_weight),
         supervised_rotation_weight=float(train.supervised_rotation_weight),
         supervised_translation_weight=float(train.supervised_translation_weight),
+        rescore=bool(train.get("rescore", False)),
+        min_inlier_ratio=float(train.get("min_inlier_ratio", 0.0)),
+        spread_weight=float(train.get("spread_weight", 0.0)),
+        spread_cap=float(train.get("spread_cap", 10.0)),
+        score_weight=float(train.get("score_weight", 0.0)),
+        score_threshold=float(train.get("score_threshold", 2.0)),
+        match_valid_only=bool(model.get("match_valid_only", False)),
+        visibility_threshold=float(train.get("visibility_threshold", 1.0)),
     )

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import optax
 
 from selfsup_jax import geometry
+from selfsup_jax.features import matching
 from selfsup_jax.training import losses
 from selfsup_jax.training.parallel import batch_sharding, replicated
 from selfsup_jax.training.state import TrainState
@@ -36,6 +37,8 @@ class Batch:
       camera: `StereoCamera` with (B,) float32 fields (the pair's rectified intrinsics).
       T_ts_gt: (B, 4, 4) float32 ground-truth source → target pose, or None. Only the supervised
         ablation carries it; the self-supervised data path never reads ground truth.
+      T_ts_prior: (B, 4, 4) float32 prior source → target pose (the stage-1 VO of a temporal pair), or
+        None; prior_valid: (B,) bool, the pairs whose prior is the M-step's teacher (`losses.Teacher`).
     """
 
     source_image: jax.Array
@@ -46,6 +49,8 @@ class Batch:
     target_valid: jax.Array
     camera: geometry.StereoCamera
     T_ts_gt: jax.Array | None = None
+    T_ts_prior: jax.Array | None = None
+    prior_valid: jax.Array | None = None
 
     @property
     def size(self) -> int:
@@ -57,6 +62,24 @@ def pair_keys(key: jax.Array, batch_size: int) -> jax.Array:
     return jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(batch_size))
 
 
+def _network(model: nn.Module, params: Any, batch: Batch):
+    """The network on both images of every pair: (logits, scores, maps), each with leading (B, 2)."""
+    b = batch.size
+    # Source and target of a pair stay next to each other, so a batch shard holds whole pairs.
+    images = jnp.stack([batch.source_image, batch.target_image], axis=1)
+    out = model.apply({"params": params}, images.reshape((2 * b,) + images.shape[2:]))
+    split = lambda x: x.reshape((b, 2) + x.shape[1:])
+    return split(out.keypoint_logits), split(out.scores), tuple(split(m) for m in out.descriptor_maps)
+
+
+def _pair_e_step(logits, scores, maps, src_disp, src_valid, trg_disp, trg_valid, camera, key, settings):
+    corr = losses.correspondences(
+        logits[0], scores[0], tuple(m[0] for m in maps), scores[1], tuple(m[1] for m in maps),
+        src_disp, src_valid, trg_disp, trg_valid, camera, settings,
+    )
+    return corr, losses.e_step(corr, key, camera, settings)
+
+
 def forward(model: nn.Module, params: Any, batch: Batch, keys: jax.Array,
             settings: losses.LossSettings):
     """Network on both images, then per-pair correspondences and E-step (no loss, no update).
@@ -64,37 +87,58 @@ def forward(model: nn.Module, params: Any, batch: Batch, keys: jax.Array,
     Returns:
       (corr, estimate): `losses.Correspondences` and `geometry.PoseEstimate` with a leading (B,) axis.
     """
-    b = batch.size
-    # Source and target of a pair stay next to each other, so a batch shard holds whole pairs.
-    images = jnp.stack([batch.source_image, batch.target_image], axis=1)
-    out = model.apply({"params": params}, images.reshape((2 * b,) + images.shape[2:]))
-    split = lambda x: x.reshape((b, 2) + x.shape[1:])
-    logits, scores = split(out.keypoint_logits), split(out.scores)
-    maps = tuple(split(m) for m in out.descriptor_maps)
-
-    def per_pair(logits, scores, maps, src_disp, src_valid, trg_disp, trg_valid, camera, key):
-        corr = losses.correspondences(
-            logits[0], scores[0], tuple(m[0] for m in maps), scores[1], tuple(m[1] for m in maps),
-            src_disp, src_valid, trg_disp, trg_valid, camera, settings,
-        )
-        return corr, losses.e_step(corr, key, camera, settings)
-
-    return jax.vmap(per_pair)(
+    logits, scores, maps = _network(model, params, batch)
+    return jax.vmap(lambda *a: _pair_e_step(*a, settings))(
         logits, scores, maps, batch.source_disparity, batch.source_valid, batch.target_disparity,
         batch.target_valid, batch.camera, keys,
     )
 
 
+def _teacher_losses(model: nn.Module, params: Any, batch: Batch, keys: jax.Array,
+                    settings: losses.LossSettings):
+    """Per-pair E-step, teacher (`losses.make_teacher`) and M-step loss with the spread/score terms."""
+    logits, scores, maps = _network(model, params, batch)
+    b = batch.size
+    prior = batch.T_ts_prior
+    use_prior = batch.prior_valid if batch.prior_valid is not None else jnp.zeros((b,), bool)
+
+    def per_pair(logits, scores, maps, src_disp, src_valid, trg_disp, trg_valid, camera, key, T_prior, use):
+        corr, estimate = _pair_e_step(logits, scores, maps, src_disp, src_valid, trg_disp, trg_valid, camera,
+                                      key, settings)
+        teacher = losses.make_teacher(corr, estimate, settings, camera, trg_disp, trg_valid, T_prior, use)
+        spread = None
+        if settings.spread_weight > 0:
+            _, spread = matching.soft_assign_maps(
+                corr.desc_src, tuple(m[1] for m in maps), settings.match_temperature, settings.match_chunk_size,
+                settings.match_stride, settings.descriptor_eps, trg_valid if settings.match_valid_only else None,
+                targets=losses.spread_targets(corr, teacher, camera), cap=settings.spread_cap)
+        loss, terms = losses.teacher_loss(corr, teacher, settings, camera, spread)
+        return corr, estimate, teacher, loss, terms
+
+    return jax.vmap(per_pair, in_axes=(0,) * 9 + (None if prior is None else 0, 0))(
+        logits, scores, maps, batch.source_disparity, batch.source_valid, batch.target_disparity,
+        batch.target_valid, batch.camera, keys, prior, use_prior,
+    )
+
+
 def _loss_fn(params, model, batch: Batch, key, settings: losses.LossSettings):
     keys = pair_keys(key, batch.size)
-    corr, estimate = forward(model, params, batch, keys, settings)
     T_gt = batch.T_ts_gt
     if settings.loss == "supervised" and T_gt is None:
         raise ValueError("train.loss='supervised' needs a batch with T_ts_gt (ground-truth poses)")
-    pair_losses, counts = jax.vmap(
-        lambda c, e, cam, t: losses.pair_loss(c, e, settings, cam, t),
-        in_axes=(0, 0, 0, None if T_gt is None else 0),
-    )(corr, estimate, batch.camera, T_gt)
+    extra = {}
+    if settings.loss == "selfsup" and (settings.uses_teacher or batch.T_ts_prior is not None):
+        corr, estimate, teacher, pair_losses, terms = _teacher_losses(model, params, batch, keys, settings)
+        counts = teacher.counts
+        n = jnp.maximum(jnp.sum(counts), 1)
+        extra = {f"loss_{k}": jnp.sum(v) / n for k, v in terms.items()}
+        extra["prior_pairs_in_loss"] = jnp.sum(counts & teacher.from_prior).astype(jnp.float32)
+    else:
+        corr, estimate = forward(model, params, batch, keys, settings)
+        pair_losses, counts = jax.vmap(
+            lambda c, e, cam, t: losses.pair_loss(c, e, settings, cam, t),
+            in_axes=(0, 0, 0, None if T_gt is None else 0),
+        )(corr, estimate, batch.camera, T_gt)
     num_counted = jnp.sum(counts)
     loss = jnp.sum(pair_losses) / jnp.maximum(num_counted, 1)
     num_valid = jnp.sum(corr.valid, axis=-1)
@@ -105,6 +149,7 @@ def _loss_fn(params, model, batch: Batch, key, settings: losses.LossSettings):
         "mean_weight": jnp.sum(corr.weights) / jnp.maximum(jnp.sum(num_valid), 1),
         "success_rate": jnp.mean(estimate.success.astype(jnp.float32)),
         "pairs_in_loss": num_counted.astype(jnp.float32),
+        **extra,
     }
     return loss, aux
 

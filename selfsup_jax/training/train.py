@@ -15,7 +15,8 @@ Resuming: a run restarts from the latest checkpoint of WORKDIR, drops metrics li
 and continues; the batch order and the PRNG key of every step are functions of the step, so a run
 killed and restarted ends with the same parameters and metrics lines as an uninterrupted one.
 Validation pose errors use ground truth when the dataset has it; they are monitoring only and never
-feed the training path.
+feed the training path. They come with the identity's ("no motion") errors on the same pairs and the
+share of pairs whose E-step beats it (`validation_pose_metrics`).
 """
 
 from __future__ import annotations
@@ -38,6 +39,7 @@ from selfsup_jax.data.pairs import TRAIN_FILE, VAL_FILE, read_pairs
 from selfsup_jax.features import pretrained
 from selfsup_jax.features.unet import feature_net_from_config
 from selfsup_jax.localization import export as export_lib
+from selfsup_jax.localization import metrics
 from selfsup_jax.progress import Progress
 from selfsup_jax.training import checkpoints, losses, parallel
 from selfsup_jax.training import data as data_lib
@@ -45,6 +47,9 @@ from selfsup_jax.training import state as state_lib
 from selfsup_jax.training import step as step_lib
 
 METRICS_FILE = "metrics.jsonl"
+# What temporal pairs (neighbouring frames of one drive) train against: the E-step's pose, as every
+# other pair, or the drive's stage-1 VO pose.
+TEMPORAL_TARGETS = ("estep", "vo")
 TIME_KEY = "time"
 # Validation RANSAC keys do not depend on the step, so the curves show the network's progress alone.
 _VAL_KEY_FOLD = 0x7A11D
@@ -148,19 +153,34 @@ class Validator:
             "num_pairs": int(len(inliers)),
         }
         if self.ground_truth is not None:
-            T_err = np.linalg.inv(self.ground_truth) @ np.concatenate(poses).astype(np.float64)
-            translation = np.linalg.norm(T_err[:, :3, 3], axis=-1)
-            cos = np.clip((np.trace(T_err[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
-            rotation = np.degrees(np.arccos(cos))
-            ok = success.astype(bool)
-            result.update({
-                "median_translation_error_m": float(np.median(translation)),
-                "median_rotation_error_deg": float(np.median(rotation)),
-                # Over the pairs RANSAC accepted (null when none was).
-                "success_median_translation_error_m": float(np.median(translation[ok])) if ok.any() else None,
-                "success_median_rotation_error_deg": float(np.median(rotation[ok])) if ok.any() else None,
-            })
+            result.update(validation_pose_metrics(np.concatenate(poses), self.ground_truth, success))
         return result
+
+
+def validation_pose_metrics(T_est: np.ndarray, T_gt: np.ndarray, success: np.ndarray) -> dict:
+    """Validation pose errors (monitoring only: reads ground truth), next to the identity's on the same pairs.
+
+    Args:
+      T_est: (K, 4, 4) E-step poses T_ts of the validation pairs.
+      T_gt: (K, 4, 4) their true T_ts.
+      success: (K,) bool RANSAC success.
+    Returns:
+      median_translation_error_m, median_rotation_error_deg (all pairs);
+      success_median_translation_error_m, success_median_rotation_error_deg (the pairs RANSAC accepted,
+      None when none was); median_identity_translation_error_m (median |t_gt|),
+      median_identity_rotation_error_deg (median angle of C_gt) and share_beats_identity (share of all
+      pairs, failed ones counting as not beating it, whose translation error is below |t_gt|).
+    """
+    translation, rotation = metrics.pose_errors(T_est, T_gt)
+    ok = np.asarray(success, bool)
+    return {
+        "median_translation_error_m": float(np.median(translation)),
+        "median_rotation_error_deg": float(np.median(rotation)),
+        # Over the pairs RANSAC accepted (null when none was).
+        "success_median_translation_error_m": float(np.median(translation[ok])) if ok.any() else None,
+        "success_median_rotation_error_deg": float(np.median(rotation[ok])) if ok.any() else None,
+        **metrics.identity_comparison(T_est, T_gt, ok),
+    }
 
 
 def _scalars(metrics: dict) -> dict:
@@ -208,10 +228,16 @@ def write_curves(workdir: pathlib.Path, records: list[dict], loss_space: str = "
         image = plotting.line_plot(series, title="RANSAC inliers per pair", xlabel="step", ylabel="inliers")
         paths.append(plotting.save_png(workdir / "val_inliers.png", image))
         if "median_translation_error_m" in val[0]:
+            series = {"translation (m)": (steps, np.array([r["median_translation_error_m"] for r in val], float)),
+                      "rotation (deg)": (steps, np.array([r["median_rotation_error_deg"] for r in val], float))}
+            # The "no motion" answer on the same pairs: a flat reference (the pairs do not change).
+            identity = [r["median_identity_translation_error_m"] for r in val
+                        if r.get("median_identity_translation_error_m") is not None]
+            if identity:
+                series["identity translation (m)"] = (steps, np.full(len(steps), float(identity[-1])))
             image = plotting.line_plot(
-                {"translation (m)": (steps, np.array([r["median_translation_error_m"] for r in val], float)),
-                 "rotation (deg)": (steps, np.array([r["median_rotation_error_deg"] for r in val], float))},
-                title="validation median pose error (all pairs)", xlabel="step", ylabel="error", markers=True)
+                series, title="validation median pose error (all pairs)", xlabel="step", ylabel="error",
+                markers=True)
             paths.append(plotting.save_png(workdir / "val_pose_error.png", image))
     return paths
 
@@ -241,8 +267,16 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     pairs_dir = pathlib.Path(config.pairs_dir)
     cache = DisparityCache(pathlib.Path(config.cache_dir) / "disparity" if config.cache_dir else None)
     supervised = settings.loss == "supervised"
+    temporal_target = str(train_cfg.get("temporal_target", "estep"))
+    if temporal_target not in TEMPORAL_TARGETS:
+        raise ValueError(f"config field 'train.temporal_target' must be one of {TEMPORAL_TARGETS}, "
+                         f"got {temporal_target!r}")
+    # Temporal pairs train against the stage-1 VO pose of their drive (no ground truth involved).
+    odometry = data_lib.read_odometry(pairs_dir / "correspondences.npz") \
+        if (temporal_target == "vo" and not supervised and float(train_cfg.temporal_fraction) > 0) else None
     train_loader = data_lib.PairLoader(dataset, read_pairs(pairs_dir / TRAIN_FILE), cache,
-                                       with_ground_truth=supervised, source=str(pairs_dir / TRAIN_FILE))
+                                       with_ground_truth=supervised, source=str(pairs_dir / TRAIN_FILE),
+                                       odometry=odometry)
     val_pairs = read_pairs(pairs_dir / VAL_FILE)
     val_loader = data_lib.PairLoader(dataset, val_pairs, cache, with_ground_truth=supervised,
                                      source=str(pairs_dir / VAL_FILE))

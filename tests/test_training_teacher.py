@@ -1,0 +1,205 @@
+"""The M-step's teacher: VO priors of temporal pairs, visibility, E-step gating and re-scoring, the
+spread and score terms, and a training step with every lever on."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from selfsup_jax import geometry
+from selfsup_jax.data.disparity import DisparityCache
+from selfsup_jax.data import load_dataset
+from selfsup_jax.data.pairs import read_pairs
+from selfsup_jax.geometry import se3
+from selfsup_jax.training import data as data_lib
+from selfsup_jax.training import losses, parallel, step
+from selfsup_jax.training.train import create_state
+from training_data import tiny_config, write_plane_dataset
+
+
+def _pose(rng, scale=0.3):
+    xi = rng.normal(size=6) * np.r_[scale, scale, scale, 0.05, 0.05, 0.05]
+    return np.asarray(se3.exp(jnp.asarray(xi, jnp.float32)), np.float64)
+
+
+def test_odometry_pose_composes_forwards_and_backwards():
+    rng = np.random.default_rng(0)
+    vo = np.stack([_pose(rng) for _ in range(5)])  # vo[k] = T_{k+1,k}
+    # Frame k's pose in a world frame: T_world_k = T_world_{k-1} vo[k-1]^-1.
+    T_world = [np.eye(4)]
+    for k in range(5):
+        T_world.append(T_world[-1] @ np.linalg.inv(vo[k]))
+    for a, b in ((0, 3), (4, 1), (2, 2), (5, 0)):
+        expected = np.linalg.inv(T_world[b]) @ T_world[a]  # T_ba: frame a into frame b
+        np.testing.assert_allclose(data_lib.odometry_pose(vo, a, b), expected, atol=1e-6)
+
+
+def test_loader_attaches_the_vo_prior_to_temporal_pairs_only(tmp_path):
+    write_plane_dataset(tmp_path / "world", num_frames=5)
+    dataset = load_dataset(tmp_path / "world")
+    rng = np.random.default_rng(1)
+    odometry = {e.name: np.stack([_pose(rng) for _ in range(len(e) - 1)]) for e in dataset}
+    np.savez(tmp_path / "correspondences.npz", names=np.asarray(dataset.names),
+             **{f"vo_{i}": odometry[e.name] for i, e in enumerate(dataset)})
+    read = data_lib.read_odometry(tmp_path / "correspondences.npz")
+    loader = data_lib.PairLoader(dataset, read_pairs(tmp_path / "world" / "pairs_train.csv"),
+                                 DisparityCache(tmp_path / "cache"), odometry=read)
+    rows = [("exp_00", 1, "exp_00", 3), ("exp_00", 2, "exp_01", 2), ("exp_01", 4, "exp_01", 0)]
+    batch = loader.load_rows(rows)
+    assert batch.prior_valid.tolist() == [True, False, True]
+    np.testing.assert_allclose(batch.T_ts_prior[0], odometry["exp_00"][2] @ odometry["exp_00"][1], atol=1e-6)
+    np.testing.assert_allclose(batch.T_ts_prior[1], np.eye(4))
+    expected = np.linalg.inv(odometry["exp_01"][3] @ odometry["exp_01"][2] @ odometry["exp_01"][1]
+                             @ odometry["exp_01"][0])
+    np.testing.assert_allclose(batch.T_ts_prior[2], expected, atol=1e-5)
+
+
+def _camera():
+    return geometry.StereoCamera(*(jnp.float32(x) for x in (100.0, 100.0, 31.5, 15.5, 0.5)))
+
+
+def _corr(p_src, uv_trg, valid_src=None, score=None):
+    n = len(p_src)
+    camera = _camera()
+    uvd = np.asarray(geometry.points_to_stereo(jnp.asarray(p_src, jnp.float32), camera))
+    valid_src = np.ones(n, bool) if valid_src is None else valid_src
+    return losses.Correspondences(
+        uv_src=jnp.asarray(uvd[:, :2]), uv_trg=jnp.asarray(uv_trg, jnp.float32),
+        p_src=jnp.asarray(p_src, jnp.float32), p_trg=jnp.zeros((n, 3)), weights=jnp.ones(n),
+        valid=jnp.asarray(valid_src), valid_src=jnp.asarray(valid_src), desc_src=jnp.zeros((n, 4)),
+        score_src=jnp.full(n, 0.5) if score is None else jnp.asarray(score, jnp.float32))
+
+
+def test_visible_projections_drop_points_outside_the_view_and_occluded():
+    camera = _camera()
+    T = np.eye(4)
+    T[0, 3] = -0.3
+    p_src = np.array([[0.0, 0.0, 5.0], [0.5, 0.2, 4.0], [-4.0, 0.0, 5.0], [0.2, 0.0, 10.0]], np.float32)
+    # Target disparity: the true one of each projected point, except that point 3 is hidden behind
+    # a nearer surface (disparity 12 px at its pixel instead of 5).
+    disparity = np.full((32, 64), 0.0, np.float32)
+    valid = np.zeros((32, 64), bool)
+    p_trg = p_src @ T[:3, :3].T + T[:3, 3]
+    uvd = np.stack([100 * p_trg[:, 0] / p_trg[:, 2] + 31.5, 100 * p_trg[:, 1] / p_trg[:, 2] + 15.5,
+                    50.0 / p_trg[:, 2]], 1)
+    for (u, v, d), hidden in zip(uvd, (False, False, False, True)):
+        if 0 <= u < 63 and 0 <= v < 31:
+            r, c = int(np.floor(v)), int(np.floor(u))
+            disparity[r:r + 2, c:c + 2] = 12.0 if hidden else d
+            valid[r:r + 2, c:c + 2] = True
+    corr = _corr(p_src, np.zeros((4, 2)))
+    uv, visible = losses.visible_projections(jnp.asarray(T, jnp.float32), corr, jnp.asarray(disparity),
+                                             jnp.asarray(valid), camera, 1.0)
+    np.testing.assert_allclose(uv, uvd[:, :2], atol=1e-3)
+    # Point 2 projects outside the image (u < 0), point 3 is occluded.
+    assert np.asarray(visible).tolist() == [True, True, False, False]
+
+
+def test_teacher_uses_the_prior_where_asked_and_gates_e_step_pairs():
+    rng = np.random.default_rng(2)
+    camera = _camera()
+    p_src = np.c_[rng.uniform(-1, 1, 40), rng.uniform(-0.5, 0.5, 40), rng.uniform(4, 8, 40)].astype(np.float32)
+    disparity = np.full((32, 64), 0.0, np.float32)
+    valid = np.zeros((32, 64), bool)
+    corr = _corr(p_src, np.zeros((40, 2)))
+    inliers = np.zeros(40, bool)
+    inliers[:8] = True
+    estimate = geometry.PoseEstimate(jnp.eye(4), jnp.asarray(inliers), jnp.int32(8), jnp.bool_(True))
+    settings = losses.LossSettings(min_inlier_ratio=0.25, min_inliers=6)
+    # E-step teacher: 8 of 40 valid correspondences are inliers, below the 25 % ratio.
+    t = losses.make_teacher(corr, estimate, settings, camera, jnp.asarray(disparity), jnp.asarray(valid))
+    assert not bool(t.counts) and not bool(t.from_prior)
+    t = losses.make_teacher(corr, estimate, losses.LossSettings(min_inlier_ratio=0.2), camera,
+                            jnp.asarray(disparity), jnp.asarray(valid))
+    assert bool(t.counts)
+    np.testing.assert_array_equal(t.mask, inliers)
+    # Prior teacher: every point visible under the identity prior (exact target disparity everywhere).
+    uvd = np.asarray(geometry.points_to_stereo(jnp.asarray(p_src), camera))
+    for u, v, d in uvd:
+        r, c = int(np.floor(v)), int(np.floor(u))
+        disparity[r:r + 2, c:c + 2] = d
+        valid[r:r + 2, c:c + 2] = True
+    t = losses.make_teacher(corr, estimate, settings, camera, jnp.asarray(disparity), jnp.asarray(valid),
+                            jnp.eye(4), jnp.bool_(True))
+    assert bool(t.counts) and bool(t.from_prior)
+    assert int(np.sum(t.mask)) >= 30  # neighbouring points may share a 2x2 patch and disagree
+
+
+def test_teacher_loss_terms_against_numpy():
+    camera = _camera()
+    p_src = np.array([[0.0, 0.0, 5.0], [0.5, 0.2, 4.0], [-0.3, 0.1, 6.0]], np.float32)
+    uvd = np.asarray(geometry.points_to_stereo(jnp.asarray(p_src), camera))
+    offsets = np.array([[0.5, 0.0], [3.0, 4.0], [20.0, 0.0]], np.float32)
+    score = np.array([0.9, 0.2, 0.6], np.float32)
+    corr = _corr(p_src, uvd[:, :2] + offsets, score=score)
+    teacher = losses.Teacher(jnp.eye(4), jnp.asarray([True, True, True]), jnp.bool_(True), jnp.bool_(True))
+    spread = jnp.asarray([1.0, 2.0, 3.0])
+    settings = losses.LossSettings(loss_space="image", loss_cap=10.0, spread_weight=0.5, score_weight=2.0,
+                                   score_threshold=2.0)
+    loss, terms = losses.teacher_loss(corr, teacher, settings, camera, spread)
+    keypoint = np.mean(np.minimum((offsets ** 2).sum(1), 100.0))
+    hit = np.array([True, False, False])
+    bce = -np.mean(np.where(hit, np.log(score), np.log(1 - score)))
+    np.testing.assert_allclose(terms["keypoint"], keypoint, rtol=1e-5)
+    np.testing.assert_allclose(terms["spread"], 2.0, rtol=1e-6)
+    np.testing.assert_allclose(terms["score"], bce, rtol=1e-5)
+    np.testing.assert_allclose(loss, keypoint + 0.5 * 2.0 + 2.0 * bce, rtol=1e-5)
+    off = losses.Teacher(jnp.eye(4), jnp.ones(3, bool), jnp.bool_(False), jnp.bool_(False))
+    assert float(losses.teacher_loss(corr, off, settings, camera, spread)[0]) == 0.0
+
+
+def test_rescored_inliers_are_those_of_the_returned_pose():
+    rng = np.random.default_rng(3)
+    n = 200
+    T = _pose(rng, 0.5)
+    p_src = np.c_[rng.uniform(-5, 5, n), rng.uniform(-2, 2, n), rng.uniform(3, 20, n)]
+    p_trg = p_src @ T[:3, :3].T + T[:3, 3] + rng.normal(scale=0.08, size=(n, 3))
+    p_trg[:100] = np.c_[rng.uniform(-5, 5, 100), rng.uniform(-2, 2, 100), rng.uniform(3, 20, 100)]
+    args = (jnp.asarray(p_src, jnp.float32), jnp.asarray(p_trg, jnp.float32), jnp.ones(n), jnp.ones(n, bool),
+            jax.random.key(0))
+    plain = geometry.ransac_pose(*args, num_hypotheses=64, threshold=0.2)
+    rescored = geometry.ransac_pose(*args, num_hypotheses=64, threshold=0.2, rescore=True)
+    assert int(rescored.num_inliers) >= int(plain.num_inliers)
+    # Property: the returned inliers are the points within the threshold of the refit's first pose...
+    residual = np.linalg.norm(p_src @ np.asarray(plain.T_ts)[:3, :3].T + np.asarray(plain.T_ts)[:3, 3] - p_trg,
+                              axis=1)
+    first_refit = residual < 0.2
+    assert np.array_equal(np.asarray(rescored.inliers), first_refit) or \
+        int(rescored.num_inliers) == int(plain.num_inliers)
+    # ...and the returned pose is the weighted SVD on them.
+    expected = geometry.weighted_kabsch(args[0], args[1], jnp.asarray(rescored.inliers, jnp.float32))
+    np.testing.assert_allclose(rescored.T_ts, expected, atol=1e-4)
+
+
+def test_train_step_with_every_lever_learns_without_nan(tmp_path):
+    write_plane_dataset(tmp_path / "world", num_frames=5)
+    dataset = load_dataset(tmp_path / "world")
+    # Exact VO of the plane world (frames slide by frame_step px at constant depth), from its geometry.
+    calib = dataset[0].calibration
+    depth = calib.fu * calib.baseline / 8
+    step_m = 3 * depth / calib.fu
+    vo = np.tile(np.eye(4), (4, 1, 1))
+    vo[:, 0, 3] = -step_m
+    odometry = {e.name: vo for e in dataset}
+    config = tiny_config(temporal_fraction=0.5, spread_weight=1.0, score_weight=1.0, rescore=True,
+                         min_inlier_ratio=0.05, depth_weighting=True, loss_space="image", loss_cap=10.0)
+    config.model.match_valid_only = True
+    config.model.image_height, config.model.image_width = 64, 128
+    settings = losses.settings_from_config(config)
+    assert settings.uses_teacher
+    state, model, tx = create_state(config, jax.random.key(0))
+    mesh = parallel.make_mesh(1)
+    fn = step.make_train_step(model, tx, settings, mesh)
+    loader = data_lib.PairLoader(dataset, read_pairs(tmp_path / "world" / "pairs_train.csv"),
+                                 DisparityCache(tmp_path / "cache"), odometry=odometry)
+    batch = loader.load_rows([("exp_00", 1, "exp_00", 2), ("exp_00", 3, "exp_00", 1)])
+    np.testing.assert_allclose(batch.T_ts_prior[0][0, 3], -step_m, rtol=1e-5)
+    losses_seen = []
+    for i in range(6):
+        state, metrics = fn(state, parallel.shard_batch(batch, mesh), jax.random.key(i))
+        metrics = jax.device_get(metrics)
+        assert metrics["skipped"] == 0.0
+        assert metrics["prior_pairs_in_loss"] == 2.0
+        losses_seen.append(float(metrics["loss"]))
+    assert np.all(np.isfinite(losses_seen))
+    assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(jax.device_get(state.params)))
+    assert losses_seen[-1] < losses_seen[0]
