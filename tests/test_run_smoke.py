@@ -26,7 +26,7 @@ def test_main_job_smoke(tmp_path, capsys):
         assert (workdir / "eval" / name).is_file()
     assert list((workdir / "eval").glob("inliers_*.png"))
 
-    assert report["methods"] == ["learned", "orb", "sift", "akaze"]
+    assert report["methods"] == ["learned", "learned_sparse", "orb", "sift", "akaze"]
     text = (workdir / "eval" / "report.md").read_text()
     for association in ("ground_truth", "stage1"):
         results = report["results"][association]["all"]

@@ -163,8 +163,8 @@ def test_rescored_inliers_are_those_of_the_returned_pose():
     residual = np.linalg.norm(p_src @ np.asarray(plain.T_ts)[:3, :3].T + np.asarray(plain.T_ts)[:3, 3] - p_trg,
                               axis=1)
     first_refit = residual < 0.2
-    assert np.array_equal(np.asarray(rescored.inliers), first_refit) or \
-        int(rescored.num_inliers) == int(plain.num_inliers)
+    assert first_refit.sum() > plain.num_inliers  # the refit pose explains more points than the hypothesis
+    np.testing.assert_array_equal(np.asarray(rescored.inliers), first_refit)
     # ...and the returned pose is the weighted SVD on them.
     expected = geometry.weighted_kabsch(args[0], args[1], jnp.asarray(rescored.inliers, jnp.float32))
     np.testing.assert_allclose(rescored.T_ts, expected, atol=1e-4)

@@ -33,6 +33,7 @@ def get_config(arg=None):
     config.model.match_stride = 1  # target grid stride of the soft assignment; 1 = every pixel
     config.model.descriptor_eps = 1e-6  # variance guard of the per-pixel descriptor normalisation
     config.model.match_valid_only = False  # soft assignment over target pixels with a valid disparity only
+    config.model.descriptor_block_norm = False  # every encoder block weighs the same in the descriptor ZNCC
 
     config.train = ml_collections.ConfigDict()
     config.train.lr = 1e-5  # Adam learning rate (paper)

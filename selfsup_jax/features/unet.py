@@ -13,6 +13,7 @@ from typing import Any
 
 import flax.linen as nn
 import flax.struct
+import jax
 import jax.numpy as jnp
 
 from selfsup_jax.features import sampling
@@ -138,12 +139,18 @@ class FeatureNet(nn.Module):
       dtype: compute dtype of the convolutions (parameters stay float32); outputs other than the
         descriptor maps are float32.
       imagenet_normalize: standardise the input with the ImageNet mean/std (see module docstring).
+      descriptor_block_norm: normalise each descriptor block map per pixel (zero mean, unit std over
+        its channels) and scale it by sqrt(C / (n_blocks · C_b)), so that every block weighs the same
+        in the ZNCC of the concatenated descriptor. Without it a block weighs by its channel count:
+        at width ¼ the 1/8-resolution block holds 128 of 240 channels and the full-resolution one 16,
+        which blurs matches. No parameters; off = the paper.
     """
 
     width: float = 1.0
     decoder_width: float = 1.0
     dtype: Any = jnp.float32
     imagenet_normalize: bool = True
+    descriptor_block_norm: bool = False
 
     def setup(self):
         self.encoder = VGG16Encoder(width=self.width, dtype=self.dtype)
@@ -176,11 +183,23 @@ class FeatureNet(nn.Module):
     def __call__(self, images: jnp.ndarray) -> NetOutput:
         """(B, H, W, 3) float in [0, 1] -> NetOutput."""
         blocks = self.encode(images)
+        maps = blocks[:NUM_DESCRIPTOR_BLOCKS]
+        if self.descriptor_block_norm:
+            total = sum(m.shape[-1] for m in maps)
+            maps = tuple(_standardise(m) * jnp.sqrt(total / (len(maps) * m.shape[-1])).astype(m.dtype)
+                         for m in maps)
         return NetOutput(
             keypoint_logits=self.keypoint_decoder(blocks),
             scores=nn.sigmoid(self.score_decoder(blocks)),
-            descriptor_maps=blocks[:NUM_DESCRIPTOR_BLOCKS],
+            descriptor_maps=maps,
         )
+
+
+def _standardise(x: jnp.ndarray, eps: float = 1e-6) -> jnp.ndarray:
+    """Zero mean, unit std over the channel axis (computed in float32, returned in x's dtype)."""
+    y = x.astype(jnp.float32)
+    y = y - y.mean(axis=-1, keepdims=True)
+    return (y * jax.lax.rsqrt((y * y).mean(axis=-1, keepdims=True) + eps)).astype(x.dtype)
 
 
 def feature_net_from_config(model_config) -> FeatureNet:
@@ -191,4 +210,5 @@ def feature_net_from_config(model_config) -> FeatureNet:
         decoder_width=model_config.decoder_width,
         dtype=jnp.dtype(model_config.dtype),
         imagenet_normalize=model_config.imagenet_normalize,
+        descriptor_block_norm=bool(model_config.get("descriptor_block_norm", False)),
     )

@@ -125,10 +125,11 @@ class Validator:
     """Pose estimates on a fixed subset of the validation pairs, summarised for the log."""
 
     def __init__(self, loader: data_lib.PairLoader, rows: np.ndarray, batch_size: int, eval_step,
-                 mesh, key: jax.Array, ground_truth: np.ndarray | None):
+                 mesh, key: jax.Array, ground_truth: np.ndarray | None, day: np.ndarray | None = None):
         self.loader, self.rows, self.batch_size = loader, rows, batch_size
         self.eval_step, self.mesh, self.key = eval_step, mesh, key
         self.ground_truth = ground_truth
+        self.day = day
 
     def _host_batches(self):
         # The last batch is padded with its last pair (results dropped) to keep one compiled shape.
@@ -154,6 +155,10 @@ class Validator:
         }
         if self.ground_truth is not None:
             result.update(validation_pose_metrics(np.concatenate(poses), self.ground_truth, success))
+            if self.day is not None and self.day.any():
+                day = validation_pose_metrics(np.concatenate(poses)[self.day], self.ground_truth[self.day],
+                                              success[self.day])
+                result.update({f"day_{k}": v for k, v in day.items()} | {"day_num_pairs": int(self.day.sum())})
         return result
 
 
@@ -304,10 +309,13 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     val_rows = np.arange(len(val_pairs))[: int(train_cfg.num_val_pairs) or None]
     names = set(val_pairs.source_experience[val_rows].tolist()) | set(val_pairs.target_experience[val_rows].tolist())
     with_gt = all(dataset[n].has_ground_truth for n in names)
+    # "Day" pairs (monitoring): neither experience is labelled night in its metadata.
+    night = {e.name for e in dataset if str(e.metadata.get("label", "")).lower() == "night"}
+    day = np.array([s not in night and t not in night for s, _, t, _ in data_lib.manifest_rows(val_pairs, val_rows)])
     validator = Validator(val_loader, val_rows, batch_size, eval_step, mesh,
                           jax.random.fold_in(root_key, _VAL_KEY_FOLD),
                           data_lib.relative_ground_truth(dataset, data_lib.manifest_rows(val_pairs, val_rows))
-                          if with_gt else None)
+                          if with_gt else None, day if with_gt else None)
 
     t0 = time.time()
     last_val: dict = {}
