@@ -220,3 +220,34 @@ def test_sparse_localization_recovers_offset_with_ideal_descriptors(views):
     assert abs(lat) < 0.03
     assert abs(head) < 0.3
     assert est_lat == pytest.approx(LATERAL, rel=0.1)
+
+
+def test_cycle_check_keeps_consistent_matches_and_needs_the_live_maps(views):
+    import dataclasses
+
+    map_view, live_view = views
+    uv = _live_keypoints(live_view)
+    settings = dataclasses.replace(SETTINGS, cycle_check_px=2.0)
+
+    def run(kind):
+        live_desc, map_desc = live_view.descriptor_map(kind), map_view.descriptor_map(kind)
+        ones = jnp.ones((HEIGHT, WIDTH), jnp.float32)
+        live = DenseFeatures(features=_features(live_desc, uv), descriptor_maps=(jnp.asarray(live_desc),),
+                             score_map=ones)
+        map_dense = DenseFeatures(features=_features(map_desc, uv), descriptor_maps=(jnp.asarray(map_desc),),
+                                  score_map=ones)
+        return localize_dense(map_dense, live, jnp.asarray(map_view.disparity), jnp.asarray(live_view.disparity),
+                              CALIB, jax.random.PRNGKey(0), settings=settings, temperature=0.01)
+
+    estimate = run("scene")
+    lon, lat, head = _errors(estimate.T_ts)
+    plain, _, _ = _run_dense(map_view, live_view, "scene", 0.01)
+    # Ideal descriptors match both ways: the pose and most inliers survive the check.
+    assert bool(estimate.success) and abs(lat) < 0.03 and abs(head) < 0.3
+    assert int(estimate.num_inliers) > 0.8 * int(plain.num_inliers)
+    # Without the live frame's maps the check cannot run: a clear error, not a silent skip.
+    with pytest.raises(ValueError, match="cycle_check_px"):
+        localize_dense(DenseFeatures(_features(map_view.descriptor_map("scene"), uv),
+                                     (jnp.asarray(map_view.descriptor_map("scene")),), jnp.ones((HEIGHT, WIDTH))),
+                       _features(live_view.descriptor_map("scene"), uv), jnp.asarray(map_view.disparity),
+                       jnp.asarray(live_view.disparity), CALIB, jax.random.PRNGKey(0), settings=settings)

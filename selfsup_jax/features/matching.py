@@ -150,6 +150,34 @@ def soft_assign(
     return _streaming_soft_assign(src_desc, chunks, lambda c: c, temperature)
 
 
+def _grid_row_chunks(image_hw, stride: int, chunk_size: int, valid=None, every_pixel: bool = True):
+    """A descriptor grid cut into chunks of whole rows (about chunk_size points each), for `lax.scan`.
+
+    Args:
+      image_hw: full-resolution (H, W); stride: grid stride (`descriptors.grid_coordinates`).
+      valid: optional (H, W) bool full-resolution mask; a grid point is valid when every pixel of its
+        stride x stride cell is (`every_pixel`), or any of them.
+
+    Returns:
+      cols: (W / s,) u coordinates of the grid; chunks: (rows (K, R), valid (K, R, W / s)), the last
+      chunk padded with copies of the last row marked invalid.
+    """
+    rows, cols = descriptors_lib.grid_coordinates(image_hw, stride)
+    num_rows, num_cols = rows.shape[0], cols.shape[0]
+    if valid is None:
+        grid_valid = jnp.ones((num_rows, num_cols), bool)
+    else:
+        cells = valid.astype(bool).reshape(num_rows, stride, num_cols, stride)
+        grid_valid = cells.all(axis=(1, 3)) if every_pixel else cells.any(axis=(1, 3))
+    rows_per_chunk = max(1, min(num_rows, chunk_size // num_cols))
+    num_chunks = math.ceil(num_rows / rows_per_chunk)
+    pad = num_chunks * rows_per_chunk - num_rows
+    return cols, (
+        jnp.pad(rows, (0, pad), mode="edge").reshape(num_chunks, rows_per_chunk),
+        jnp.pad(grid_valid, ((0, pad), (0, 0))).reshape(num_chunks, rows_per_chunk, num_cols),
+    )
+
+
 def soft_assign_maps(
     src_desc: jnp.ndarray,
     trg_descriptor_maps,
@@ -186,21 +214,9 @@ def soft_assign_maps(
       tuple (uv, (N,) expected capped squared distance).
     """
     image_hw = trg_descriptor_maps[0].shape[:2]
-    rows, cols = descriptors_lib.grid_coordinates(image_hw, stride)
-    num_rows, num_cols = rows.shape[0], cols.shape[0]
-    rows_per_chunk = max(1, min(num_rows, chunk_size // num_cols))
-    num_chunks = math.ceil(num_rows / rows_per_chunk)
-    pad = num_chunks * rows_per_chunk - num_rows
-    if trg_valid is None:
-        grid_valid = jnp.ones((num_rows, num_cols), bool)
-    else:
-        if tuple(trg_valid.shape) != tuple(image_hw):
-            raise ValueError(f"soft_assign_maps: trg_valid must be {tuple(image_hw)}, got {trg_valid.shape}")
-        grid_valid = trg_valid.astype(bool).reshape(num_rows, stride, num_cols, stride).all(axis=(1, 3))
-    chunks = (
-        jnp.pad(rows, (0, pad), mode="edge").reshape(num_chunks, rows_per_chunk),
-        jnp.pad(grid_valid, ((0, pad), (0, 0))).reshape(num_chunks, rows_per_chunk, num_cols),
-    )
+    if trg_valid is not None and tuple(trg_valid.shape) != tuple(image_hw):
+        raise ValueError(f"soft_assign_maps: trg_valid must be {tuple(image_hw)}, got {trg_valid.shape}")
+    cols, chunks = _grid_row_chunks(image_hw, stride, chunk_size, trg_valid, every_pixel=True)
 
     def chunk_fn(chunk):
         chunk_rows, valid = chunk
@@ -300,21 +316,13 @@ def dense_match(
       DenseMatch.
     """
     height, width = trg_descriptor_maps[0].shape[:2]
-    rows, cols = descriptors_lib.grid_coordinates((height, width), coarse_stride)
-    num_rows, num_cols = rows.shape[0], cols.shape[0]
     num_src = src_desc.shape[0]
     src = src_desc.astype(jnp.float32)
     if trg_valid is None:
         trg_valid = jnp.ones((height, width), bool)
     trg_valid = trg_valid.astype(bool)
-    grid_valid = trg_valid.reshape(num_rows, coarse_stride, num_cols, coarse_stride).any(axis=(1, 3))
-    rows_per_chunk = max(1, min(num_rows, chunk_size // num_cols))
-    num_chunks = math.ceil(num_rows / rows_per_chunk)
-    pad = num_chunks * rows_per_chunk - num_rows
-    chunks = (
-        jnp.pad(rows, (0, pad), mode="edge").reshape(num_chunks, rows_per_chunk),
-        jnp.pad(grid_valid, ((0, pad), (0, 0))).reshape(num_chunks, rows_per_chunk, num_cols),
-    )
+    # A coarse cell with any valid pixel is searched; the window below checks every pixel.
+    cols, chunks = _grid_row_chunks((height, width), coarse_stride, chunk_size, trg_valid, every_pixel=False)
 
     def coarse(carry, chunk):
         best_sim, best_uv = carry

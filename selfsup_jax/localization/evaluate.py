@@ -240,8 +240,10 @@ class LearnedMethod:
         self.settings, self.batch_size = settings, batch_size
 
     def features(self, images: Sequence[np.ndarray], keys: Sequence[Any] = ()) -> list:
-        # Map keyframes (keys ('map', k)) keep their block maps for dense matching.
-        extractor = self.dense_extractor if (self.dense and keys and keys[0][0] == "map") else self.extractor
+        # Map keyframes (keys ('map', k)) keep their block maps for dense matching; live frames too when
+        # the cycle check searches back over them.
+        keep_maps = self.dense and keys and (keys[0][0] == "map" or self.settings.cycle_check_px > 0)
+        extractor = self.dense_extractor if keep_maps else self.extractor
         out = []
         for start in range(0, len(images), self.batch_size):
             chunk = images[start:start + self.batch_size]

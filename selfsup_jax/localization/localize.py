@@ -22,6 +22,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from selfsup_jax.features import descriptors as descriptors_lib
 from selfsup_jax.features import matching, sampling
 from selfsup_jax.geometry import (PoseEstimate, StereoCamera, inverse_depth_weights, ransac_pose,
                                   stereo_to_points)
@@ -53,6 +54,9 @@ class LocalizationSettings:
         in the full-resolution window of radius `dense_radius`), as the training soft assignment
         searches the target image; the map 3-D point is read at that sub-pixel point.
       'sparse': mutual nearest neighbours between the two frames' own keypoints.
+    cycle_check_px: dense matching only: the matched map point's descriptor is searched back over the
+      live frame's descriptor maps, and the match is kept only when it returns within this many pixels
+      of the live keypoint (a forward-backward check that drops ambiguous matches; 0 = off).
     """
 
     match_threshold: float = 0.0
@@ -69,6 +73,7 @@ class LocalizationSettings:
     matcher: str = "sparse"
     dense_stride: int = 2
     dense_radius: int = 2
+    cycle_check_px: float = 0.0
 
     def __post_init__(self):
         if self.matcher not in MATCHERS:
@@ -223,7 +228,7 @@ def localize(
 
 def localize_dense(
     map_dense: DenseFeatures,
-    live_features: Features,
+    live_features: Features | DenseFeatures,
     map_disparity: jax.Array,
     live_disparity: jax.Array,
     calibration: Any,
@@ -241,7 +246,8 @@ def localize_dense(
     zncc ≥ `settings.match_threshold`.
 
     Args:
-      map_dense: `DenseFeatures` of the map keyframe; live_features: `Features` of the live frame (N).
+      map_dense: `DenseFeatures` of the map keyframe; live_features: `Features` of the live frame (N),
+        or its `DenseFeatures` (needed by `settings.cycle_check_px`).
       map_disparity, live_disparity: (H, W) disparity maps (NaN / ≤ 0 unknown).
       calibration, key, settings: as in `localize`.
       temperature: tau of the windowed soft-argmax (the model's matching temperature).
@@ -249,10 +255,20 @@ def localize_dense(
     Returns:
       PoseEstimate with T_ts = T_map_live and inliers over live keypoints.
     """
+    live_dense = live_features if isinstance(live_features, DenseFeatures) else None
+    live_features = live_dense.features if live_dense is not None else live_features
     map_disparity = jnp.asarray(map_disparity, jnp.float32)
     known = jnp.isfinite(map_disparity) & (map_disparity > 0)
     match = matching.dense_match(live_features.descriptors, map_dense.descriptor_maps, temperature,
                                  settings.dense_stride, settings.dense_radius, eps=eps, trg_valid=known)
+    if settings.cycle_check_px > 0:
+        if live_dense is None:
+            raise ValueError("localize_dense: cycle_check_px needs the live frame's DenseFeatures")
+        back = matching.dense_match(descriptors_lib.sample_descriptors(map_dense.descriptor_maps, match.uv, eps),
+                                    live_dense.descriptor_maps, temperature, settings.dense_stride,
+                                    settings.dense_radius, eps=eps)
+        returns = jnp.linalg.norm(back.uv - live_features.keypoints, axis=-1) <= settings.cycle_check_px
+        match = match.replace(valid=match.valid & back.valid & returns)
     live_points, live_valid = keypoint_points(live_features.keypoints, live_disparity, calibration, settings)
     map_points, map_valid = keypoint_points(match.uv, map_disparity, calibration, settings)
     matched = match.valid & (match.similarity >= settings.match_threshold)
