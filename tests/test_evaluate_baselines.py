@@ -255,3 +255,13 @@ def test_sift_next_to_identity(side_mounted, tmp_path):
     assert not (out / "offsets_ground_truth_exp_00_exp_01_identity.png").exists()
     with np.load(out / "frames.npz") as saved_frames:
         assert "ground_truth/exp_00_exp_01/identity/lateral" in saved_frames
+
+
+def test_rmse_ratio_compares_the_same_frames():
+    # A method that succeeds only on the small-offset frames must not look better than the identity
+    # there: the identity's RMSE is taken over the same successful frames.
+    lateral_identity = np.array([0.1, -0.1, 2.0, -2.0])
+    lateral = np.array([0.1, -0.1, 0.0, 0.0])  # as bad as the identity where it succeeds
+    success = np.array([True, True, False, False])
+    s = evaluate.summarize(success, np.zeros(4), lateral, np.zeros(4), identity_lateral=lateral_identity)
+    assert s["lateral_rmse_over_identity"] == pytest.approx(1.0)

@@ -347,11 +347,14 @@ def dense_match(
     window = jnp.stack([du.reshape(-1), dv.reshape(-1)], axis=-1)  # (K, 2)
     centre = jnp.floor(coarse_uv + 0.5)
     limits = jnp.array([width - 1, height - 1], jnp.float32)
-    points = jnp.clip(centre[:, None, :] + window[None], 0.0, limits)  # (N, K, 2)
+    unclipped = centre[:, None, :] + window[None]
+    points = jnp.clip(unclipped, 0.0, limits)  # (N, K, 2)
     k = window.shape[0]
     desc = descriptors_lib.sample_descriptors(trg_descriptor_maps, points.reshape(-1, 2), eps)
     sim = jnp.einsum("nc,nkc->nk", src, desc.reshape(num_src, k, -1)) / src.shape[-1]
+    # Window pixels outside the image are left out (clipped copies of the border would pull the mean).
     pixel_ok = trg_valid[points[..., 1].astype(jnp.int32), points[..., 0].astype(jnp.int32)]
+    pixel_ok = pixel_ok & jnp.all(unclipped == points, axis=-1)
     logits = jnp.where(pixel_ok, sim / temperature, -jnp.inf)
     any_ok = pixel_ok.any(axis=-1)
     weights = jax.nn.softmax(jnp.where(any_ok[:, None], logits, 0.0), axis=-1)

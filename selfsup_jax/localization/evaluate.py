@@ -29,7 +29,7 @@ over all evaluated frames, success rate (RANSAC success: at least `min_inliers` 
 the identity: the slopes of estimated against true lateral offset and heading (least squares through
 the origin over the successful frames; offsets of T_map_live in the vehicle frame, `metrics`; 1 is
 perfect, 0 is the identity), the share of all frames whose |Δy| is below the identity's on the same
-frame, and Δy RMSE ÷ the identity's Δy RMSE. When the training manifest is given, the same metrics are
+frame, and Δy RMSE ÷ the identity's Δy RMSE on the same successful frames. When the training manifest is given, the same metrics are
 also reported on the frames whose teach and repeat images never appeared in a training pair
 ('held-out').
 
@@ -318,7 +318,7 @@ def summarize(success: np.ndarray, num_inliers: np.ndarray, lateral: np.ndarray,
         frame (`metrics.vehicle_offsets`); with `estimated_offset`, gives the slopes.
       estimated_offset: optional, the same of the estimates.
       identity_lateral: optional (F,) lateral errors of the identity estimate on the same frames; gives
-        the share of frames better than the identity and the RMSE ratio.
+        the share of frames better than the identity and the RMSE ratio (both RMSEs over the successes).
     Returns:
       dict of frames, successes, success_rate, median_inliers, lateral_rmse_m, heading_rmse_deg,
       lateral_median_abs_m, heading_median_abs_deg and (None where undefined or not given)
@@ -326,7 +326,7 @@ def summarize(success: np.ndarray, num_inliers: np.ndarray, lateral: np.ndarray,
       lateral offset / yaw over the successful frames: 1 is perfect, 0 is the identity),
       share_lateral_below_identity (share of all frames, failed ones counting as not below, whose
       |lateral error| is below the identity's) and lateral_rmse_over_identity (lateral_rmse_m ÷ the
-      identity's lateral RMSE over all frames).
+      identity's lateral RMSE over the same successful frames).
     """
     n = int(success.size)
     ok = success.astype(bool)
@@ -344,7 +344,9 @@ def summarize(success: np.ndarray, num_inliers: np.ndarray, lateral: np.ndarray,
         heading_slope = metrics.slope_through_origin(estimated_offset[1], true_offset[1], ok)
     if identity_lateral is not None:
         share = metrics.share_below(lateral, identity_lateral, ok)
-        identity_rmse = rmse(np.asarray(identity_lateral, np.float64))
+        # On the same (successful) frames as the method's RMSE, so that succeeding only on easy frames
+        # does not flatter the ratio.
+        identity_rmse = rmse(np.asarray(identity_lateral, np.float64)[ok])
         if rmse(lat) is not None and identity_rmse:
             ratio = rmse(lat) / identity_rmse
     return {
@@ -419,7 +421,8 @@ def format_report(report: dict) -> str:
            "reaches says nothing about a method. Δy / Δθ slope: least squares through the origin of the "
            "estimated against the true lateral offset / heading of T_map_live in the vehicle frame, over the "
            "successful frames (1 = right, 0 = the identity's answer); share Δy below identity: frames, out of "
-           "all (failures count as not below), whose |Δy| is below the identity's on the same frame.", ""]
+           "all (failures count as not below), whose |Δy| is below the identity's on the same frame; Δy RMSE ÷ "
+           "identity's: both over the method's successful frames.", ""]
     for note in report.get("notes", []):
         out.append(f"- {note}")
     if report.get("notes"):

@@ -135,6 +135,10 @@ class LossSettings:
         for name in ("spread_weight", "score_weight", "spread_cap"):
             if getattr(self, name) < 0:
                 raise ValueError(f"config field 'train.{name}' must be >= 0, got {getattr(self, name)}")
+        if self.uses_teacher and (self.svd_gradient or self.weighted_loss):
+            raise ValueError("config fields 'train.svd_gradient' / 'train.weighted_loss' are ablations of the "
+                             "paper's keypoint loss; they cannot be combined with train.spread_weight, "
+                             "train.score_weight or train.min_inlier_ratio (the teacher loss)")
         if self.loss_cap < 0:
             raise ValueError(f"config field 'train.loss_cap' must be >= 0 (0 = off), got {self.loss_cap}")
 
@@ -336,16 +340,19 @@ def teacher_loss(corr: Correspondences, teacher: Teacher, settings: LossSettings
       (loss () float32, 0 where the pair does not count; dict of the terms).
     """
     mask = teacher.mask
-    count = jnp.sum(mask)
-    denom = jnp.maximum(count, 1).astype(jnp.float32)
     if settings.loss_space == "image":
         t, front = _project(geometry.transform_points(teacher.T_ts, corr.p_src), camera, "image")
         mask = mask & front
+        denom = jnp.maximum(jnp.sum(mask), 1).astype(jnp.float32)
         error = jnp.sum(jnp.square(t - corr.uv_trg), axis=-1)
         if settings.loss_cap > 0:
             error = jnp.minimum(error, settings.loss_cap ** 2)
         keypoint = jnp.sum(jnp.where(mask, error, 0.0)) / denom
     else:
+        # The 3-D spaces compare with the target's stereo point, which needs a valid target disparity
+        # (a prior teacher's mask only asks for a visible source point).
+        mask = mask & corr.valid
+        denom = jnp.maximum(jnp.sum(mask), 1).astype(jnp.float32)
         keypoint = keypoint_loss(teacher.T_ts, corr.p_src, corr.p_trg, mask, None, settings.loss_cap,
                                  settings.loss_space, camera)
     terms = {"keypoint": keypoint}

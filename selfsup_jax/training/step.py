@@ -128,6 +128,9 @@ def _loss_fn(params, model, batch: Batch, key, settings: losses.LossSettings):
         raise ValueError("train.loss='supervised' needs a batch with T_ts_gt (ground-truth poses)")
     extra = {}
     if settings.loss == "selfsup" and (settings.uses_teacher or batch.T_ts_prior is not None):
+        if settings.svd_gradient or settings.weighted_loss:
+            raise ValueError("train.svd_gradient / train.weighted_loss cannot be combined with the VO prior "
+                             "of temporal pairs (train.temporal_target='vo')")
         corr, estimate, teacher, pair_losses, terms = _teacher_losses(model, params, batch, keys, settings)
         counts = teacher.counts
         n = jnp.maximum(jnp.sum(counts), 1)
