@@ -21,8 +21,9 @@ from absl import app, flags
 from selfsup_jax import geometry
 from selfsup_jax.data import load_dataset
 from selfsup_jax.data.disparity import DisparityCache
-from selfsup_jax.features import matching, sampling
+from selfsup_jax.features import matching
 from selfsup_jax.localization import evaluate, inference
+from selfsup_jax.localization.localize import keypoint_points
 from selfsup_jax.training.checkpoints import load_trained
 
 _WORKDIR = flags.DEFINE_string("workdir", None, "Training work directory.", required=True)
@@ -45,7 +46,7 @@ def main(argv):
     keyframes = evaluate.ground_truth_association(teach, repeat)
     T_world_teach, T_world_repeat = teach.ground_truth(), repeat.ground_truth()
     calib = teach.calibration
-    camera = geometry.StereoCamera(*(jnp.float32(getattr(calib, f)) for f in geometry.StereoCamera._fields))
+    camera = geometry.StereoCamera.from_calibration(calib)
     height, width = calib.image_shape
     errors, nearest, similarity = [], [], []
     for k in np.linspace(5, len(repeat) - 6, _FRAMES.value).astype(int).tolist():
@@ -58,13 +59,11 @@ def main(argv):
         known = np.isfinite(d_map) & (d_map > 0)
         match = matching.dense_match(f_live.features.descriptors, f_map.descriptor_maps,
                                      float(model.matching_temperature), 2, 2, trg_valid=jnp.asarray(known))
-        uv = f_live.features.keypoints
-        d, ok = sampling.bilinear_sample_finite(jnp.asarray(np.where(d_live > 0, d_live, np.nan)), uv)
-        p, in_range = geometry.stereo_to_points(jnp.concatenate([uv, d[:, None]], -1), camera, 0.1, 400.0)
+        p, has_point = keypoint_points(f_live.features.keypoints, d_live, camera)
         T_map_live = np.linalg.inv(T_world_teach[m]) @ T_world_repeat[k]
         p_map = np.asarray(p) @ T_map_live[:3, :3].T + T_map_live[:3, 3]
         truth = np.asarray(geometry.points_to_stereo(jnp.asarray(p_map, jnp.float32), camera))[:, :2]
-        seen = (np.asarray(ok & in_range) & (p_map[:, 2] > 0.5) & (truth[:, 0] >= 0) & (truth[:, 0] <= width - 1)
+        seen = (np.asarray(has_point) & (p_map[:, 2] > 0.5) & (truth[:, 0] >= 0) & (truth[:, 0] <= width - 1)
                 & (truth[:, 1] >= 0) & (truth[:, 1] <= height - 1))
         errors.append(np.linalg.norm(np.asarray(match.uv) - truth, axis=1)[seen])
         similarity.append(np.asarray(match.similarity)[seen])

@@ -10,6 +10,7 @@ from selfsup_jax.data.disparity import DisparityCache
 from selfsup_jax.data import load_dataset
 from selfsup_jax.data.pairs import read_pairs
 from selfsup_jax.geometry import se3
+from selfsup_jax.odometry import chain_odometry
 from selfsup_jax.training import data as data_lib
 from selfsup_jax.training import losses, parallel, step
 from selfsup_jax.training.train import create_state
@@ -30,7 +31,7 @@ def test_odometry_pose_composes_forwards_and_backwards():
         T_world.append(T_world[-1] @ np.linalg.inv(vo[k]))
     for a, b in ((0, 3), (4, 1), (2, 2), (5, 0)):
         expected = np.linalg.inv(T_world[b]) @ T_world[a]  # T_ba: frame a into frame b
-        np.testing.assert_allclose(data_lib.odometry_pose(vo, a, b), expected, atol=1e-6)
+        np.testing.assert_allclose(data_lib.odometry_pose(chain_odometry(vo), a, b), expected, atol=1e-6)
 
 
 def test_loader_attaches_the_vo_prior_to_temporal_pairs_only(tmp_path):

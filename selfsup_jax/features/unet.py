@@ -13,10 +13,9 @@ from typing import Any
 
 import flax.linen as nn
 import flax.struct
-import jax
 import jax.numpy as jnp
 
-from selfsup_jax.features import sampling
+from selfsup_jax.features import descriptors, sampling
 
 # Output channels of the 13 conv layers of VGG16 up to conv5_3, per block.
 VGG16_BLOCKS: tuple[tuple[int, ...], ...] = (
@@ -186,20 +185,14 @@ class FeatureNet(nn.Module):
         maps = blocks[:NUM_DESCRIPTOR_BLOCKS]
         if self.descriptor_block_norm:
             total = sum(m.shape[-1] for m in maps)
-            maps = tuple(_standardise(m) * jnp.sqrt(total / (len(maps) * m.shape[-1])).astype(m.dtype)
-                         for m in maps)
+            maps = tuple((descriptors.normalize_descriptors(m) * jnp.sqrt(total / (len(maps) * m.shape[-1])))
+                         .astype(m.dtype) for m in maps)
         return NetOutput(
             keypoint_logits=self.keypoint_decoder(blocks),
             scores=nn.sigmoid(self.score_decoder(blocks)),
             descriptor_maps=maps,
         )
 
-
-def _standardise(x: jnp.ndarray, eps: float = 1e-6) -> jnp.ndarray:
-    """Zero mean, unit std over the channel axis (computed in float32, returned in x's dtype)."""
-    y = x.astype(jnp.float32)
-    y = y - y.mean(axis=-1, keepdims=True)
-    return (y * jax.lax.rsqrt((y * y).mean(axis=-1, keepdims=True) + eps)).astype(x.dtype)
 
 
 def feature_net_from_config(model_config) -> FeatureNet:

@@ -22,6 +22,7 @@ from selfsup_jax.data import DataError, Dataset
 from selfsup_jax.data.disparity import DisparityCache
 from selfsup_jax.data.pairs import Pairs
 from selfsup_jax.data.transforms import invert
+from selfsup_jax.odometry.trajectory import chain_odometry
 from selfsup_jax.training.step import Batch
 
 _INTRINSICS = geometry.StereoCamera._fields
@@ -114,12 +115,13 @@ def read_odometry(path: str | pathlib.Path) -> dict[str, np.ndarray]:
     return odometry
 
 
-def odometry_pose(vo: np.ndarray, source: int, target: int) -> np.ndarray:
-    """(4, 4) T_ts of frames `source` → `target` of one drive, composed from vo[k] = T_{k+1,k}."""
-    T = np.eye(4)
-    for k in range(min(source, target), max(source, target)):
-        T = vo[k] @ T
-    return T if target >= source else invert(T)
+def odometry_pose(poses: np.ndarray, source: int, target: int) -> np.ndarray:
+    """(4, 4) T_ts of frames `source` → `target` of one drive, T_{t,0} · T_{s,0}⁻¹.
+
+    Args:
+      poses: (N, 4, 4) T_{k,0} of the drive (`odometry.chain_odometry` of its VO).
+    """
+    return poses[target] @ invert(poses[source])
 
 
 def make_batch(source_image: np.ndarray, target_image: np.ndarray, source_disparity: np.ndarray,
@@ -181,7 +183,8 @@ class PairLoader:
                  odometry: dict[str, np.ndarray] | None = None):
         pairs.validate(dataset, source)
         self.dataset, self.pairs, self.cache = dataset, pairs, cache
-        self.odometry = odometry
+        # T_{k,0} of every frame of each drive, chained once from the VO.
+        self.drive_poses = None if odometry is None else {name: chain_odometry(vo) for name, vo in odometry.items()}
         if odometry is not None:
             for e in dataset:
                 vo = odometry.get(e.name)
@@ -225,9 +228,9 @@ class PairLoader:
                 fields[f"{side}_image"].append(image)
                 fields[f"{side}_disparity"].append(disparity)
         prior = valid = None
-        if self.odometry is not None:
-            valid = np.array([s == t and s in self.odometry for s, _, t, _ in rows], bool)
-            prior = np.stack([odometry_pose(self.odometry[s], ks, kt) if ok else np.eye(4)
+        if self.drive_poses is not None:
+            valid = np.array([s == t and s in self.drive_poses for s, _, t, _ in rows], bool)
+            prior = np.stack([odometry_pose(self.drive_poses[s], ks, kt) if ok else np.eye(4)
                               for (s, ks, t, kt), ok in zip(rows, valid)])
         return make_batch(
             **{k: np.stack(v) for k, v in fields.items()}, intrinsics=np.asarray(cameras),

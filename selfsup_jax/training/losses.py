@@ -320,9 +320,8 @@ def make_teacher(corr: Correspondences, estimate: geometry.PoseEstimate, setting
 
 def spread_targets(corr: Correspondences, teacher: Teacher, camera) -> jax.Array:
     """(N, 2) teacher projections t_i of the source points, without gradient (the spread term's)."""
-    p = geometry.transform_points(teacher.T_ts, jax.lax.stop_gradient(corr.p_src))
-    uvd = geometry.points_to_stereo(jnp.where(p[..., 2:] > 1e-3, p, 1.0), camera)
-    return jax.lax.stop_gradient(uvd[:, :2])
+    uv, _ = _project(geometry.transform_points(teacher.T_ts, corr.p_src), camera, "image")
+    return jax.lax.stop_gradient(uv)
 
 
 def teacher_loss(corr: Correspondences, teacher: Teacher, settings: LossSettings, camera,

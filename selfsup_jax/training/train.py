@@ -154,10 +154,10 @@ class Validator:
             "num_pairs": int(len(inliers)),
         }
         if self.ground_truth is not None:
-            result.update(validation_pose_metrics(np.concatenate(poses), self.ground_truth, success))
+            poses = np.concatenate(poses)
+            result.update(validation_pose_metrics(poses, self.ground_truth, success))
             if self.day is not None and self.day.any():
-                day = validation_pose_metrics(np.concatenate(poses)[self.day], self.ground_truth[self.day],
-                                              success[self.day])
+                day = validation_pose_metrics(poses[self.day], self.ground_truth[self.day], success[self.day])
                 result.update({f"day_{k}": v for k, v in day.items()} | {"day_num_pairs": int(self.day.sum())})
         return result
 
