@@ -126,3 +126,26 @@ def test_cell_spread_and_the_depth_edge_rule():
     assert plain.tolist() == [True, True, True]
     assert edged.tolist() == [True, False, True]
     np.testing.assert_allclose(points[0, 2], 100.0 * 0.5 / 20.0, rtol=1e-5)
+
+
+def test_dense_match_prior_window_bounds_where_a_match_can_land():
+    rng = np.random.default_rng(7)
+    height, width = 16, 32
+    base = cv2.GaussianBlur(rng.normal(size=(height, width, 16)).astype(np.float32), (0, 0), 1.0)
+    # A decoy: the descriptor of (26, 8) copied, slightly perturbed, to (6, 8), 20 px to the left.
+    base[8, 6] = base[8, 26] + 0.05 * rng.normal(size=16).astype(np.float32)
+    maps = (jnp.asarray(base),)
+    src = descriptors.sample_descriptors(maps, jnp.asarray([[26.0, 8.0]]))
+    whole = matching.dense_match(src, maps, 1e-4, coarse_stride=1, radius=1)
+    np.testing.assert_allclose(whole.uv[0], [26.0, 8.0], atol=1e-3)
+    # With the window centred at (8, 8) and radius 5, the true point is out of reach: the decoy wins,
+    # and no match ever lands outside the window (plus the fine step's radius).
+    near = matching.dense_match(src, maps, 1e-4, coarse_stride=1, radius=1,
+                                src_uv=jnp.asarray([[8.0, 8.0]]), search_radius=5.0)
+    np.testing.assert_allclose(near.uv[0], [6.0, 8.0], atol=1e-2)
+    many = descriptors.sample_descriptors(maps, jnp.asarray(rng.uniform(0, [31, 15], (40, 2)), jnp.float32))
+    centres = jnp.asarray(rng.uniform(0, [31, 15], (40, 2)), jnp.float32)
+    windowed = matching.dense_match(many, maps, 1e-4, 2, 2, src_uv=centres, search_radius=4.0)
+    assert np.all(np.abs(np.asarray(windowed.uv) - np.asarray(centres)).max(-1) <= 4.0 + 0.5 + 2.0 + 1e-4)
+    with pytest.raises(ValueError, match="src_uv"):
+        matching.dense_match(many, maps, 1e-4, 2, 2, search_radius=4.0)

@@ -49,6 +49,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.localization.dense_stride = 2       # coarse search grid (pixels)
     c.localization.dense_radius = 2       # full-resolution soft-argmax window half-width (pixels)
     c.localization.cycle_check_px = 0.0   # dense: keep a match only if searching back lands within this (0 = off)
+    c.localization.search_radius_px = 0.0  # dense: search each live keypoint only this near its own position (0 = whole image)
 
     c.classical = ml_collections.ConfigDict()
     c.classical.max_keypoints = 500       # per frame, strongest first (OpenCV's ORB default)

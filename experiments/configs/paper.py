@@ -34,6 +34,9 @@ def get_config(arg=None):
     config.model.descriptor_eps = 1e-6  # variance guard of the per-pixel descriptor normalisation
     config.model.match_valid_only = False  # soft assignment over target pixels with a valid disparity only
     config.model.descriptor_block_norm = False  # every encoder block weighs the same in the descriptor ZNCC
+    config.model.descriptor_instance_norm = False  # every descriptor channel standardised over the image
+    config.model.descriptor_head = 0  # channels of a learned full-resolution descriptor map (0 = none)
+    config.model.descriptor_head_width = 1.0  # its decoder's channels relative to the encoder skips
 
     config.train = ml_collections.ConfigDict()
     config.train.lr = 1e-5  # Adam learning rate (paper)

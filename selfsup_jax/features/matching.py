@@ -293,6 +293,8 @@ def dense_match(
     chunk_size: int = 4096,
     eps: float = 1e-6,
     trg_valid: jnp.ndarray | None = None,
+    src_uv: jnp.ndarray | None = None,
+    search_radius: float = 0.0,
 ) -> DenseMatch:
     """Each source descriptor against every target pixel: coarse argmax, then a windowed soft-argmax.
 
@@ -311,6 +313,10 @@ def dense_match(
       chunk_size: approximate number of grid points per coarse scan step.
       eps: descriptor normalisation guard.
       trg_valid: optional (H, W) bool, target pixels that may be matched (e.g. valid disparity).
+      src_uv, search_radius: with search_radius > 0, source i is searched only over the coarse grid
+        points within search_radius pixels (max norm) of src_uv[i], (N, 2) (u, v): a prior window,
+        e.g. the source keypoint's own position when the two frames are known to be close. 0 = the
+        whole image.
 
     Returns:
       DenseMatch.
@@ -323,16 +329,24 @@ def dense_match(
     trg_valid = trg_valid.astype(bool)
     # A coarse cell with any valid pixel is searched; the window below checks every pixel.
     cols, chunks = _grid_row_chunks((height, width), coarse_stride, chunk_size, trg_valid, every_pixel=False)
+    windowed = search_radius > 0
+    if windowed and (src_uv is None or tuple(src_uv.shape) != (num_src, 2)):
+        raise ValueError(f"dense_match: search_radius needs src_uv of shape ({num_src}, 2), "
+                         f"got {None if src_uv is None else src_uv.shape}")
 
     def coarse(carry, chunk):
         best_sim, best_uv = carry
         chunk_rows, valid = chunk
         desc = descriptors_lib.descriptors_on_grid(trg_descriptor_maps, chunk_rows, cols, eps)
         sim = jnp.dot(src, desc.reshape(-1, desc.shape[-1]).T) / src.shape[-1]
-        sim = jnp.where(valid.reshape(-1)[None, :], sim, -2.0)
-        k = jnp.argmax(sim, axis=-1)
         u, v = jnp.meshgrid(cols, chunk_rows, indexing="xy")
         coords = jnp.stack([u, v], axis=-1).reshape(-1, 2)
+        allowed = valid.reshape(-1)[None, :]
+        if windowed:
+            offset = jnp.abs(coords[None, :, :] - src_uv[:, None, :].astype(jnp.float32)).max(axis=-1)
+            allowed = allowed & (offset <= search_radius)
+        sim = jnp.where(allowed, sim, -2.0)
+        k = jnp.argmax(sim, axis=-1)
         top = jnp.take_along_axis(sim, k[:, None], axis=-1)[:, 0]
         better = top > best_sim
         return (jnp.where(better, top, best_sim), jnp.where(better[:, None], coords[k], best_uv)), None

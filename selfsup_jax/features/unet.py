@@ -13,6 +13,7 @@ from typing import Any
 
 import flax.linen as nn
 import flax.struct
+import jax
 import jax.numpy as jnp
 
 from selfsup_jax.features import descriptors, sampling
@@ -109,14 +110,17 @@ class UNetDecoder(nn.Module):
     The convs of a level have `decoder_width` x the skip's channel count (1.0 = the U-Net pattern;
     the decoders cost about twice the encoder's FLOPs then, so small CPU configs use less). Layer
     names carry the index of the encoder block whose skip they use.
+
+    `features` > 1 gives a (B, H, W, features) map (the learned descriptor head) instead of one channel.
     """
 
     decoder_width: float = 1.0
     dtype: Any = jnp.float32
+    features: int = 1
 
     @nn.compact
     def __call__(self, blocks: tuple[jnp.ndarray, ...]) -> jnp.ndarray:
-        """Five encoder block outputs -> (B, H, W) float32 map."""
+        """Five encoder block outputs -> (B, H, W) float32 map ((B, H, W, features) if features > 1)."""
         x = blocks[-1]
         for b in range(len(blocks) - 1, 0, -1):
             skip = blocks[b - 1]
@@ -126,7 +130,8 @@ class UNetDecoder(nn.Module):
             x = jnp.concatenate([x, skip], axis=-1)
             x = nn.relu(_conv(channels, 3, self.dtype, f"conv{b}_1")(x))
             x = nn.relu(_conv(channels, 3, self.dtype, f"conv{b}_2")(x))
-        return _conv(1, 1, self.dtype, "head")(x)[..., 0].astype(jnp.float32)
+        out = _conv(self.features, 1, self.dtype, "head")(x)
+        return out[..., 0].astype(jnp.float32) if self.features == 1 else out
 
 
 class FeatureNet(nn.Module):
@@ -143,6 +148,16 @@ class FeatureNet(nn.Module):
         in the ZNCC of the concatenated descriptor. Without it a block weighs by its channel count:
         at width ¼ the 1/8-resolution block holds 128 of 240 channels and the full-resolution one 16,
         which blurs matches. No parameters; off = the paper.
+      descriptor_instance_norm: standardise every channel of every descriptor block map over the
+        image (zero mean, unit std over H and W, per image). ReLU features share a per-channel
+        offset at every pixel, and that offset changes with the lighting of the image; left in, it
+        makes the ZNCC of any two pixels 0.8-1.0 and swamps the part that tells places apart.
+        Applied before `descriptor_block_norm`. No parameters; off = the paper.
+      descriptor_head: channels of a learned full-resolution descriptor map, the output of a third
+        U-Net decoder (`descriptor_head_width` x the skip channels per level), appended to the
+        encoder block maps (0 = none, the paper). The encoder blocks below full resolution see a
+        growing neighbourhood but are sampled bilinearly between their coarse cells; the decoder
+        map is both full-resolution and informed by the 1/16 bottleneck.
     """
 
     width: float = 1.0
@@ -150,11 +165,17 @@ class FeatureNet(nn.Module):
     dtype: Any = jnp.float32
     imagenet_normalize: bool = True
     descriptor_block_norm: bool = False
+    descriptor_instance_norm: bool = False
+    descriptor_head: int = 0
+    descriptor_head_width: float = 1.0
 
     def setup(self):
         self.encoder = VGG16Encoder(width=self.width, dtype=self.dtype)
         self.keypoint_decoder = UNetDecoder(decoder_width=self.decoder_width, dtype=self.dtype)
         self.score_decoder = UNetDecoder(decoder_width=self.decoder_width, dtype=self.dtype)
+        if self.descriptor_head:
+            self.descriptor_decoder = UNetDecoder(decoder_width=self.descriptor_head_width, dtype=self.dtype,
+                                                  features=self.descriptor_head)
 
     def _check_images(self, images: jnp.ndarray) -> None:
         if images.ndim != 4 or images.shape[-1] != 3:
@@ -183,6 +204,10 @@ class FeatureNet(nn.Module):
         """(B, H, W, 3) float in [0, 1] -> NetOutput."""
         blocks = self.encode(images)
         maps = blocks[:NUM_DESCRIPTOR_BLOCKS]
+        if self.descriptor_head:
+            maps = (*maps, self.descriptor_decoder(blocks))
+        if self.descriptor_instance_norm:
+            maps = tuple(instance_normalize(m).astype(m.dtype) for m in maps)
         if self.descriptor_block_norm:
             total = sum(m.shape[-1] for m in maps)
             maps = tuple((descriptors.normalize_descriptors(m) * jnp.sqrt(total / (len(maps) * m.shape[-1])))
@@ -194,6 +219,15 @@ class FeatureNet(nn.Module):
         )
 
 
+def instance_normalize(x: jnp.ndarray, eps: float = 1e-6) -> jnp.ndarray:
+    """Zero mean, unit std of every channel over the spatial axes, per image, in float32.
+
+    (..., H, W, C) -> (..., H, W, C). A channel that is constant over the image maps to 0.
+    """
+    x = x.astype(jnp.float32)
+    centred = x - x.mean(axis=(-3, -2), keepdims=True)
+    return centred * jax.lax.rsqrt((centred**2).mean(axis=(-3, -2), keepdims=True) + eps)
+
 
 def feature_net_from_config(model_config) -> FeatureNet:
     """Build the network from a config's `model` sub-dict (keys width, decoder_width, dtype,
@@ -204,4 +238,7 @@ def feature_net_from_config(model_config) -> FeatureNet:
         dtype=jnp.dtype(model_config.dtype),
         imagenet_normalize=model_config.imagenet_normalize,
         descriptor_block_norm=bool(model_config.get("descriptor_block_norm", False)),
+        descriptor_instance_norm=bool(model_config.get("descriptor_instance_norm", False)),
+        descriptor_head=int(model_config.get("descriptor_head", 0)),
+        descriptor_head_width=float(model_config.get("descriptor_head_width", 1.0)),
     )

@@ -57,6 +57,10 @@ class LocalizationSettings:
     cycle_check_px: dense matching only: the matched map point's descriptor is searched back over the
       live frame's descriptor maps, and the match is kept only when it returns within this many pixels
       of the live keypoint (a forward-backward check that drops ambiguous matches; 0 = off).
+    search_radius_px: dense matching only: each live keypoint is searched only within this many
+      pixels (max norm) of its own position in the map frame, the window of a prior that puts the
+      live camera near the map keyframe (teach & repeat follows the taught path, and the keyframe is
+      the nearest one). It bounds how far a wrong match can land; it gives no pose (0 = whole image).
     """
 
     match_threshold: float = 0.0
@@ -74,6 +78,7 @@ class LocalizationSettings:
     dense_stride: int = 2
     dense_radius: int = 2
     cycle_check_px: float = 0.0
+    search_radius_px: float = 0.0
 
     def __post_init__(self):
         if self.matcher not in MATCHERS:
@@ -260,7 +265,8 @@ def localize_dense(
     map_disparity = jnp.asarray(map_disparity, jnp.float32)
     known = jnp.isfinite(map_disparity) & (map_disparity > 0)
     match = matching.dense_match(live_features.descriptors, map_dense.descriptor_maps, temperature,
-                                 settings.dense_stride, settings.dense_radius, eps=eps, trg_valid=known)
+                                 settings.dense_stride, settings.dense_radius, eps=eps, trg_valid=known,
+                                 src_uv=live_features.keypoints, search_radius=settings.search_radius_px)
     if settings.cycle_check_px > 0:
         if live_dense is None:
             raise ValueError("localize_dense: cycle_check_px needs the live frame's DenseFeatures")
