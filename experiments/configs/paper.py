@@ -66,6 +66,11 @@ def get_config(arg=None):
     # the ablation): temporal pairs' teacher, E-step re-scoring and gating, spread and score terms.
     config.train.temporal_target = "estep"  # temporal pairs train against 'estep' (the paper) or 'vo' (stage-1 VO)
     config.train.rescore = False  # E-step inliers re-scored with the refit pose, then refit again
+    # Cross-drive pairs train against the classical stereo pose of the pair ('sift', 'orb', 'akaze')
+    # where it is well supported, else against the E-step ('' = the E-step always, the paper).
+    config.train.classical_teacher = ""
+    config.train.classical_min_inliers = 20  # the classical pose teaches with at least this many inliers
+    config.train.classical_min_inlier_ratio = 0.3  # ... making up at least this share of its matches
     config.train.min_inlier_ratio = 0.0  # an E-step pair counts only with inliers >= this share of valid matches
     config.train.spread_weight = 0.0  # weight of E_p[min(|q - t|^2, spread_cap^2)], the assignment's spread
     config.train.spread_cap = 10.0  # pixels

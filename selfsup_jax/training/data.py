@@ -176,11 +176,13 @@ class PairLoader:
       odometry: optional {experience: (N−1, 4, 4) VO} (`read_odometry`); then every batch carries
         T_ts_prior, the VO pose of each pair within one drive (a temporal pair), prior_valid marking
         those pairs.
+      teacher: optional `classical_teacher.ClassicalTeacher`; then a pair across two drives carries
+        its classical stereo pose as T_ts_prior where the teacher accepts it (prior_valid).
     """
 
     def __init__(self, dataset: Dataset, pairs: Pairs, cache: DisparityCache,
                  with_ground_truth: bool = False, source: str = "pairs",
-                 odometry: dict[str, np.ndarray] | None = None):
+                 odometry: dict[str, np.ndarray] | None = None, teacher=None):
         pairs.validate(dataset, source)
         self.dataset, self.pairs, self.cache = dataset, pairs, cache
         # T_{k,0} of every frame of each drive, chained once from the VO.
@@ -193,6 +195,7 @@ class PairLoader:
                                     f"the experience {len(e)} frames")
         self.with_ground_truth = with_ground_truth
         self.source = source
+        self.teacher = teacher
         shapes = {dataset[str(n)].calibration.image_shape
                   for n in set(pairs.source_experience.tolist()) | set(pairs.target_experience.tolist())}
         if len(shapes) != 1:
@@ -215,7 +218,7 @@ class PairLoader:
     def load_rows(self, rows: Sequence[Row]) -> Batch:
         """Host batch of (source experience, source frame, target experience, target frame) pairs."""
         fields = {k: [] for k in ("source_image", "target_image", "source_disparity", "target_disparity")}
-        cameras = []
+        cameras, frames = [], []
         for src_name, src_frame, trg_name, trg_frame in rows:
             src = self._frame(src_name, src_frame)
             trg = self._frame(trg_name, trg_frame)
@@ -224,14 +227,23 @@ class PairLoader:
                 raise DataError(f"{self.source}: pair ({src_name} {src_frame}, {trg_name} {trg_frame}) joins "
                                 f"experiences with different intrinsics {a} vs {b}")
             cameras.append(a)
+            frames.append((src, trg))
             for side, (image, disparity, _) in (("source", src), ("target", trg)):
                 fields[f"{side}_image"].append(image)
                 fields[f"{side}_disparity"].append(disparity)
         prior = valid = None
+        if self.drive_poses is not None or self.teacher is not None:
+            prior, valid = np.tile(np.eye(4), (len(rows), 1, 1)), np.zeros(len(rows), bool)
         if self.drive_poses is not None:
-            valid = np.array([s == t and s in self.drive_poses for s, _, t, _ in rows], bool)
-            prior = np.stack([odometry_pose(self.drive_poses[s], ks, kt) if ok else np.eye(4)
-                              for (s, ks, t, kt), ok in zip(rows, valid)])
+            for j, (s, ks, t, kt) in enumerate(rows):
+                if s == t and s in self.drive_poses:
+                    prior[j], valid[j] = odometry_pose(self.drive_poses[s], ks, kt), True
+        if self.teacher is not None:
+            for j, (row, (src, trg), camera) in enumerate(zip(rows, frames, cameras)):
+                if row[0] != row[2]:
+                    answer = self.teacher.pose(tuple(row), src[0], trg[0], src[1], trg[1],
+                                               geometry.StereoCamera(*np.asarray(camera, np.float32)))
+                    prior[j], valid[j] = answer.T_ts, answer.accepted
         return make_batch(
             **{k: np.stack(v) for k, v in fields.items()}, intrinsics=np.asarray(cameras),
             T_ts_gt=relative_ground_truth(self.dataset, rows) if self.with_ground_truth else None,

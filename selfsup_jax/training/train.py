@@ -41,7 +41,7 @@ from selfsup_jax.features.unet import feature_net_from_config
 from selfsup_jax.localization import export as export_lib
 from selfsup_jax.localization import metrics
 from selfsup_jax.progress import Progress
-from selfsup_jax.training import checkpoints, losses, parallel
+from selfsup_jax.training import checkpoints, classical_teacher, losses, parallel
 from selfsup_jax.training import data as data_lib
 from selfsup_jax.training import state as state_lib
 from selfsup_jax.training import step as step_lib
@@ -162,6 +162,23 @@ class Validator:
         return result
 
 
+def teacher_report(teacher, loader: data_lib.PairLoader, rows: np.ndarray, T_gt: np.ndarray,
+                   day: np.ndarray) -> dict:
+    """Share of pairs where the classical teacher gives a pose, and how far it is from the truth
+    (monitoring only: reads ground truth), over all and over day validation pairs."""
+    batch = loader.load(rows)  # the loader's teacher fills T_ts_prior / prior_valid
+    answers = np.asarray(batch.prior_valid, bool)
+    translation, rotation = metrics.pose_errors(np.asarray(batch.T_ts_prior, np.float64), T_gt)
+    out = {}
+    for name, sel in (("", np.ones(len(rows), bool)), ("day_", np.asarray(day, bool))):
+        ok = answers & sel
+        out[f"{name}accepted_share"] = float(ok.sum() / max(sel.sum(), 1))
+        out[f"{name}accepted_median_translation_error_m"] = float(np.median(translation[ok])) if ok.any() else None
+        out[f"{name}accepted_median_rotation_error_deg"] = float(np.median(rotation[ok])) if ok.any() else None
+        out[f"{name}accepted_share_within_0.1m"] = float(np.mean(translation[ok] < 0.1)) if ok.any() else None
+    return out
+
+
 def validation_pose_metrics(T_est: np.ndarray, T_gt: np.ndarray, success: np.ndarray) -> dict:
     """Validation pose errors (monitoring only: reads ground truth), next to the identity's on the same pairs.
 
@@ -279,9 +296,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     # Temporal pairs train against the stage-1 VO pose of their drive (no ground truth involved).
     odometry = data_lib.read_odometry(pairs_dir / "correspondences.npz") \
         if (temporal_target == "vo" and not supervised and float(train_cfg.temporal_fraction) > 0) else None
+    # Cross-drive pairs may train against a classical stereo pose where it is well supported.
+    teacher = None if supervised else classical_teacher.from_config(train_cfg, seed=int(train_cfg.seed))
     train_loader = data_lib.PairLoader(dataset, read_pairs(pairs_dir / TRAIN_FILE), cache,
                                        with_ground_truth=supervised, source=str(pairs_dir / TRAIN_FILE),
-                                       odometry=odometry)
+                                       odometry=odometry, teacher=teacher)
     val_pairs = read_pairs(pairs_dir / VAL_FILE)
     val_loader = data_lib.PairLoader(dataset, val_pairs, cache, with_ground_truth=supervised,
                                      source=str(pairs_dir / VAL_FILE))
@@ -316,6 +335,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
                           jax.random.fold_in(root_key, _VAL_KEY_FOLD),
                           data_lib.relative_ground_truth(dataset, data_lib.manifest_rows(val_pairs, val_rows))
                           if with_gt else None, day if with_gt else None)
+
+    if teacher is not None and with_gt and start is None:
+        # How often the classical teacher is right, on the validation pairs (monitoring only).
+        report = teacher_report(teacher, val_loader, val_rows, validator.ground_truth, day)
+        log.write({"step": 0, "split": "teacher", **report})
+        print(f"classical teacher on the validation pairs: {report}", flush=True)
 
     t0 = time.time()
     last_val: dict = {}
