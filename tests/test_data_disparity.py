@@ -106,7 +106,7 @@ def test_cache_hits_and_keys(tmp_path):
     np.testing.assert_array_equal(first, second)
     np.testing.assert_array_equal(first, compute_disparity(left, right, cache.params))
     files = list((tmp_path / "cache").iterdir())
-    assert len(files) == 1 and files[0].suffix == ".npy"  # no temporary file left behind
+    assert len(files) == 1 and files[0].suffix == ".npz"  # no temporary file left behind
 
     key = cache.key(left, right)
     other_params = DisparityParams(num_disparities=32)
@@ -120,9 +120,11 @@ def test_cache_hits_and_keys(tmp_path):
     assert cache.computes == 2
 
     # A damaged entry is recomputed and replaced, not returned.
-    cache.path(key).write_bytes(b"not an npy file")
+    cache.path(key).write_bytes(b"not an npz file")
     np.testing.assert_array_equal(cache.get(left, right), first)
-    assert cache.computes == 3 and np.array_equal(np.load(cache.path(key)), first, equal_nan=True)
+    assert cache.computes == 3 and cache.discarded == 1
+    with np.load(cache.path(key)) as entry:
+        assert np.array_equal(entry["disparity"], first, equal_nan=True)
 
 
 def test_experience_disparity_and_default_directory(tmp_path, monkeypatch):

@@ -53,7 +53,11 @@ class StereoCalibration:
             object.__setattr__(self, name, value)
         for name in ("width", "height"):
             value = getattr(self, name)
-            if isinstance(value, bool) or int(value) != value or int(value) <= 0:
+            try:
+                whole = int(value) == value and int(value) > 0
+            except (TypeError, ValueError, OverflowError):
+                whole = False
+            if isinstance(value, bool) or not whole:
                 fail(name, f"must be a positive integer, got {value!r}")
             object.__setattr__(self, name, int(value))
         for name in ("fu", "fv", "baseline"):
@@ -63,7 +67,10 @@ class StereoCalibration:
             fail("cu", f"principal point {self.cu} lies outside the image width {self.width}")
         if not -0.5 <= self.cv <= self.height - 0.5:
             fail("cv", f"principal point {self.cv} lies outside the image height {self.height}")
-        T_sv = np.asarray(self.T_sv, dtype=np.float64)
+        try:
+            T_sv = np.array(self.T_sv, dtype=np.float64)
+        except (TypeError, ValueError, OverflowError):
+            fail("T_sv", "must be a 4x4 matrix of numbers")
         if T_sv.shape != (4, 4):
             fail("T_sv", f"must be a 4x4 matrix, got shape {T_sv.shape}")
         if not np.all(np.isfinite(T_sv)):
@@ -113,20 +120,22 @@ class StereoCalibration:
         missing = [k for k in required if k not in values]
         if missing:
             raise CalibrationError(f"{source}: missing field(s) {', '.join(missing)}")
-        return cls(
-            **{k: values[k] for k in required},
-            T_sv=np.asarray(values.get("T_sv", np.eye(4)), dtype=np.float64),
-            source=source,
-        )
+        return cls(**{k: values[k] for k in required}, T_sv=values.get("T_sv", np.eye(4)), source=source)
 
     @classmethod
     def load(cls, path: str | pathlib.Path) -> "StereoCalibration":
         path = pathlib.Path(path)
         try:
-            values = json.loads(path.read_text())
+            data = path.read_bytes()
         except FileNotFoundError:
             raise CalibrationError(f"{path}: calibration file not found") from None
-        except json.JSONDecodeError as e:
+        except OSError as e:
+            raise CalibrationError(f"{path}: cannot be read ({e.strerror or e})") from None
+        try:
+            values = json.loads(data.decode("utf-8"))
+        except UnicodeDecodeError as e:
+            raise CalibrationError(f"{path}: not UTF-8 text (byte {e.start}); the file is corrupt") from None
+        except (json.JSONDecodeError, RecursionError) as e:
             raise CalibrationError(f"{path}: not valid JSON ({e})") from None
         return cls.from_dict(values, source=str(path))
 

@@ -6,6 +6,11 @@ d <= 0, or depth fu b / d outside [min_depth, max_depth] when a calibration is g
 The cache key hashes the pixel bytes of both images, the SGBM parameters and the depth-range
 inputs, so it does not depend on file names and changes whenever anything that shapes the result
 does. Disparity is computed once per frame and reused by training and odometry.
+
+An entry is a `.npz` file whose members carry CRC-32 checksums (checked as they are read) and a
+BLAKE2 digest of the disparity bytes; an entry that is truncated, fails its checksum or has the wrong
+shape is reported on stderr, removed and recomputed, never used. Entries are written through a
+temporary file and a rename; one that cannot be written (a full disk) is reported and skipped.
 """
 
 from __future__ import annotations
@@ -15,18 +20,20 @@ import hashlib
 import json
 import os
 import pathlib
-import tempfile
+import sys
+import zipfile
 from typing import Any
 
 import cv2
 import numpy as np
 
+from selfsup_jax import atomic
 from selfsup_jax.data.calibration import StereoCalibration
 from selfsup_jax.data.experience import DataError, Experience
 
 REFERENCE_WIDTH = 512  # image width the predecessor's SGBM values were chosen for
 CACHE_ENV = "SELFSUP_JAX_CACHE"
-_CACHE_VERSION = 1
+_CACHE_VERSION = 2  # 2: .npz entries with a digest
 
 _MODES = {
     "sgbm": cv2.STEREO_SGBM_MODE_SGBM,
@@ -160,11 +167,69 @@ def default_cache_dir() -> pathlib.Path:
     return base / "disparity"
 
 
-class DisparityCache:
-    """Disparity maps stored as DIRECTORY/<key>.npy, computed on a miss.
+class CacheEntryError(ValueError):
+    """A cache entry is unreadable or fails its checksum."""
 
-    `hits` and `computes` count how each `get` was served. Writes are atomic (a temporary file in the
-    same folder, then a rename), so concurrent readers never see a partial file.
+
+def _digest(array: np.ndarray) -> np.ndarray:
+    return np.frombuffer(hashlib.blake2b(np.ascontiguousarray(array).data, digest_size=16).digest(), np.uint8)
+
+
+def read_disparity_entry(path: pathlib.Path, shape: tuple[int, int]) -> np.ndarray:
+    """The disparity map of a cache entry; CacheEntryError saying why when it cannot be trusted."""
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            disparity, digest = data["disparity"], data["digest"]
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        raise CacheEntryError(f"unreadable ({type(e).__name__}: {e})") from None
+    if disparity.dtype != np.float32 or disparity.shape != tuple(shape):
+        raise CacheEntryError(f"holds a {disparity.dtype} {disparity.shape} array, expected float32 {shape}")
+    if not np.array_equal(digest, _digest(disparity)):
+        raise CacheEntryError("checksum mismatch")
+    return disparity
+
+
+def discard_entry(path: pathlib.Path, reason: str, what: str = "cache entry") -> None:
+    """Reports a corrupt cache entry on stderr and removes it."""
+    print(f"{path}: corrupt {what} ({reason}); removed, recomputing", file=sys.stderr, flush=True)
+    try:
+        path.unlink()
+    except FileNotFoundError:
+        pass
+
+
+_CLEANED: set[pathlib.Path] = set()
+_WRITE_FAILED: set[pathlib.Path] = set()
+
+
+def store_entry(path: pathlib.Path, what: str = "cache entry", **arrays: np.ndarray) -> bool:
+    """Writes a cache entry atomically; a write failure (full disk) is reported and skipped.
+
+    The first write into a folder removes the temporaries that killed writers left there. Only the
+    first failure per folder is reported.
+    """
+    folder = path.parent
+    if folder not in _CLEANED:
+        _CLEANED.add(folder)
+        atomic.remove_stale_temporaries_in(folder)
+    try:
+        with atomic.atomic_path(path, suffix=".npz", clean=False) as tmp:
+            np.savez(tmp, **arrays)
+    except atomic.WriteError as e:
+        if folder not in _WRITE_FAILED:
+            _WRITE_FAILED.add(folder)
+            print(f"{e} (the {what} is not cached and the run goes on; later failures in {folder} are "
+                  f"not reported)", file=sys.stderr, flush=True)
+        return False
+    return True
+
+
+class DisparityCache:
+    """Disparity maps stored as DIRECTORY/<key>.npz, computed on a miss.
+
+    `hits`, `computes` and `discarded` count how each `get` was served (`discarded`: corrupt
+    entries removed and recomputed). Writes are atomic (a temporary file in the same folder, then a
+    rename), so concurrent readers never see a partial file.
     """
 
     def __init__(self, directory: str | pathlib.Path | None = None,
@@ -173,6 +238,7 @@ class DisparityCache:
         self.params = params
         self.hits = 0
         self.computes = 0
+        self.discarded = 0
 
     def _params_for(self, left: np.ndarray, params: DisparityParams | None) -> DisparityParams:
         return params or self.params or params_for_width(np.shape(left)[1])
@@ -193,7 +259,7 @@ class DisparityCache:
         return h.hexdigest()
 
     def path(self, key: str) -> pathlib.Path:
-        return self.directory / f"{key}.npy"
+        return self.directory / f"{key}.npz"
 
     def get(self, left: np.ndarray, right: np.ndarray, calibration: StereoCalibration | None = None,
             params: DisparityParams | None = None) -> np.ndarray:
@@ -203,24 +269,15 @@ class DisparityCache:
         path = self.path(self.key(left, right, params, calibration))
         if path.is_file():
             try:
-                disparity = np.load(path)
-                if disparity.shape == np.shape(left)[:2] and disparity.dtype == np.float32:
-                    self.hits += 1
-                    return disparity
-            except (OSError, ValueError):
-                pass  # an unreadable entry is recomputed and replaced below
+                disparity = read_disparity_entry(path, np.shape(left)[:2])
+                self.hits += 1
+                return disparity
+            except CacheEntryError as e:
+                discard_entry(path, str(e), "disparity cache entry")
+                self.discarded += 1
         disparity = compute_disparity(left, right, params, calibration)
         self.computes += 1
-        self.directory.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp", dir=self.directory)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.save(f, disparity)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        store_entry(path, "disparity", disparity=disparity, digest=_digest(disparity))
         return disparity
 
 

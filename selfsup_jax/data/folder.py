@@ -9,43 +9,46 @@ Layout:
   ROOT/<exp>/vo.txt          optional, N-1 lines: T_{k+1,k} as a 3x4 row-major matrix
   ROOT/<exp>/poses_gt.txt    optional, N lines: T_world_cam as a 3x4 row-major matrix (KITTI style);
                              a line of twelve `nan` marks a frame whose pose is unknown
+
+The line-based files (times.txt, vo.txt, poses_gt.txt) must end with a newline: a file cut short
+ends mid-line, and its last number would otherwise be read shortened. Every problem with a file is a
+`DataError` naming it.
 """
 
 from __future__ import annotations
 
 import contextlib
+import io
 import json
-import os
 import pathlib
-import shutil
-import tempfile
 from collections.abc import Iterator, Mapping
 from typing import Any
 
 import numpy as np
 
+from selfsup_jax.atomic import atomic_write_text, refuse_existing, staged_folder  # noqa: F401 (re-exported)
 from selfsup_jax.data.calibration import CalibrationError, StereoCalibration
-from selfsup_jax.data.experience import DataError, Dataset, Experience, write_image
+from selfsup_jax.data.experience import DataError, Dataset, Experience, read_text_file, write_image
 
 FORMAT_NAME = "selfsup_jax.folder"
 FORMAT_VERSION = 1
 
 
 def read_poses_txt(path: str | pathlib.Path, delimiter: str | None = None,
-                   allow_unknown: bool = False) -> np.ndarray:
+                   allow_unknown: bool = False, complete_lines: bool = False) -> np.ndarray:
     """Reads one 3x4 row-major matrix per line into (N, 4, 4) float64.
 
     With `allow_unknown`, a line of twelve NaNs stands for a frame whose pose is unknown and gives an
-    all-NaN matrix; any other non-finite value is an error.
+    all-NaN matrix; any other non-finite value is an error. With `complete_lines`, a file whose last
+    line has no newline is refused as truncated (`read_text_file`).
     """
     path = pathlib.Path(path)
-    if not path.is_file():
-        raise DataError(f"{path}: file not found")
-    if not path.read_text().strip():
+    text = read_text_file(path, complete_lines=complete_lines)
+    if not text.strip():
         return np.zeros((0, 4, 4))
     try:
-        rows = np.loadtxt(path, delimiter=delimiter, ndmin=2, dtype=np.float64)
-    except (OSError, ValueError) as e:
+        rows = np.loadtxt(io.StringIO(text), delimiter=delimiter, ndmin=2, dtype=np.float64)
+    except (OSError, ValueError, TypeError) as e:
         raise DataError(f"{path}: cannot read 3x4 pose rows ({e})") from None
     if rows.shape[1] != 12:
         raise DataError(f"{path}: expected 12 numbers per line, got {rows.shape[1]}")
@@ -65,11 +68,10 @@ def format_poses_txt(poses: np.ndarray) -> str:
 
 
 def _read_json(path: pathlib.Path) -> Any:
+    text = read_text_file(path)
     try:
-        return json.loads(path.read_text())
-    except FileNotFoundError:
-        raise DataError(f"{path}: file not found") from None
-    except json.JSONDecodeError as e:
+        return json.loads(text)
+    except (json.JSONDecodeError, RecursionError) as e:
         raise DataError(f"{path}: not valid JSON ({e})") from None
 
 
@@ -85,15 +87,18 @@ def read_experience(path: str | pathlib.Path, name: str | None = None,
     except CalibrationError as e:
         raise DataError(str(e)) from None
     times_file = path / "times.txt"
-    if not times_file.is_file():
-        raise DataError(f"{times_file}: file not found")
-    text = times_file.read_text()
+    text = read_text_file(times_file, complete_lines=True)
     try:
         times = np.array([float(x) for x in text.split()], dtype=np.float64)
     except ValueError as e:
         raise DataError(f"{times_file}: cannot parse timestamps ({e})") from None
     if times.size == 0:
         raise DataError(f"{path}: experience '{name}' is empty (no timestamps in {times_file})")
+    if not np.all(np.isfinite(times)) or np.any(np.diff(times) < 0):
+        bad = np.flatnonzero(~np.isfinite(times))
+        where = int(bad[0]) if bad.size else int(np.argmax(np.diff(times) < 0)) + 1
+        raise DataError(f"{times_file}: 'timestamps' must be finite and non-decreasing (value {where + 1}: "
+                        f"{times[where]})")
     n = times.shape[0]
     names = [f"{k:06d}.png" for k in range(n)]
     for side in ("left", "right"):
@@ -109,14 +114,21 @@ def read_experience(path: str | pathlib.Path, name: str | None = None,
     right = [path / "right" / f for f in names]
     vo = None
     if (path / "vo.txt").is_file():
-        vo = read_poses_txt(path / "vo.txt")
+        vo = read_poses_txt(path / "vo.txt", complete_lines=True)
         if vo.shape[0] != n - 1:
             raise DataError(f"{path / 'vo.txt'}: {vo.shape[0]} rows, expected {n - 1}")
     gt_file = path / "poses_gt.txt"
-    loader = (lambda: read_poses_txt(gt_file, allow_unknown=True)) if gt_file.is_file() else None
+
+    def loader() -> np.ndarray:
+        poses = read_poses_txt(gt_file, allow_unknown=True, complete_lines=True)
+        if poses.shape[0] != n:
+            raise DataError(f"{gt_file}: {poses.shape[0]} rows, expected {n} (one per frame)")
+        return poses
+
     return Experience(
         name=name, calibration=calibration, left_paths=left, right_paths=right,
-        timestamps=times, vo=vo, metadata=metadata or {}, ground_truth_loader=loader,
+        timestamps=times, vo=vo, metadata=metadata or {},
+        ground_truth_loader=loader if gt_file.is_file() else None,
     )
 
 
@@ -132,66 +144,20 @@ def read_folder(root: str | pathlib.Path) -> Dataset:
         raise DataError(f"{index_file}: field 'experiences' must be a non-empty list")
     experiences = []
     for i, entry in enumerate(entries):
-        if not isinstance(entry, dict) or "name" not in entry:
-            raise DataError(f"{index_file}: experiences[{i}] needs a 'name'")
+        if not isinstance(entry, dict) or not isinstance(entry.get("name"), str) or not entry["name"]:
+            raise DataError(f"{index_file}: experiences[{i}] needs a 'name' (a non-empty string)")
+        if not isinstance(entry.get("path", ""), str) or not isinstance(entry.get("metadata", {}), dict):
+            raise DataError(f"{index_file}: experiences[{i}]: 'path' must be a string and 'metadata' an object")
         folder = root / entry.get("path", entry["name"])
         if not folder.is_dir():
             raise DataError(
                 f"{index_file}: experiences[{i}] ('{entry['name']}') names missing folder {folder}"
             )
         experiences.append(read_experience(folder, entry["name"], entry.get("metadata", {})))
-    return Dataset(tuple(experiences), name=index.get("name", root.name), root=root,
+    if not isinstance(index.get("metadata", {}), dict):
+        raise DataError(f"{index_file}: field 'metadata' must be an object")
+    return Dataset(tuple(experiences), name=str(index.get("name", root.name)), root=root,
                    metadata=index.get("metadata", {}))
-
-
-def refuse_existing(out_dir: pathlib.Path, overwrite: bool,
-                    hint: str = "pass --overwrite to replace it") -> None:
-    """FileExistsError naming `out_dir` when it exists and `overwrite` is off."""
-    if out_dir.exists() and not overwrite:
-        raise FileExistsError(f"{out_dir}: already exists ({hint})")
-
-
-@contextlib.contextmanager
-def staged_folder(out_dir: str | pathlib.Path, overwrite: bool = False,
-                  hint: str = "pass --overwrite to replace it") -> Iterator[pathlib.Path]:
-    """A temporary sibling folder that replaces `out_dir` only when the block completes.
-
-    Refuses an existing `out_dir` unless `overwrite` (checked on entry and again before the swap, since
-    another writer may have created it meanwhile). On success the folder is renamed into place; an old
-    `out_dir` is moved aside first and restored if the rename fails. On error, or always afterwards,
-    the temporary folder is removed: no half-written output is ever left at `out_dir`.
-
-        with staged_folder(out, overwrite) as tmp:
-            (tmp / "report.json").write_text(...)
-    """
-    out_dir = pathlib.Path(out_dir)
-    refuse_existing(out_dir, overwrite, hint)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = pathlib.Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
-    try:
-        yield tmp
-        refuse_existing(out_dir, overwrite, hint)
-        if out_dir.exists():
-            old = out_dir.with_name(f".{out_dir.name}.old-{os.getpid()}")
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(out_dir, old)
-            try:
-                os.replace(tmp, out_dir)
-            except OSError:
-                os.replace(old, out_dir)
-                raise
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, out_dir)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
-
-
-def _atomic_write_text(path: pathlib.Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 class ExperienceWriter:
@@ -307,7 +273,7 @@ class DatasetWriter:
                 raise DataError(f"dataset '{self.name}': no experiences were written")
             index = {"format": FORMAT_NAME, "version": FORMAT_VERSION, "name": self.name,
                      "metadata": self.metadata, "experiences": self._entries}
-            _atomic_write_text(tmp / "dataset.json", json.dumps(index, indent=1))
+            atomic_write_text(tmp / "dataset.json", json.dumps(index, indent=1))
         return None
 
 

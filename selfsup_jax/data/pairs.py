@@ -5,22 +5,36 @@ A manifest is a CSV file with the header
 where experiences are named as in the dataset, `path_cost` is the cost of the experience-graph path
 the correspondence came from and `hops` its number of edges (0 for pairs inside one experience).
 Stage 1 writes `pairs_train.csv` and `pairs_val.csv`; training reads them.
+
+`write_pairs` puts one comment line before the header,
+  # selfsup_jax pairs rows=<P> blake2b=<digest of the rest of the file>
+so that a manifest cut short or changed after it was written is refused (`read_pairs`), not read in
+part. A manifest without that line (written by hand or by another tool) is read as it is; it must
+end with a newline. Other CSV readers skip the line with their comment option (pandas:
+`comment="#"`).
 """
 
 from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import io
-import os
 import pathlib
+import re
 
 import numpy as np
 
-from selfsup_jax.data.experience import DataError, Dataset
+from selfsup_jax.atomic import atomic_write_text
+from selfsup_jax.data.experience import DataError, Dataset, read_text_file
 
 COLUMNS = ("source_experience", "source_frame", "target_experience", "target_frame", "path_cost", "hops")
 TRAIN_FILE, VAL_FILE = "pairs_train.csv", "pairs_val.csv"
+_INTEGRITY = re.compile(r"^# selfsup_jax pairs rows=(\d+) blake2b=([0-9a-f]{32})$")
+
+
+def _digest(body: str) -> str:
+    return hashlib.blake2b(body.encode("utf-8"), digest_size=16).hexdigest()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -86,10 +100,8 @@ def write_pairs(path: str | pathlib.Path, pairs: Pairs, overwrite: bool = False)
     writer.writerow(COLUMNS)
     for row in pairs.rows():
         writer.writerow(row[:4] + (f"{row[4]:.6g}", row[5]))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(buffer.getvalue())
-    os.replace(tmp, path)
+    body = buffer.getvalue()
+    atomic_write_text(path, f"# selfsup_jax pairs rows={len(pairs)} blake2b={_digest(body)}\n" + body)
     return path
 
 
@@ -98,13 +110,28 @@ def read_pairs(path: str | pathlib.Path) -> Pairs:
     path = pathlib.Path(path)
     if not path.is_file():
         raise DataError(f"{path}: pair manifest not found")
-    with path.open(newline="") as f:
-        reader = csv.reader(f)
+    text = read_text_file(path, complete_lines=True)
+    expected_rows = None
+    first, newline, body = text.partition("\n")
+    line_offset = 0
+    if first.startswith("#"):
+        match = _INTEGRITY.match(first.rstrip("\r"))
+        if not match:
+            raise DataError(f"{path}: first line {first[:80]!r} is not this project's manifest check line "
+                            f"('# selfsup_jax pairs rows=<P> blake2b=<digest>')")
+        expected_rows = int(match.group(1))
+        if _digest(body) != match.group(2):
+            raise DataError(f"{path}: the manifest does not match its check line (it was cut short or "
+                            f"changed after it was written); write it again (e.g. rerun stage 1), or delete "
+                            f"the first line to use it as it is now")
+        text, line_offset = body, 1
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
         header = next(reader, None)
         if header is None or tuple(h.strip() for h in header) != COLUMNS:
             raise DataError(f"{path}: header must be {','.join(COLUMNS)}")
         rows = []
-        for line_no, row in enumerate(reader, start=2):
+        for line_no, row in enumerate(reader, start=2 + line_offset):
             if len(row) != len(COLUMNS):
                 raise DataError(f"{path}: row {line_no} has {len(row)} fields, expected {len(COLUMNS)}")
             parsed = []
@@ -115,8 +142,12 @@ def read_pairs(path: str | pathlib.Path) -> Pairs:
                     raise DataError(f"{path}: row {line_no} column '{column}' = {value!r} is not "
                                     f"a valid {kind.__name__}") from None
             rows.append(tuple(parsed))
+    except csv.Error as e:
+        raise DataError(f"{path}: not a valid CSV file ({e})") from None
     if not rows:
         raise DataError(f"{path}: manifest has no pairs")
+    if expected_rows is not None and len(rows) != expected_rows:
+        raise DataError(f"{path}: {len(rows)} pairs, but its check line says {expected_rows}")
     return Pairs.from_rows(rows)
 
 

@@ -24,7 +24,9 @@ Finally the pose is refined by direct photometric alignment of all textured pixe
 few, noisy and all close to the car.
 
 Ground truth is never read here. Results are cached on disk, keyed by the image contents, the
-calibration and every parameter, so a re-run only reads the images to hash them.
+calibration and every parameter, so a re-run only reads the images to hash them. A cached result is
+read in full (its members' CRC-32 checksums are checked as they are read) and checked for shape and
+finiteness; one that is truncated or corrupt is reported on stderr, removed and recomputed.
 """
 
 from __future__ import annotations
@@ -33,9 +35,8 @@ import dataclasses
 import functools
 import hashlib
 import json
-import os
 import pathlib
-import tempfile
+import zipfile
 from typing import Any
 
 import cv2
@@ -43,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from selfsup_jax.data.disparity import DisparityCache
+from selfsup_jax.data.disparity import DisparityCache, discard_entry, store_entry
 from selfsup_jax.data.experience import Experience
 from selfsup_jax.features.sampling import bilinear_sample_finite
 from selfsup_jax.geometry import se3
@@ -480,26 +481,46 @@ def _cache_key(experience: Experience, params: VOParams) -> str:
     return digest.hexdigest()[:32]
 
 
-def _load_cached(path: pathlib.Path) -> tuple[np.ndarray, dict[str, Any]] | None:
+# Per-frame arrays of a cached result: name -> length relative to the frame count N.
+_INFO_LENGTHS = {"num_keypoints": 0, "num_matches": -1, "num_valid": -1, "num_inliers": -1,
+                 "fallback": -1, "guided": -1, "klt": -1, "direct": -1}
+
+
+def _check_cached(vo: np.ndarray, info: dict[str, np.ndarray], num_frames: int) -> str | None:
+    """Why a cached result cannot be the VO of `num_frames` frames (None when it can)."""
+    if vo.shape != (num_frames - 1, 4, 4) or not np.all(np.isfinite(vo)):
+        return f"'vo' is {vo.dtype} {vo.shape}, expected finite ({num_frames - 1}, 4, 4)"
+    if not np.allclose(vo[:, 3], [0.0, 0.0, 0.0, 1.0]):
+        return "'vo' has a last row other than [0, 0, 0, 1]"
+    for name, offset in _INFO_LENGTHS.items():
+        if name not in info:
+            return f"member '{name}' is missing"
+        if info[name].shape != (num_frames + offset,):
+            return f"member '{name}' has shape {info[name].shape}, expected ({num_frames + offset},)"
+    return None
+
+
+def _load_cached(path: pathlib.Path, num_frames: int) -> tuple[np.ndarray, dict[str, Any]] | None:
+    """A cached result, or None when there is none or it was corrupt (reported and removed)."""
     if not path.is_file():
         return None
-    with np.load(path) as data:
-        vo = data["vo"]
-        info = {k: data[k] for k in data.files if k != "vo"}
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            vo = data["vo"]
+            info = {k: data[k] for k in data.files if k != "vo"}
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
+        discard_entry(path, f"unreadable ({type(e).__name__}: {e})", "VO cache entry")
+        return None
+    problem = _check_cached(vo, info, num_frames)
+    if problem is not None:
+        discard_entry(path, problem, "VO cache entry")
+        return None
     info["cached"] = True
     return vo, info
 
 
 def _save_cached(path: pathlib.Path, vo: np.ndarray, info: dict[str, Any]) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".npz")
-    os.close(fd)
-    try:
-        np.savez(tmp, vo=vo, **{k: v for k, v in info.items() if isinstance(v, np.ndarray)})
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    store_entry(path, "VO result", vo=vo, **{k: v for k, v in info.items() if isinstance(v, np.ndarray)})
 
 
 def estimate_odometry(experience: Experience, cache: DisparityCache, *, detector: str = "orb",
@@ -531,7 +552,7 @@ def estimate_odometry(experience: Experience, cache: DisparityCache, *, detector
     cache_path = None
     if result_dir is not None:
         cache_path = pathlib.Path(result_dir) / f"{_cache_key(experience, params)}.npz"
-        cached = _load_cached(cache_path)
+        cached = _load_cached(cache_path, n)
         if cached is not None:
             return cached
 
