@@ -69,7 +69,7 @@ def get_config(arg=None):
     # Cross-drive pairs train against the classical stereo pose of the pair ('sift', 'orb', 'akaze')
     # where it is well supported, else against the E-step ('' = the E-step always, the paper).
     config.train.classical_teacher = ""
-    config.train.classical_min_inliers = 20  # the classical pose teaches with at least this many inliers
+    config.train.classical_min_inliers = 30  # the classical pose teaches with at least this many inliers
     config.train.classical_min_inlier_ratio = 0.3  # ... making up at least this share of its matches
     config.train.min_inlier_ratio = 0.0  # an E-step pair counts only with inliers >= this share of valid matches
     config.train.spread_weight = 0.0  # weight of E_p[min(|q - t|^2, spread_cap^2)], the assignment's spread

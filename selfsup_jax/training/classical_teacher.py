@@ -77,7 +77,7 @@ class ClassicalTeacher:
     method: str = "sift"
     max_keypoints: int = 500
     ratio: float = 0.8
-    min_inliers: int = 20
+    min_inliers: int = 30
     min_inlier_ratio: float = 0.3
     seed: int = 0
 
@@ -129,6 +129,6 @@ def from_config(train_config, seed: int = 0) -> ClassicalTeacher | None:
     if not method:
         return None
     return ClassicalTeacher(method=method,
-                            min_inliers=int(train_config.get("classical_min_inliers", 20)),
+                            min_inliers=int(train_config.get("classical_min_inliers", 30)),
                             min_inlier_ratio=float(train_config.get("classical_min_inlier_ratio", 0.3)),
                             seed=seed)
