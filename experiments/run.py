@@ -11,6 +11,7 @@ from absl import app, flags
 from ml_collections import config_flags
 
 from selfsup_jax.localization.main_job import run_main_job
+from selfsup_jax.locking import WorkdirInUse
 
 _CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/run.py", "Main job config.",
                                           lock_config=True)
@@ -19,7 +20,10 @@ _WORKDIR = flags.DEFINE_string("workdir", None, "Work directory of the job.", re
 
 def main(argv):
     del argv
-    run_main_job(_CONFIG.value, _WORKDIR.value)
+    try:
+        run_main_job(_CONFIG.value, _WORKDIR.value)
+    except WorkdirInUse as e:
+        raise SystemExit(f"error: {e}") from None
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ import json
 from absl import app, flags
 from ml_collections import config_flags
 
+from selfsup_jax.locking import WorkdirInUse
 from selfsup_jax.training.train import train_and_evaluate
 
 config_flags.DEFINE_config_file("config", None, "Training config file.", lock_config=True)
@@ -21,7 +22,10 @@ flags.mark_flags_as_required(["config", "workdir"])
 
 def main(argv):
     del argv
-    final = train_and_evaluate(flags.FLAGS.config, flags.FLAGS.workdir)
+    try:
+        final = train_and_evaluate(flags.FLAGS.config, flags.FLAGS.workdir)
+    except WorkdirInUse as e:
+        raise SystemExit(f"error: {e}") from None
     print(json.dumps(final, indent=1))
 
 

@@ -27,16 +27,19 @@ class WriteError(OSError):
     """An output could not be written; nothing half-written was left, the previous version is kept."""
 
     def __init__(self, path: str | pathlib.Path, cause: BaseException, kept_previous: bool,
-                 detail: str = ""):
+                 detail: str = "", kept: str | None = None):
         code = getattr(cause, "errno", None)
-        reason = (os.strerror(code) if code else "") or str(cause) or type(cause).__name__
+        reason = (os.strerror(code) if code else "") or getattr(cause, "strerror", None) or str(cause) \
+            or type(cause).__name__
         super().__init__(code, reason)
         self.path = pathlib.Path(path)
         self.kept_previous = kept_previous
         self.detail = detail
+        self.kept = kept
 
     def __str__(self) -> str:
-        kept = "the previous version is kept" if self.kept_previous else "nothing was left in its place"
+        kept = self.kept or ("the previous version is kept" if self.kept_previous
+                             else "nothing was left in its place")
         detail = f", while writing {self.detail}" if self.detail else ""
         return f"{self.path}: could not be written ({self.strerror}{detail}); {kept}"
 
@@ -182,6 +185,23 @@ def write_bytes(path: str | pathlib.Path, data: bytes, name: str | pathlib.Path 
         raise WriteError(name or path, e, False) from e
 
 
+@contextlib.contextmanager
+def naming(path: str | pathlib.Path) -> Iterator[None]:
+    """Turns a failed write inside the block into a `WriteError` naming `path` (the partial file is
+    removed): for writers that raise a bare OSError, such as numpy's savez. Inside a staged folder."""
+    path = pathlib.Path(path)
+    try:
+        yield
+    except WriteError:
+        raise
+    except OSError as e:
+        if not is_write_failure(e):
+            raise
+        with contextlib.suppress(OSError):
+            path.unlink()
+        raise WriteError(path, e, False) from e
+
+
 def write_text(path: str | pathlib.Path, text: str, name: str | pathlib.Path | None = None) -> None:
     """`write_bytes` of UTF-8 text."""
     write_bytes(path, text.encode("utf-8"), name)
@@ -242,7 +262,7 @@ def staged_folder(out_dir: str | pathlib.Path, overwrite: bool = False,
             detail = e.detail
             with contextlib.suppress(ValueError):
                 detail = str(pathlib.Path(e.path).relative_to(tmp))
-            raise WriteError(out_dir, e, existed, detail) from e
+            raise WriteError(out_dir, e, existed, detail or e.detail) from e
         except OSError as e:
             if not is_write_failure(e):
                 raise

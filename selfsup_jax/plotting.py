@@ -6,13 +6,15 @@ figures a person can read at a glance, not publication quality.
 
 from __future__ import annotations
 
+import errno
 import math
-import os
 import pathlib
 from collections.abc import Mapping, Sequence
 
 import cv2
 import numpy as np
+
+from selfsup_jax import atomic
 
 PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
            (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34), (23, 190, 207)]
@@ -21,13 +23,12 @@ _WHITE, _BLACK, _GREY = (255, 255, 255), (0, 0, 0), (200, 200, 200)
 
 
 def save_png(path: str | pathlib.Path, image: np.ndarray) -> pathlib.Path:
-    """Writes an RGB uint8 image as PNG via a temporary file and a rename."""
+    """Writes an RGB uint8 image as PNG via a temporary file and a rename (`atomic.atomic_path`)."""
     path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    if not cv2.imwrite(str(tmp), np.ascontiguousarray(np.asarray(image, np.uint8)[:, :, ::-1])):
-        raise OSError(f"{path}: could not write PNG")
-    os.replace(tmp, path)
+    with atomic.atomic_path(path, suffix=".png") as tmp:
+        if not cv2.imwrite(str(tmp), np.ascontiguousarray(np.asarray(image, np.uint8)[:, :, ::-1])):
+            raise atomic.WriteError(path, OSError(errno.EIO, "OpenCV could not write the PNG (disk full?)"),
+                                    path.exists())
     return path
 
 

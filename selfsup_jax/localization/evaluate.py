@@ -52,7 +52,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from selfsup_jax import plotting
+from selfsup_jax import atomic, plotting
 from selfsup_jax.data.disparity import DisparityCache, default_cache_dir
 from selfsup_jax.data.experience import Dataset, Experience
 from selfsup_jax.data.folder import staged_folder
@@ -895,9 +895,10 @@ def write_outputs(out_dir: str | pathlib.Path, report: dict, frames: dict[str, n
     """Writes report.md, report.json, frames.npz and the plots atomically into out_dir."""
     out_dir = pathlib.Path(out_dir)
     with staged_folder(out_dir, overwrite, hint="pass overwrite=True / --overwrite to replace it") as tmp:
-        (tmp / REPORT_JSON).write_text(json.dumps(report, indent=2) + "\n")
-        (tmp / REPORT_MD).write_text(format_report(report))
-        np.savez_compressed(tmp / FRAMES_NPZ, **frames)
+        atomic.write_text(tmp / REPORT_JSON, json.dumps(report, indent=2) + "\n")
+        atomic.write_text(tmp / REPORT_MD, format_report(report))
+        with atomic.naming(tmp / FRAMES_NPZ):
+            np.savez_compressed(tmp / FRAMES_NPZ, **frames)
         if plots:
             _plots(tmp, frames, report, min_inliers)
     return out_dir

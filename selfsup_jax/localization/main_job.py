@@ -16,7 +16,13 @@ Re-running reuses finished stages: a stage writes WORKDIR/<stage folder>/DONE.js
 outputs are complete. The marker records the stage's config and a key chaining the keys of the stages
 it reads, so a finished stage made with another config (or from changed inputs) is an error that
 names the differing fields, never a silent reuse. An unfinished stage is redone from scratch, except
-training, which resumes from its latest checkpoint. Disparity and VO caches live in WORKDIR/cache.
+training, which resumes from its latest intact checkpoint. Disparity and VO caches live in WORKDIR/cache.
+
+A job killed at any point (kill -9 included) and started again with the same command redoes only the
+stage that was cut and ends with the same report: every output is written to a temporary name and
+renamed into place, the marker last, so a stage is either finished or redone, and the leftovers of
+the killed process are removed when the stage runs again. One job per work directory: a second one
+is refused while the first runs (`locking.WorkdirInUse`); a killed job's lock blocks nothing.
 """
 
 from __future__ import annotations
@@ -24,7 +30,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
 import pathlib
 import shutil
 import time
@@ -33,7 +38,9 @@ from typing import Any
 
 import ml_collections
 
+from selfsup_jax import atomic, locking
 from selfsup_jax.localization.evaluate import EvaluationError, config_differences
+from selfsup_jax.training.checkpoints import CheckpointError
 
 MARKER = "DONE.json"
 
@@ -82,9 +89,7 @@ def read_marker(folder: pathlib.Path) -> dict | None:
 
 
 def _write_marker(folder: pathlib.Path, record: dict) -> None:
-    tmp = folder / f".{MARKER}.tmp"
-    tmp.write_text(json.dumps(record, indent=2) + "\n")
-    os.replace(tmp, folder / MARKER)
+    atomic.atomic_write_text(folder / MARKER, json.dumps(record, indent=2) + "\n")
 
 
 def run_stages(stages: list[Stage], log: Callable[[str], None] = print) -> dict[str, dict]:
@@ -167,14 +172,22 @@ def _ground_truth_pairs(config: ml_collections.ConfigDict, data: pathlib.Path, f
 
 
 def run_main_job(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dict:
-    """Runs (or reuses) every stage in WORKDIR and returns the evaluation report."""
+    """Runs (or reuses) every stage in WORKDIR and returns the evaluation report.
+
+    Refused (`locking.WorkdirInUse`) while another job runs in WORKDIR.
+    """
+    workdir = pathlib.Path(workdir).absolute()
+    workdir.mkdir(parents=True, exist_ok=True)
+    with locking.WorkdirLock(workdir, "run"):
+        return _run_main_job(config, workdir)
+
+
+def _run_main_job(config: ml_collections.ConfigDict, workdir: pathlib.Path) -> dict:
     from selfsup_jax.data import load_dataset
     from selfsup_jax.localization import evaluate as evaluate_lib
     from selfsup_jax.place_recognition.pipeline import build_pairs
     from selfsup_jax.world import generate_world
 
-    workdir = pathlib.Path(workdir).absolute()
-    workdir.mkdir(parents=True, exist_ok=True)
     world, pairs, train, evaluation = (workdir / n for n in ("world", "pairs", "train", "eval"))
     cache = workdir / "cache"
     pairs_config = config.pairs.copy_and_resolve_references()
@@ -238,7 +251,7 @@ def run_main_job(config: ml_collections.ConfigDict, workdir: str | pathlib.Path)
     stages.append(Stage("eval", evaluation, eval_config, eval_inputs, run_eval))
     try:
         records = run_stages(stages)
-    except (EvaluationError, FileNotFoundError) as e:
+    except (EvaluationError, CheckpointError, FileNotFoundError) as e:
         raise StageError(str(e)) from e
     report = json.loads((evaluation / evaluate_lib.REPORT_JSON).read_text())
     for association in report["associations"]:

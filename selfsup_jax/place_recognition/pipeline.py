@@ -32,7 +32,7 @@ from typing import Any
 import ml_collections
 import numpy as np
 
-from selfsup_jax import plotting
+from selfsup_jax import atomic, locking, plotting
 from selfsup_jax.data.disparity import DisparityCache, default_cache_dir
 from selfsup_jax.data.experience import DataError, Dataset
 from selfsup_jax.data.folder import refuse_existing, staged_folder
@@ -304,7 +304,8 @@ def _write_correspondences(path: pathlib.Path, result: Stage1Result) -> None:
         arrays[f"ratio_{tag}"] = result.seqslam[(q, r)][1]
     for i, vo in enumerate(result.vo):
         arrays[f"vo_{i}"] = vo
-    np.savez_compressed(path, **arrays)
+    with atomic.naming(path):
+        np.savez_compressed(path, **arrays)
 
 
 def _difference_plot(difference: np.ndarray, title: str, xlabel: str, ylabel: str,
@@ -360,7 +361,18 @@ def _plots(out: pathlib.Path, result: Stage1Result, evaluation: dict[str, Any] |
 
 def build_pairs(config: ml_collections.ConfigDict, data_dir: str | pathlib.Path, out_dir: str | pathlib.Path,
                 overwrite: bool = False) -> dict[str, Any]:
-    """Runs stage 1 on a dataset and writes its outputs to out_dir; returns the report dict."""
+    """Runs stage 1 on a dataset and writes its outputs to out_dir; returns the report dict.
+
+    One run per output folder: a second one while the first runs is refused (`locking.WorkdirInUse`;
+    the lock file is .NAME.lock beside out_dir, and a killed run's lock blocks nothing).
+    """
+    out_dir = pathlib.Path(out_dir)
+    with locking.WorkdirLock(out_dir, "build_pairs", inside=False):
+        return _build_pairs(config, data_dir, out_dir, overwrite)
+
+
+def _build_pairs(config: ml_collections.ConfigDict, data_dir: str | pathlib.Path, out_dir: pathlib.Path,
+                 overwrite: bool) -> dict[str, Any]:
     data_dir, out_dir = pathlib.Path(data_dir), pathlib.Path(out_dir)
     refuse_existing(out_dir, overwrite)  # before the long computation, not only at the end
     dataset = load_dataset(data_dir)
@@ -403,5 +415,5 @@ def build_pairs(config: ml_collections.ConfigDict, data_dir: str | pathlib.Path,
         if config.plots:
             _plots(tmp, result, evaluation, darkest, darkest_seqslam)
         report = _json_ready(report)
-        (tmp / REPORT_FILE).write_text(json.dumps(report, indent=2) + "\n")
+        atomic.write_text(tmp / REPORT_FILE, json.dumps(report, indent=2) + "\n")
     return report

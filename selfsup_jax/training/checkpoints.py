@@ -2,17 +2,29 @@
 
 Layout of WORKDIR:
   config.json          the training config (ConfigDict JSON): rebuilds the model
-  checkpoints/<step>/  Orbax checkpoints of the whole `TrainState` (item 'state'); the latest one and
-                       the best one by validation median inlier count are kept
+  checkpoints/<step>/  Orbax checkpoints of the whole `TrainState` (item 'state'); the two latest and
+                       the best one by validation median inlier count are kept. Each also holds the
+                       exported extractor of its parameters (extractor.npz) and CHECKSUMS.json, the
+                       size and BLAKE2 digest of every file, written once the checkpoint is complete
+  checkpoints_corrupt/<step>/  checkpoints found damaged on resume, set aside (never deleted)
   metrics.jsonl        one JSON object per logged step (see `train.py`)
+
+Resuming (`restore_latest`) verifies each checkpoint against its CHECKSUMS.json (a checkpoint saved
+but killed before its checksums were written is verified by restoring it) and takes the latest one
+that is intact and restores; each damaged one is reported on stderr with its step, folder and
+reason, and moved to checkpoints_corrupt/. When none is usable the error names every step tried.
+Orbax alone would not notice most damage: a changed byte in an array file restores silently.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
-import os
 import pathlib
+import shutil
+import sys
+from collections.abc import Callable
 from typing import Any, NamedTuple
 
 import jax
@@ -20,9 +32,19 @@ import ml_collections
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers
 
+from selfsup_jax import atomic
+
 CONFIG_FILE = "config.json"
 CHECKPOINT_DIR = "checkpoints"
+CORRUPT_DIR = "checkpoints_corrupt"
+CHECKSUM_FILE = "CHECKSUMS.json"
+EXTRACTOR_FILE = "extractor.npz"  # localization.export.FILENAME
 BEST_METRIC = "val_median_inliers"
+KEEP_LATEST = 2  # so that a damaged latest checkpoint leaves an intact one to resume from
+
+
+class CheckpointError(ValueError):
+    """No usable checkpoint, or a damaged one; the message names the steps, folders and reasons."""
 
 # Orbax warns on every save without metrics; checkpoints between validations are meant to have none.
 logging.getLogger("absl").addFilter(lambda record: "did not provide metrics" not in record.getMessage())
@@ -33,7 +55,7 @@ def _best_value(metrics: dict) -> float:
 
 
 def checkpoint_manager(workdir: str | pathlib.Path, read_only: bool = False) -> ocp.CheckpointManager:
-    """Manager of WORKDIR/checkpoints keeping the latest step and the best validated one.
+    """Manager of WORKDIR/checkpoints keeping the KEEP_LATEST latest steps and the best validated one.
 
     Saves are synchronous so that a checkpoint on disk is complete when `save` returns; Orbax
     writes into a temporary folder and renames it, so a kill mid-save leaves the previous checkpoints
@@ -41,7 +63,7 @@ def checkpoint_manager(workdir: str | pathlib.Path, read_only: bool = False) -> 
     """
     directory = pathlib.Path(workdir).absolute() / CHECKPOINT_DIR
     policy = checkpoint_managers.AnyPreservationPolicy([
-        checkpoint_managers.LatestN(n=1),
+        checkpoint_managers.LatestN(n=KEEP_LATEST),
         checkpoint_managers.BestN(get_metric_fn=_best_value, n=1, keep_checkpoints_without_metrics=False),
     ])
     options = ocp.CheckpointManagerOptions(
@@ -56,10 +78,154 @@ def checkpoint_manager(workdir: str | pathlib.Path, read_only: bool = False) -> 
     return ocp.CheckpointManager(directory, options=options)
 
 
+def step_dirs(workdir: str | pathlib.Path) -> list[tuple[int, pathlib.Path]]:
+    """(step, folder) of every finished checkpoint of WORKDIR, oldest first (Orbax's temporary folders
+    of an interrupted save are not listed)."""
+    directory = pathlib.Path(workdir).absolute() / CHECKPOINT_DIR
+    if not directory.is_dir():
+        return []
+    found = [(int(p.name), p) for p in directory.iterdir() if p.name.isdigit() and p.is_dir()]
+    return sorted(found)
+
+
+def _file_record(path: pathlib.Path) -> dict:
+    digest = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return {"size": path.stat().st_size, "blake2b": digest.hexdigest()}
+
+
+def _checkpoint_files(step_dir: pathlib.Path) -> list[pathlib.Path]:
+    return sorted(p for p in step_dir.rglob("*") if p.is_file()
+                  and p.relative_to(step_dir).as_posix() not in (CHECKSUM_FILE, EXTRACTOR_FILE))
+
+
+def write_checksums(step_dir: str | pathlib.Path) -> pathlib.Path:
+    """STEP_DIR/CHECKSUMS.json: size and digest of every file of a complete checkpoint (and extractor)."""
+    step_dir = pathlib.Path(step_dir)
+    record = {"files": {p.relative_to(step_dir).as_posix(): _file_record(p) for p in _checkpoint_files(step_dir)}}
+    if (step_dir / EXTRACTOR_FILE).is_file():
+        record["extractor"] = _file_record(step_dir / EXTRACTOR_FILE)
+    return atomic.atomic_write_text(step_dir / CHECKSUM_FILE, json.dumps(record, indent=1, sort_keys=True) + "\n")
+
+
+def _read_checksums(step_dir: pathlib.Path) -> dict | None:
+    """The checksum record, None when there is none; CheckpointError when it is unreadable."""
+    path = step_dir / CHECKSUM_FILE
+    if not path.is_file():
+        return None
+    try:
+        record = json.loads(path.read_text())
+        if not isinstance(record, dict) or not isinstance(record.get("files"), dict):
+            raise ValueError("no 'files' object")
+        return record
+    except (ValueError, UnicodeDecodeError) as e:
+        raise CheckpointError(f"its {CHECKSUM_FILE} is unreadable ({e})") from None
+
+
+def _compare(path: pathlib.Path, expected: dict, name: str) -> str | None:
+    if not path.is_file():
+        return f"{name} is missing"
+    size = path.stat().st_size
+    if size != expected.get("size"):
+        return f"{name} has {size} bytes, {expected.get('size')} were written (truncated or replaced)"
+    if _file_record(path)["blake2b"] != expected.get("blake2b"):
+        return f"{name} does not match its checksum (changed since it was written)"
+    return None
+
+
+def verify(step_dir: str | pathlib.Path) -> str | None:
+    """Why the checkpoint in STEP_DIR is damaged, or None when it passes every check there is.
+
+    With CHECKSUMS.json every file is compared with it (the extractor is checked by
+    `extractor_intact`); without one (a save killed before it) only the metrics file, which Orbax
+    parses on start, is checked, and restoring the state is the test.
+    """
+    step_dir = pathlib.Path(step_dir)
+    if not step_dir.is_dir():
+        return "the folder is missing"
+    try:
+        record = _read_checksums(step_dir)
+    except CheckpointError as e:
+        return str(e)
+    if record is not None:
+        for name, expected in sorted(record["files"].items()):
+            problem = _compare(step_dir / name, expected, name)
+            if problem:
+                return problem
+        return None
+    metrics = step_dir / "metrics" / "metrics"
+    if metrics.is_file():
+        try:
+            value = json.loads(metrics.read_text())
+            if not isinstance(value, dict) or not isinstance(value.get(BEST_METRIC), (int, float)):
+                raise ValueError(f"no number '{BEST_METRIC}'")
+        except (ValueError, UnicodeDecodeError) as e:
+            return f"metrics/metrics is unreadable ({e})"
+    return None
+
+
+def extractor_intact(step_dir: str | pathlib.Path) -> bool:
+    """Whether STEP_DIR/extractor.npz exists and matches its checksum (or, without one, loads)."""
+    step_dir = pathlib.Path(step_dir)
+    path = step_dir / EXTRACTOR_FILE
+    if not path.is_file():
+        return False
+    try:
+        record = _read_checksums(step_dir)
+    except CheckpointError:
+        record = None
+    if record is not None and "extractor" in record:
+        return _compare(path, record["extractor"], EXTRACTOR_FILE) is None
+    try:
+        import numpy as np
+
+        with np.load(path, allow_pickle=False) as data:
+            for name in data.files:
+                data[name]
+        return True
+    except Exception:  # noqa: BLE001 (any failure to read means the artifact must be written again)
+        return False
+
+
+def finish(step_dir: str | pathlib.Path, params: Any, model_config: Any) -> None:
+    """Completes a saved checkpoint: its exported extractor (written again when missing or damaged, so
+    that it always holds this step's parameters), then CHECKSUMS.json when missing or out of date."""
+    from selfsup_jax.localization import export
+
+    step_dir = pathlib.Path(step_dir)
+    if not extractor_intact(step_dir):
+        export.export_extractor(params, model_config, step_dir / EXTRACTOR_FILE, overwrite=True)
+        write_checksums(step_dir)
+    elif not (step_dir / CHECKSUM_FILE).is_file():
+        write_checksums(step_dir)
+
+
+def _short(error: BaseException, limit: int = 300) -> str:
+    text = " ".join(str(error).split()) or type(error).__name__
+    return f"{type(error).__name__}: {text[:limit]}{'…' if len(text) > limit else ''}"
+
+
 def save(manager: ocp.CheckpointManager, step: int, state: Any, metrics: dict | None = None) -> None:
-    """Saves `state` at `step`; `metrics` (with BEST_METRIC) marks a validated checkpoint."""
-    manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state)), metrics=metrics,
-                 force=True)
+    """Saves `state` at `step`; `metrics` (with BEST_METRIC) marks a validated checkpoint.
+
+    A save that fails (a full disk) leaves no partial folder: Orbax's temporary folder is removed, the
+    earlier checkpoints stay, and the `WriteError` names the step's folder.
+    """
+    directory = pathlib.Path(manager.directory)
+    try:
+        manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state)), metrics=metrics,
+                     force=True)
+        manager.wait_until_finished()
+    except Exception as e:  # noqa: BLE001 (TensorStore reports a full disk as ValueError, among others)
+        for partial in directory.glob(f"{step}.orbax-checkpoint-tmp*"):
+            shutil.rmtree(partial, ignore_errors=True)
+        kept = [s for s, _ in step_dirs(directory.parent) if s != step]
+        raise atomic.WriteError(
+            directory / str(step), e if isinstance(e, OSError) else OSError(None, _short(e)),
+            bool(kept), kept=f"the earlier checkpoints (steps {', '.join(map(str, kept))}) are kept"
+            if kept else "no checkpoint was left") from e
 
 
 def restore(manager: ocp.CheckpointManager, step: int, target: Any) -> Any:
@@ -69,13 +235,72 @@ def restore(manager: ocp.CheckpointManager, step: int, target: Any) -> Any:
     return restored.state
 
 
+def _restore_folder(step_dir: pathlib.Path, target: Any) -> Any:
+    """Restores one checkpoint folder without a manager (which would parse every checkpoint's metrics)."""
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
+    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as checkpointer:
+        restored = checkpointer.restore(step_dir, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
+    return restored.state
+
+
+def _set_aside(workdir: pathlib.Path, step_dir: pathlib.Path) -> pathlib.Path:
+    folder = workdir / CORRUPT_DIR
+    folder.mkdir(parents=True, exist_ok=True)
+    destination, n = folder / step_dir.name, 1
+    while destination.exists():
+        destination, n = folder / f"{step_dir.name}-{n}", n + 1
+    step_dir.rename(destination)
+    return destination
+
+
+def _warn(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def restore_latest(workdir: str | pathlib.Path, target: Any,
+                   warn: Callable[[str], None] = _warn) -> tuple[int | None, Any]:
+    """(step, state) of the latest intact checkpoint of WORKDIR, or (None, target) when there is none.
+
+    Checkpoints are tried newest first: each damaged one (checksum mismatch, unreadable metrics, or a
+    failed restore) is reported through `warn` with its step, folder and reason; once an intact one is
+    restored, the damaged ones are moved to WORKDIR/checkpoints_corrupt/, so that the manager sees only
+    good checkpoints and training can save those steps again. When none can be used, nothing is moved
+    and CheckpointError names every step tried.
+    """
+    workdir = pathlib.Path(workdir).absolute()
+    found = step_dirs(workdir)
+    if not found:
+        return None, target
+    damaged: list[tuple[int, pathlib.Path, str]] = []
+    chosen, state = None, target
+    for step, step_dir in reversed(found):
+        reason = verify(step_dir)
+        if reason is None and chosen is None:
+            try:
+                state, chosen = _restore_folder(step_dir, target), step
+            except Exception as e:  # noqa: BLE001 (TensorStore and Orbax raise many types)
+                reason = f"restoring it failed ({_short(e)})"
+        if reason is not None:
+            damaged.append((step, step_dir, reason))
+            warn(f"checkpoint step {step} ({step_dir}) cannot be used: {reason}")
+    if chosen is None:
+        tried = "; ".join(f"step {s} ({p}): {r}" for s, p, r in damaged)
+        raise CheckpointError(
+            f"{workdir / CHECKPOINT_DIR}: no checkpoint can be restored (tried steps "
+            f"{', '.join(str(s) for s, _, _ in damaged)}): {tried}. Move the folder away (or delete it) "
+            f"to start the training afresh")
+    for step, step_dir, _ in damaged:
+        destination = _set_aside(workdir, step_dir)
+        warn(f"checkpoint step {step}: moved to {destination}")
+    if damaged:
+        warn(f"resuming from step {chosen}, the latest intact checkpoint ({workdir / CHECKPOINT_DIR / str(chosen)})")
+    return chosen, state
+
+
 def write_config(workdir: str | pathlib.Path, config: ml_collections.ConfigDict) -> pathlib.Path:
     """Writes WORKDIR/config.json atomically."""
-    path = pathlib.Path(workdir) / CONFIG_FILE
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(config.to_json(indent=1, sort_keys=True) + "\n")
-    os.replace(tmp, path)
-    return path
+    return atomic.atomic_write_text(pathlib.Path(workdir) / CONFIG_FILE,
+                                    config.to_json(indent=1, sort_keys=True) + "\n")
 
 
 def read_config(workdir: str | pathlib.Path) -> ml_collections.ConfigDict:
@@ -101,13 +326,21 @@ class Trained(NamedTuple):
 def load_trained(workdir: str | pathlib.Path, which: str = "best") -> Trained:
     """Parameters of the best (by validation inliers) or latest checkpoint of a work directory.
 
-    'best' falls back to the latest checkpoint when no checkpoint was validated.
+    'best' falls back to the latest checkpoint when no checkpoint was validated. A damaged checkpoint
+    in the folder is a CheckpointError naming its step, folder and the damage (resuming the training
+    once sets damaged checkpoints aside).
     """
     from selfsup_jax.training.train import create_state  # the model and optimiser from the config
 
     if which not in ("best", "latest"):
         raise ValueError(f"checkpoint must be 'best' or 'latest', got {which!r}")
     config = read_config(workdir)
+    damaged = [(s, p, r) for s, p in step_dirs(workdir) if (r := verify(p)) is not None]
+    if damaged:
+        raise CheckpointError(
+            "damaged checkpoint(s): " + "; ".join(f"step {s} ({p}): {r}" for s, p, r in damaged)
+            + f". Resume the training once (same --workdir: damaged checkpoints are moved to {CORRUPT_DIR}/) "
+            f"or move them out of {pathlib.Path(workdir) / CHECKPOINT_DIR}")
     manager = checkpoint_manager(workdir, read_only=True)
     step = manager.best_step() if which == "best" else manager.latest_step()
     if step is None:
@@ -117,5 +350,10 @@ def load_trained(workdir: str | pathlib.Path, which: str = "best") -> Trained:
     target = jax.eval_shape(lambda: create_state(config, jax.random.key(0))[0])
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), target)
-    state = restore(manager, step, target)
-    return Trained(state.params, config, int(step), pathlib.Path(manager.directory) / str(step))
+    path = pathlib.Path(manager.directory) / str(step)
+    try:
+        state = restore(manager, step, target)
+    except Exception as e:  # noqa: BLE001 (TensorStore raises many types for unreadable files)
+        # A ValueError: evaluate.load_learned adds the arrays that do not fit the config, if any.
+        raise CheckpointError(f"checkpoint step {step} ({path}) cannot be restored ({_short(e)})") from e
+    return Trained(state.params, config, int(step), path)

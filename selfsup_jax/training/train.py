@@ -11,9 +11,10 @@ every `train.log_every` steps, validation lines {"step", "split": "val", "median
 step 0 (the untrained network) and every `train.eval_every` steps. Wall-clock figures live only under
 the key "time", so two runs of the same config produce identical lines apart from it.
 
-Resuming: a run restarts from the latest checkpoint of WORKDIR, drops metrics lines beyond that step,
-and continues; the batch order and the PRNG key of every step are functions of the step, so a run
-killed and restarted ends with the same parameters and metrics lines as an uninterrupted one.
+Resuming: a run restarts from the latest intact checkpoint of WORKDIR (damaged ones are reported and
+set aside, see `checkpoints.restore_latest`), drops metrics lines beyond that step, and continues;
+the batch order and the PRNG key of every step are functions of the step, so a run killed and
+restarted ends with the same parameters and metrics lines as an uninterrupted one.
 Validation pose errors use ground truth when the dataset has it; they are monitoring only and never
 feed the training path. They come with the identity's ("no motion") errors on the same pairs and the
 share of pairs whose E-step beats it (`validation_pose_metrics`).
@@ -21,6 +22,7 @@ share of pairs whose E-step beats it (`validation_pose_metrics`).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import pathlib
@@ -32,13 +34,12 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from selfsup_jax import plotting
+from selfsup_jax import atomic, locking, plotting
 from selfsup_jax.data import load_dataset
 from selfsup_jax.data.disparity import DisparityCache
 from selfsup_jax.data.pairs import TRAIN_FILE, VAL_FILE, read_pairs
 from selfsup_jax.features import pretrained
 from selfsup_jax.features.unet import feature_net_from_config
-from selfsup_jax.localization import export as export_lib
 from selfsup_jax.localization import metrics
 from selfsup_jax.progress import Progress
 from selfsup_jax.training import checkpoints, classical_teacher, losses, parallel
@@ -62,28 +63,40 @@ class MetricsLog:
         self.path = path
 
     def read(self) -> list[dict]:
-        """Every complete line (a line cut short by a kill is dropped)."""
+        """Every complete line up to the first damaged one (a line cut short by a kill is dropped)."""
         if not self.path.is_file():
             return []
         records = []
-        for line in self.path.read_text().splitlines():
+        for line in self.path.read_bytes().split(b"\n"):
+            if not line:
+                continue
             try:
-                records.append(json.loads(line))
-            except json.JSONDecodeError:
+                record = json.loads(line.decode("utf-8"))
+            except (UnicodeDecodeError, json.JSONDecodeError):
                 break
+            if not isinstance(record, dict):
+                break
+            records.append(record)
         return records
 
     def truncate(self, last_step: int | None) -> None:
         """Keeps the lines with step <= last_step (none for None), rewriting the file atomically."""
         kept = [] if last_step is None else [r for r in self.read() if r.get("step", -1) <= last_step]
-        tmp = self.path.with_name(f".{self.path.name}.tmp")
-        tmp.write_text("".join(json.dumps(r) + "\n" for r in kept))
-        os.replace(tmp, self.path)
+        atomic.atomic_write_text(self.path, "".join(json.dumps(r) + "\n" for r in kept))
 
     def write(self, record: dict) -> None:
-        with self.path.open("a") as f:
-            f.write(json.dumps(record) + "\n")
-            f.flush()
+        """Appends one line; a failed write (a full disk) is cut off again, so the file keeps whole lines."""
+        data = (json.dumps(record) + "\n").encode("utf-8")
+        size = self.path.stat().st_size if self.path.exists() else 0
+        try:
+            with self.path.open("ab") as f:
+                f.write(data)
+                f.flush()
+        except OSError as e:
+            with contextlib.suppress(OSError):
+                os.truncate(self.path, size)
+            raise atomic.WriteError(self.path, e, True, kept=f"its first {size} bytes (the earlier lines) "
+                                    "are kept") from e
 
 
 def _init_params(config: ml_collections.ConfigDict, key: jax.Array) -> Any:
@@ -267,6 +280,9 @@ def write_curves(workdir: pathlib.Path, records: list[dict], loss_space: str = "
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib.Path) -> dict:
     """Trains (or resumes) the network described by `config` in `workdir`.
 
+    One run per work directory: a second run on a work directory in use is refused
+    (`locking.WorkdirInUse`); the lock of a killed run blocks nothing.
+
     Config fields read: data_dir, pairs_dir, cache_dir, num_steps, model.*, train.* (see
     experiments/configs/cpu.py).
 
@@ -276,6 +292,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     """
     workdir = pathlib.Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
+    with locking.WorkdirLock(workdir, "train"):
+        return _train_and_evaluate(config, workdir)
+
+
+def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path) -> dict:
+    """`train_and_evaluate` in a locked work directory."""
     if not config.data_dir or not config.pairs_dir:
         raise ValueError("config fields 'data_dir' and 'pairs_dir' must name the dataset and the folder with "
                          f"{TRAIN_FILE} / {VAL_FILE} (e.g. --config.data_dir=... --config.pairs_dir=...)")
@@ -313,10 +335,11 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     root_key = jax.random.key(seed)
     state, model, tx = create_state(config, jax.random.fold_in(root_key, 0))
     state = parallel.replicate(state, mesh)
+    start, state = checkpoints.restore_latest(workdir, state)
     manager = checkpoints.checkpoint_manager(workdir)
-    start = manager.latest_step()
     if start is not None:
-        state = checkpoints.restore(manager, start, state)
+        # The resumed step's extractor, written again if a kill or damage left it missing.
+        checkpoints.finish(pathlib.Path(manager.directory) / str(start), state.params, config.model)
         print(f"resuming {workdir} from step {start}", flush=True)
     log = MetricsLog(workdir / METRICS_FILE)
     log.truncate(start)
@@ -379,9 +402,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
             if validated or step % ckpt_every == 0:
                 checkpoints.save(manager, step, state,
                                  {checkpoints.BEST_METRIC: last_val["median_inliers"]} if validated else None)
-                # The jax.export feature extractor of these parameters, inside the checkpoint's folder.
-                export_lib.export_next_to_checkpoint(state.params, config.model,
-                                                     pathlib.Path(manager.directory) / str(step))
+                # The jax.export feature extractor of these parameters, inside the checkpoint's folder,
+                # then the checksums that mark the checkpoint complete.
+                checkpoints.finish(pathlib.Path(manager.directory) / str(step), state.params, config.model)
             progress.update(extra=(f"loss {last_train.get('loss', float('nan')):.4g} "
                                    f"inliers {last_train.get('num_inliers', float('nan')):.1f} "
                                    f"val median inliers {last_val.get('median_inliers', float('nan')):.1f}"))
