@@ -13,6 +13,7 @@ from selfsup_jax.geometry import se3
 from selfsup_jax.odometry import chain_odometry
 from selfsup_jax.training import data as data_lib
 from selfsup_jax.training import losses, parallel, step
+from selfsup_jax.training.relight import NightRelight
 from selfsup_jax.training.train import create_state
 from training_data import tiny_config, write_plane_dataset
 
@@ -52,6 +53,19 @@ def test_loader_attaches_the_vo_prior_to_temporal_pairs_only(tmp_path):
     expected = np.linalg.inv(odometry["exp_01"][3] @ odometry["exp_01"][2] @ odometry["exp_01"][1]
                              @ odometry["exp_01"][0])
     np.testing.assert_allclose(batch.T_ts_prior[2], expected, atol=1e-5)
+
+    # Re-lighting (every eligible pair): one image of each temporal pair changes, the cross-drive pair
+    # and the disparities do not, and the same rows give the same batch.
+    relit = data_lib.PairLoader(dataset, read_pairs(tmp_path / "world" / "pairs_train.csv"),
+                                DisparityCache(tmp_path / "cache"), odometry=read, relight=NightRelight(),
+                                relight_fraction=1.0, seed=3)
+    a, b = relit.load_rows(rows), relit.load_rows(rows)
+    for side in ("source_image", "target_image", "source_disparity", "target_disparity"):
+        np.testing.assert_array_equal(getattr(a, side), getattr(b, side))
+    changed = [[not np.array_equal(getattr(a, s)[j], getattr(batch, s)[j]) for s in ("source_image", "target_image")]
+               for j in range(3)]
+    assert [sum(c) for c in changed] == [1, 0, 1], changed
+    np.testing.assert_array_equal(a.source_disparity, batch.source_disparity)
 
 
 def _camera():

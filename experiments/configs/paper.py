@@ -71,6 +71,9 @@ def get_config(arg=None):
     config.train.classical_teacher = ""
     config.train.classical_min_inliers = 30  # the classical pose teaches with at least this many inliers
     config.train.classical_min_inlier_ratio = 0.3  # ... making up at least this share of its matches
+    # Share of pairs within one drive (VO pose) that have one image re-lit towards night from its own
+    # stereo depth (training/relight.py): cross-lighting pairs with a known pose (0 = none).
+    config.train.relight_fraction = 0.0
     config.train.min_inlier_ratio = 0.0  # an E-step pair counts only with inliers >= this share of valid matches
     config.train.spread_weight = 0.0  # weight of E_p[min(|q - t|^2, spread_cap^2)], the assignment's spread
     config.train.spread_cap = 10.0  # pixels

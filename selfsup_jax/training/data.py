@@ -13,6 +13,7 @@ from __future__ import annotations
 import pathlib
 import queue
 import threading
+import zlib
 from collections.abc import Sequence
 
 import numpy as np
@@ -178,11 +179,15 @@ class PairLoader:
         those pairs.
       teacher: optional `classical_teacher.ClassicalTeacher`; then a pair across two drives carries
         its classical stereo pose as T_ts_prior where the teacher accepts it (prior_valid).
+      relight, relight_fraction, seed: optional `relight.NightRelight`; then one image of a pair
+        within one drive that has its VO prior is re-lit towards night with probability
+        `relight_fraction` (the draw and the night are functions of (seed, pair)).
     """
 
     def __init__(self, dataset: Dataset, pairs: Pairs, cache: DisparityCache,
                  with_ground_truth: bool = False, source: str = "pairs",
-                 odometry: dict[str, np.ndarray] | None = None, teacher=None):
+                 odometry: dict[str, np.ndarray] | None = None, teacher=None, relight=None,
+                 relight_fraction: float = 0.0, seed: int = 0):
         pairs.validate(dataset, source)
         self.dataset, self.pairs, self.cache = dataset, pairs, cache
         # T_{k,0} of every frame of each drive, chained once from the VO.
@@ -196,6 +201,9 @@ class PairLoader:
         self.with_ground_truth = with_ground_truth
         self.source = source
         self.teacher = teacher
+        self.relight, self.relight_fraction, self.seed = relight, float(relight_fraction), int(seed)
+        if relight is not None and self.drive_poses is None:
+            raise ValueError(f"{source}: re-lit pairs need the stage-1 VO (odometry) for their pose")
         shapes = {dataset[str(n)].calibration.image_shape
                   for n in set(pairs.source_experience.tolist()) | set(pairs.target_experience.tolist())}
         if len(shapes) != 1:
@@ -238,6 +246,13 @@ class PairLoader:
             for j, (s, ks, t, kt) in enumerate(rows):
                 if s == t and s in self.drive_poses:
                     prior[j], valid[j] = odometry_pose(self.drive_poses[s], ks, kt), True
+        if self.relight is not None and self.relight_fraction > 0:
+            for j, (row, camera) in enumerate(zip(rows, cameras)):
+                rng = np.random.default_rng([self.seed, zlib.crc32(repr(tuple(row)).encode())])
+                if valid[j] and row[0] == row[2] and rng.random() < self.relight_fraction:
+                    side = "source" if rng.random() < 0.5 else "target"
+                    fields[f"{side}_image"][j] = self.relight(fields[f"{side}_image"][j],
+                                                              fields[f"{side}_disparity"][j], *camera, rng=rng)
         if self.teacher is not None:
             for j, (row, (src, trg), camera) in enumerate(zip(rows, frames, cameras)):
                 if row[0] != row[2]:

@@ -42,7 +42,7 @@ from selfsup_jax.features import pretrained
 from selfsup_jax.features.unet import feature_net_from_config
 from selfsup_jax.localization import metrics
 from selfsup_jax.progress import Progress
-from selfsup_jax.training import checkpoints, classical_teacher, losses, parallel
+from selfsup_jax.training import checkpoints, classical_teacher, losses, parallel, relight
 from selfsup_jax.training import data as data_lib
 from selfsup_jax.training import state as state_lib
 from selfsup_jax.training import step as step_lib
@@ -320,9 +320,13 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
         if (temporal_target == "vo" and not supervised and float(train_cfg.temporal_fraction) > 0) else None
     # Cross-drive pairs may train against a classical stereo pose where it is well supported.
     teacher = None if supervised else classical_teacher.from_config(train_cfg, seed=int(train_cfg.seed))
+    # Pairs within one drive with a VO pose may have one image re-lit towards night.
+    relight_fraction = float(train_cfg.get("relight_fraction", 0.0)) if odometry is not None else 0.0
     train_loader = data_lib.PairLoader(dataset, read_pairs(pairs_dir / TRAIN_FILE), cache,
                                        with_ground_truth=supervised, source=str(pairs_dir / TRAIN_FILE),
-                                       odometry=odometry, teacher=teacher)
+                                       odometry=odometry, teacher=teacher,
+                                       relight=relight.NightRelight() if relight_fraction > 0 else None,
+                                       relight_fraction=relight_fraction, seed=int(train_cfg.seed))
     val_pairs = read_pairs(pairs_dir / VAL_FILE)
     val_loader = data_lib.PairLoader(dataset, val_pairs, cache, with_ground_truth=supervised,
                                      source=str(pairs_dir / VAL_FILE))
@@ -359,7 +363,7 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
                           data_lib.relative_ground_truth(dataset, data_lib.manifest_rows(val_pairs, val_rows))
                           if with_gt else None, day if with_gt else None)
 
-    if teacher is not None and with_gt and start is None:
+    if teacher is not None and with_gt and start == 0:
         # How often the classical teacher is right, on the validation pairs (monitoring only).
         report = teacher_report(teacher, val_loader, val_rows, validator.ground_truth, day)
         log.write({"step": 0, "split": "teacher", **report})

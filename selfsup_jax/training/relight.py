@@ -1,0 +1,110 @@
+"""Re-lighting a day image towards night from its own stereo depth (a training augmentation).
+
+Neighbouring frames of one drive have a known relative pose without ground truth (the stage-1 VO).
+Re-lighting one image of such a pair as a night camera would see it gives a cross-lighting pair whose
+pose is known, which the network can learn night matching from before its own E-step works at night.
+
+The model, in linear light (the 8-bit image is sRGB-decoded first):
+- the day image stands in for albedo × daylight; at night the daylight is replaced by a dim ambient
+  term and a vehicle headlight: a spotlight at the camera, pitched down, with a smooth cone edge and
+  inverse-square fall-off over the distance that the disparity gives (d = fu · b / z);
+- pixels without disparity (the sky, far background, the border that stereo cannot match) get the
+  ambient term and a small share of their day brightness (a dark sky), no headlight;
+- auto exposure raises the exposure towards the day image's mean level, up to a limit, time first,
+  then gain; the noise is shot noise (variance ∝ signal · gain) plus read noise amplified by the
+  gain, so dark images are noisy as real night images are; the result is sRGB-encoded to 8 bits.
+Every parameter is drawn per image from a range, so the network sees many nights, not one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+# sRGB-decoded value of each 8-bit code.
+_DECODE = np.where(np.arange(256) / 255.0 <= 0.04045, np.arange(256) / 255.0 / 12.92,
+                   ((np.arange(256) / 255.0 + 0.055) / 1.055) ** 2.4).astype(np.float32)
+_WARM = np.array([1.0, 0.9, 0.72], np.float32)  # halogen-like headlight colour
+
+
+def _srgb_encode(linear: np.ndarray) -> np.ndarray:
+    c = np.clip(linear, 0.0, 1.0)
+    return np.where(c <= 0.0031308, 12.92 * c, 1.055 * np.power(c, 1 / 2.4) - 0.055)
+
+
+def _uniform(rng: np.random.Generator, bounds: tuple[float, float], log: bool = False) -> float:
+    lo, hi = bounds
+    if log:
+        return float(math.exp(rng.uniform(math.log(lo), math.log(hi))))
+    return float(rng.uniform(lo, hi))
+
+
+@dataclasses.dataclass(frozen=True)
+class NightRelight:
+    """Ranges of the night model's parameters (each drawn per image; log-uniform for the levels).
+
+    ambient: ambient irradiance relative to the day's.
+    headlight: headlight irradiance at 1 m on its axis, relative to the day's.
+    pitch_deg: downward pitch of the beam; inner_deg / outer_deg: half-angles of the full-intensity
+      cone and of its edge.
+    sky: share of the day brightness added to the ambient term where there is no disparity.
+    max_exposure: largest exposure increase (time × gain) of the auto exposure; max_exposure_time:
+      the part of it that is exposure time, beyond which the gain rises.
+    read_noise: σ of the read noise at gain 1 (linear units); full_well: shot noise variance =
+      signal · gain / full_well.
+    """
+
+    ambient: tuple[float, float] = (1e-4, 3e-3)
+    headlight: tuple[float, float] = (0.04, 0.25)
+    pitch_deg: tuple[float, float] = (4.0, 12.0)
+    inner_deg: tuple[float, float] = (10.0, 18.0)
+    outer_deg: tuple[float, float] = (25.0, 40.0)
+    sky: tuple[float, float] = (0.0, 0.003)
+    max_exposure: tuple[float, float] = (30.0, 100.0)
+    max_exposure_time: tuple[float, float] = (4.0, 10.0)
+    read_noise: tuple[float, float] = (0.0006, 0.002)
+    full_well: tuple[float, float] = (3000.0, 10000.0)
+
+    def __call__(self, image: np.ndarray, disparity: np.ndarray, fu: float, fv: float, cu: float, cv: float,
+                 baseline: float, rng: np.random.Generator) -> np.ndarray:
+        """Night version of an (H, W, 3) uint8 RGB day image whose (H, W) disparity (pixels, NaN or
+        ≤ 0 unknown) and intrinsics are given; returns (H, W, 3) uint8."""
+        image = np.asarray(image)
+        if image.dtype != np.uint8 or image.ndim != 3 or image.shape[-1] != 3:
+            raise ValueError(f"relight: image must be (H, W, 3) uint8, got {image.dtype} {image.shape}")
+        disparity = np.asarray(disparity, np.float32)
+        if disparity.shape != image.shape[:2]:
+            raise ValueError(f"relight: disparity {disparity.shape} does not match the image {image.shape[:2]}")
+        day = _DECODE[image]
+        height, width = disparity.shape
+        v, u = np.mgrid[:height, :width].astype(np.float32)
+        ray = np.stack([(u - cu) / fu, (v - cv) / fv, np.ones_like(u)], axis=-1)
+        ray_norm = np.linalg.norm(ray, axis=-1)
+        known = np.isfinite(disparity) & (disparity > 0)
+        depth = np.where(known, fu * baseline / np.where(known, disparity, 1.0), np.inf)
+        distance = depth * ray_norm
+        pitch = math.radians(_uniform(rng, self.pitch_deg))
+        beam = np.array([0.0, math.sin(pitch), math.cos(pitch)], np.float32)  # camera y points down
+        cos_angle = (ray @ beam) / ray_norm
+        inner = math.cos(math.radians(_uniform(rng, self.inner_deg)))
+        outer = math.cos(math.radians(_uniform(rng, self.outer_deg)))
+        edge = np.clip((cos_angle - outer) / max(inner - outer, 1e-6), 0.0, 1.0)
+        spot = edge * edge * (3.0 - 2.0 * edge)  # smoothstep
+        with np.errstate(divide="ignore", invalid="ignore"):
+            head = np.where(known, _uniform(rng, self.headlight, log=True) * spot / np.maximum(distance, 0.3) ** 2, 0.0)
+        ambient = _uniform(rng, self.ambient, log=True)
+        light = ambient + head[..., None] * _WARM
+        # Without a disparity (the sky, the left border stereo cannot match) there is no headlight.
+        radiance = np.where(known[..., None], day * light, day * (ambient + _uniform(rng, self.sky)))
+        # Auto exposure towards the day image's mean level, limited.
+        level = float(radiance.mean())
+        exposure = min(float(day.mean()) / max(level, 1e-9), _uniform(rng, self.max_exposure, log=True))
+        signal = radiance * exposure
+        # The exposure time is used up first; beyond it the gain amplifies both noise terms.
+        gain = max(1.0, exposure / _uniform(rng, self.max_exposure_time))
+        variance = (np.maximum(signal, 0.0) * gain / _uniform(rng, self.full_well)
+                    + (_uniform(rng, self.read_noise, log=True) * gain) ** 2)
+        signal = signal + np.sqrt(variance) * rng.standard_normal(signal.shape).astype(np.float32)
+        return np.round(_srgb_encode(signal) * 255.0).astype(np.uint8)
