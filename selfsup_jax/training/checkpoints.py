@@ -224,8 +224,9 @@ def save(manager: ocp.CheckpointManager, step: int, state: Any, metrics: dict | 
         kept = [s for s, _ in step_dirs(directory.parent) if s != step]
         raise atomic.WriteError(
             directory / str(step), e if isinstance(e, OSError) else OSError(None, _short(e)),
-            bool(kept), kept=f"the earlier checkpoints (steps {', '.join(map(str, kept))}) are kept"
-            if kept else "no checkpoint was left") from e
+            bool(kept), kept=(f"the earlier checkpoint (step {kept[0]}) is kept" if len(kept) == 1 else
+                              f"the earlier checkpoints (steps {', '.join(map(str, kept))}) are kept" if kept
+                              else "no checkpoint was left")) from e
 
 
 def restore(manager: ocp.CheckpointManager, step: int, target: Any) -> Any:

@@ -1,0 +1,409 @@
+"""What is kept when things go wrong: damaged checkpoints and cache entries, full disks, a second run.
+
+Each test damages real files the way a crash, a full disk or an interrupted copy leaves them, and
+compares what the code then does with an expectation built independently of it (values saved by the
+test, a fresh computation, the bytes on disk before the failure).
+"""
+
+import builtins
+import errno
+import io
+import json
+import os
+import pathlib
+import resource
+import signal
+import subprocess
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from selfsup_jax import atomic, locking
+from selfsup_jax.data import DisparityCache, DisparityParams, StereoCalibration, compute_disparity
+from selfsup_jax.data.experience import Experience, write_image
+from selfsup_jax.data.pairs import Pairs, read_pairs, write_pairs
+from selfsup_jax.localization import evaluate as evaluate_lib
+from selfsup_jax.odometry.stereo_vo import estimate_odometry
+from selfsup_jax.training import checkpoints
+from selfsup_jax.training.train import MetricsLog
+from training_data import tiny_config
+
+REPO = pathlib.Path(__file__).resolve().parents[1]
+
+
+# --------------------------------------------------------------------------------------------------
+# One run per work directory
+
+
+def _dead_pid() -> int:
+    process = subprocess.Popen([sys.executable, "-c", "pass"])
+    process.wait()
+    return process.pid
+
+
+def test_second_run_is_refused_and_a_killed_runs_lock_blocks_nothing(tmp_path):
+    workdir = tmp_path / "work"
+    with locking.WorkdirLock(workdir, "train"):
+        with pytest.raises(locking.WorkdirInUse, match=rf"{workdir}: in use .*pid {os.getpid()}.*train"):
+            locking.WorkdirLock(workdir, "train").acquire()
+    # A real process holds the lock and is killed with SIGKILL: no clean-up runs, the file stays.
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from selfsup_jax.locking import WorkdirLock; "
+         f"WorkdirLock({str(workdir)!r}, 'run').acquire(); print('held', flush=True); time.sleep(600)"],
+        cwd=REPO, stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "held"
+        with pytest.raises(locking.WorkdirInUse, match=rf"pid {holder.pid}.*running run"):
+            locking.WorkdirLock(workdir, "train").acquire()
+        os.kill(holder.pid, signal.SIGKILL)
+        holder.wait()
+    finally:
+        if holder.poll() is None:
+            holder.kill()
+    assert json.loads((workdir / locking.LOCK_FILE).read_text())["pid"] == holder.pid  # the stale file
+    with locking.WorkdirLock(workdir, "train") as lock:
+        assert lock.previous_holder["pid"] == holder.pid
+
+
+def test_train_run_and_build_pairs_refuse_a_work_directory_in_use(tmp_path):
+    from experiments.configs import pairs as pairs_config
+    from experiments.configs import run as run_config
+    from selfsup_jax.localization.main_job import run_main_job
+    from selfsup_jax.place_recognition.pipeline import build_pairs
+    from selfsup_jax.training.train import train_and_evaluate
+
+    with locking.WorkdirLock(tmp_path / "train"):
+        with pytest.raises(locking.WorkdirInUse, match="train: in use"):
+            train_and_evaluate(tiny_config(), tmp_path / "train")
+    with locking.WorkdirLock(tmp_path / "job"):
+        with pytest.raises(locking.WorkdirInUse, match="job: in use"):
+            run_main_job(run_config.get_config("smoke"), tmp_path / "job")
+    with locking.WorkdirLock(tmp_path / "pairs", inside=False):
+        with pytest.raises(locking.WorkdirInUse, match="pairs: in use"):
+            build_pairs(pairs_config.get_config("tiny"), tmp_path / "no_data", tmp_path / "pairs")
+    assert not (tmp_path / "train" / "metrics.jsonl").exists() and not (tmp_path / "pairs").exists()
+
+
+# --------------------------------------------------------------------------------------------------
+# Checkpoints
+
+
+def _state(step: int) -> dict:
+    return {"w": jnp.full((64, 64), float(step), jnp.float32), "b": jnp.arange(8, dtype=jnp.float32) * step,
+            "step": jnp.asarray(step, jnp.int32)}
+
+
+def _largest_file(step_dir: pathlib.Path) -> pathlib.Path:
+    return max((p for p in (step_dir / "state").rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+
+
+def test_resume_skips_damaged_checkpoints_and_reports_them(tmp_path):
+    manager = checkpoints.checkpoint_manager(tmp_path)
+    for step in range(1, 6):
+        checkpoints.save(manager, step, _state(step), {checkpoints.BEST_METRIC: 10.0} if step == 2 else None)
+        checkpoints.write_checksums(tmp_path / "checkpoints" / str(step))
+    manager.close()
+    # The two latest and the best (validated) one are kept.
+    assert [s for s, _ in checkpoints.step_dirs(tmp_path)] == [2, 4, 5]
+
+    target = _state(0)
+    folder = tmp_path / "checkpoints"
+    _largest_file(folder / "5").write_bytes(_largest_file(folder / "5").read_bytes()[:200])  # truncated copy
+    data = bytearray(_largest_file(folder / "4").read_bytes())
+    data[len(data) // 2] ^= 0x01  # one changed byte: Orbax alone would restore it silently
+    _largest_file(folder / "4").write_bytes(bytes(data))
+    messages = []
+    step, state = checkpoints.restore_latest(tmp_path, target, warn=messages.append)
+    assert step == 2
+    for key, value in _state(2).items():
+        np.testing.assert_array_equal(np.asarray(state[key]), np.asarray(value))
+    text = "\n".join(messages)
+    assert f"checkpoint step 5 ({folder / '5'}) cannot be used" in text and "has 200 bytes" in text
+    assert f"checkpoint step 4 ({folder / '4'}) cannot be used" in text and "checksum" in text
+    assert "resuming from step 2" in text
+    assert [s for s, _ in checkpoints.step_dirs(tmp_path)] == [2]
+    assert sorted(p.name for p in (tmp_path / checkpoints.CORRUPT_DIR).iterdir()) == ["4", "5"]
+
+    # A manager on the folder now sees only the good checkpoint; new saves of steps 4, 5 work.
+    manager = checkpoints.checkpoint_manager(tmp_path)
+    assert manager.all_steps() == [2]
+    checkpoints.save(manager, 4, _state(4))
+    manager.close()
+
+
+def test_checkpoint_without_checksums_is_tested_by_restoring_it(tmp_path):
+    manager = checkpoints.checkpoint_manager(tmp_path)
+    for step in (1, 2):
+        checkpoints.save(manager, step, _state(step))
+    manager.close()  # no CHECKSUMS.json: as if killed right after Orbax finished
+    last = tmp_path / "checkpoints" / "2"
+    _largest_file(last).write_bytes(b"")
+    messages = []
+    step, state = checkpoints.restore_latest(tmp_path, _state(0), warn=messages.append)
+    assert step == 1 and float(state["w"][0, 0]) == 1.0
+    assert "checkpoint step 2" in messages[0] and "restoring it failed" in messages[0]
+
+
+def test_no_intact_checkpoint_is_an_error_naming_the_steps(tmp_path):
+    manager = checkpoints.checkpoint_manager(tmp_path)
+    for step in (3, 6):
+        checkpoints.save(manager, step, _state(step))
+        checkpoints.write_checksums(tmp_path / "checkpoints" / str(step))
+    manager.close()
+    for step in (3, 6):
+        _largest_file(tmp_path / "checkpoints" / str(step)).write_bytes(b"\0" * 200)
+    with pytest.raises(checkpoints.CheckpointError, match=r"no checkpoint can be restored \(tried steps 6, 3\)"):
+        checkpoints.restore_latest(tmp_path, _state(0), warn=lambda m: None)
+    # Nothing is moved when nothing could be used: the user decides.
+    assert [s for s, _ in checkpoints.step_dirs(tmp_path)] == [3, 6]
+    assert not (tmp_path / checkpoints.CORRUPT_DIR).exists()
+
+
+def test_failed_checkpoint_save_leaves_no_partial_folder(tmp_path):
+    manager = checkpoints.checkpoint_manager(tmp_path)
+    checkpoints.save(manager, 1, _state(1))
+    checkpoints.write_checksums(tmp_path / "checkpoints" / "1")
+    before = sorted(p.name for p in (tmp_path / "checkpoints").iterdir())
+    # A real write failure inside TensorStore: no file may grow beyond 4 kB (EFBIG, as a full disk).
+    limits = resource.getrlimit(resource.RLIMIT_FSIZE)
+    handler = signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    resource.setrlimit(resource.RLIMIT_FSIZE, (4096, limits[1]))
+    try:
+        with pytest.raises(atomic.WriteError) as failure:
+            noise = np.random.default_rng(0).random((256, 256)).astype(np.float32)  # incompressible
+            checkpoints.save(manager, 2, {**_state(2), "w": jnp.asarray(noise)})
+    finally:
+        resource.setrlimit(resource.RLIMIT_FSIZE, limits)
+        signal.signal(signal.SIGXFSZ, handler)
+    message = str(failure.value)
+    assert str(tmp_path / "checkpoints" / "2") in message and "checkpoint (step 1) is kept" in message
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == before
+    assert checkpoints.verify(tmp_path / "checkpoints" / "1") is None
+    manager.close()
+
+
+# --------------------------------------------------------------------------------------------------
+# Caches
+
+
+def _pair(seed: int = 0, height: int = 24, width: int = 48):
+    rng = np.random.default_rng(seed)
+    right = rng.integers(0, 256, (height, width + 8, 3), dtype=np.uint8)
+    return np.ascontiguousarray(right[:, :width]), np.ascontiguousarray(right[:, 6:width + 6])
+
+
+def test_corrupt_disparity_entries_are_removed_and_recomputed(tmp_path, capsys):
+    left, right = _pair()
+    params = DisparityParams(num_disparities=16)
+    expected = compute_disparity(left, right, params)
+    cache = DisparityCache(tmp_path, params=params)
+    cache.get(left, right)
+    path = cache.path(cache.key(left, right))
+    good = path.read_bytes()
+    with np.load(path) as entry:
+        digest = entry["digest"]
+    damaged = {
+        "truncated": good[:len(good) // 2],
+        "empty": b"",
+        # A well-formed entry whose values are not what was computed (stale digest).
+        "wrong values": None,
+    }
+    for name, data in damaged.items():
+        if data is None:
+            np.savez(path, disparity=np.zeros_like(expected), digest=digest)
+        else:
+            path.write_bytes(data)
+        got = cache.get(left, right)
+        np.testing.assert_array_equal(got, expected)
+        assert f"{path}: corrupt disparity cache entry" in capsys.readouterr().err, name
+        assert path.read_bytes() == good, name  # rewritten whole
+    assert (cache.discarded, cache.computes, cache.hits) == (3, 4, 0)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]
+
+
+def _constant_experience(root: pathlib.Path, n: int = 4, size=(48, 64)) -> Experience:
+    """Frames without texture: VO falls back to the identity for every step (as in test_odometry)."""
+    calib = StereoCalibration(fu=40.0, fv=40.0, cu=31.5, cv=23.5, baseline=0.24, width=size[1], height=size[0])
+    lefts, rights = [], []
+    for k in range(n):
+        for paths, side in ((lefts, "l"), (rights, "r")):
+            path = root / f"{side}{k}.png"
+            write_image(path, np.full(size + (3,), 128, np.uint8))
+            paths.append(path)
+    return Experience("flat", calib, lefts, rights, np.arange(n, dtype=float))
+
+
+def test_corrupt_vo_cache_entries_are_removed_and_recomputed(tmp_path, capsys):
+    experience = _constant_experience(tmp_path)
+    cache = DisparityCache(tmp_path / "cache")
+    options = dict(progress=False, max_features=400, num_hypotheses=128)  # test_odometry's: compiled once
+    identity = np.tile(np.eye(4), (3, 1, 1))
+    vo, info = estimate_odometry(experience, cache, **options)
+    assert not info["cached"]
+    np.testing.assert_array_equal(vo, identity)
+    (entry,) = (tmp_path / "cache" / "vo").iterdir()
+    good = entry.read_bytes()
+    start = good.find(identity.tobytes())
+    assert start > 0  # np.savez stores the array's bytes as they are
+    changed = bytearray(good)
+    changed[start + 8 * 3 + 7] ^= 0x40  # the first step's x translation becomes 2 m, inside the zip member
+    for name, data in (("truncated", good[:len(good) - 100]), ("changed byte", bytes(changed))):
+        entry.write_bytes(data)
+        again, info_again = estimate_odometry(experience, cache, **options)
+        assert not info_again["cached"], name
+        np.testing.assert_array_equal(again, identity)
+        assert f"{entry}: corrupt VO cache entry" in capsys.readouterr().err, name
+        assert estimate_odometry(experience, cache, **options)[1]["cached"]
+
+
+# --------------------------------------------------------------------------------------------------
+# A full disk
+
+
+class _DiskFull:
+    """Inside the `with` block, files opened for writing under ROOT fail with ENOSPC once `budget`
+    bytes have been written in all.
+
+    Writes up to the budget land on disk, as on a real disk that fills up, so a writer that does not
+    clean up leaves a partial file.
+    """
+
+    def __init__(self, root: pathlib.Path, budget: int):
+        self.root, self.budget = str(root), budget
+        self.real_open = io.open
+        self._patch = pytest.MonkeyPatch()
+
+    def __enter__(self):
+        self._patch.setattr(builtins, "open", self.open)
+        self._patch.setattr(io, "open", self.open)
+        return self
+
+    def __exit__(self, *exc):
+        self._patch.undo()
+
+    def open(self, file, mode="r", *args, **kwargs):
+        f = self.real_open(file, mode, *args, **kwargs)
+        if isinstance(file, (str, os.PathLike)) and os.fspath(file).startswith(self.root) \
+                and any(c in mode for c in "wax+"):
+            return _Limited(f, self)
+        return f
+
+
+class _Limited:
+    def __init__(self, f, disk: _DiskFull):
+        self._f, self._disk = f, disk
+
+    def write(self, data):
+        room = max(0, self._disk.budget)
+        self._disk.budget -= len(data)
+        if len(data) > room:
+            self._f.write(data[:room])
+            self._f.flush()
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return self._f.write(data)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self._f.close()
+
+    def __getattr__(self, name):
+        return getattr(self._f, name)
+
+
+def _snapshot(folder: pathlib.Path) -> dict[str, bytes]:
+    return {str(p.relative_to(folder)): (p.read_bytes() if p.is_file() else b"<dir>")
+            for p in sorted(folder.rglob("*"))}
+
+
+def _report(tag: str) -> tuple[dict, dict]:
+    report = {"tag": tag, "methods": ["orb"], "reference_methods": [], "associations": [], "pairs": [],
+              "results": {}, "unavailable": {}, "notes": [], "data": tag}
+    return report, {"errors": np.random.default_rng(len(tag)).random(5000).astype(np.float32)}
+
+
+def test_full_disk_leaves_the_earlier_outputs_and_no_partial_file(tmp_path, monkeypatch):
+    out = tmp_path / "eval"
+    monkeypatch.setattr(evaluate_lib, "format_report", lambda report: f"# report {report['tag']}\n")
+    evaluate_lib.write_outputs(out, *_report("first"), min_inliers=6, plots=False)
+    manifest = write_pairs(tmp_path / "pairs_train.csv", Pairs.from_rows([("a", 0, "b", 1, 0.5, 1)]))
+    log = MetricsLog(tmp_path / "metrics.jsonl")
+    log.write({"step": 0, "split": "val", "median_inliers": 3.0})
+    before = _snapshot(tmp_path)
+    first_report = json.loads((out / "report.json").read_text())
+
+    # The disk fills at different points: before anything, inside report.json, inside frames.npz.
+    report_json = len(json.dumps(_report("second")[0], indent=2)) + 1
+    for budget, where in ((0, "report.json"), (report_json // 2, "report.json"), (report_json + 5, "report.md"),
+                          (12000, "frames.npz")):
+        with _DiskFull(tmp_path, budget), pytest.raises(atomic.WriteError) as failure:
+            evaluate_lib.write_outputs(out, *_report("second"), min_inliers=6, plots=False, overwrite=True)
+        assert failure.value.errno == errno.ENOSPC
+        message = str(failure.value)
+        assert str(out) in message and "previous version is kept" in message
+        assert f"while writing {where}" in message, message
+        assert _snapshot(tmp_path) == before, budget
+
+    for budget in (0, 30):
+        with _DiskFull(tmp_path, budget):
+            with pytest.raises(atomic.WriteError, match=rf"{manifest}: could not be written"):
+                write_pairs(manifest, Pairs.from_rows([("a", 1, "b", 2, 0.5, 1)] * 50), overwrite=True)
+            with pytest.raises(atomic.WriteError, match=rf"{log.path}: could not be written"):
+                log.write({"step": 1, "split": "train", "loss": 1.0, "padding": "x" * 100})
+            with pytest.raises(atomic.WriteError, match=rf"{tmp_path / 'config.json'}: could not be written"):
+                checkpoints.write_config(tmp_path, tiny_config())
+        assert _snapshot(tmp_path) == before, budget
+
+    # What the readers see afterwards is the earlier complete output.
+    assert json.loads((out / "report.json").read_text()) == first_report
+    assert list(read_pairs(manifest).rows()) == [("a", 0, "b", 1, 0.5, 1)]
+    assert log.read() == [{"step": 0, "split": "val", "median_inliers": 3.0}]
+
+
+def test_full_disk_while_caching_is_reported_and_the_run_goes_on(tmp_path, capsys):
+    left, right = _pair(1)
+    params = DisparityParams(num_disparities=16)
+    with _DiskFull(tmp_path, 100):
+        got = DisparityCache(tmp_path / "cache", params=params).get(left, right)
+    np.testing.assert_array_equal(got, compute_disparity(left, right, params))
+    err = capsys.readouterr().err
+    assert str(tmp_path / "cache") in err and "No space left on device" in err and "not cached" in err
+    assert list((tmp_path / "cache").iterdir()) == []
+
+
+def test_leftovers_of_a_killed_writer_are_removed_and_a_moved_aside_output_is_put_back(tmp_path):
+    dead = _dead_pid()
+    out = tmp_path / "eval"
+    out.mkdir()
+    (out / "report.json").write_text("complete")
+    # A writer killed while staging: its temporary folder and file stay behind.
+    (tmp_path / f".eval.{dead}.abcd").mkdir()
+    (tmp_path / f".eval.{dead}.abcd" / "report.json").write_text("half")
+    (tmp_path / f".report.md.{dead}.wxyz.tmp").write_text("half")
+    live = tmp_path / f".eval.{os.getpid()}.live"  # this process's own: never touched
+    live.mkdir()
+    with atomic.staged_folder(out, overwrite=True) as tmp:
+        (tmp / "report.json").write_text("new")
+    atomic.atomic_write_text(tmp_path / "report.md", "new")
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["eval", "report.md", live.name])
+    live.rmdir()
+    # Killed between moving the old output aside and renaming the new one in: the old one is put back.
+    os.replace(out, tmp_path / f".eval.old-{dead}")
+    with pytest.raises(FileExistsError):
+        with atomic.staged_folder(out):
+            pass
+    assert (out / "report.json").read_text() == "new"
+
+
+def test_metrics_log_survives_a_damaged_line(tmp_path):
+    log = MetricsLog(tmp_path / "metrics.jsonl")
+    for step in range(3):
+        log.write({"step": step, "split": "train"})
+    with open(log.path, "ab") as f:
+        f.write(b'{"step": 3, "spl\xff')  # a kill mid-line, garbage included
+    assert [r["step"] for r in log.read()] == [0, 1, 2]
+    log.truncate(1)
+    assert log.path.read_text() == '{"step": 0, "split": "train"}\n{"step": 1, "split": "train"}\n'
