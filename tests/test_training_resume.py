@@ -1,4 +1,5 @@
-"""A training run killed with SIGKILL and restarted ends exactly like an uninterrupted one.
+"""A training run killed with SIGKILL and restarted ends exactly like an uninterrupted one, and a run
+whose latest checkpoint was damaged afterwards resumes from the previous one and ends the same.
 
 The runs are real `python -m experiments.train` processes with the tiny config on a small dataset
 that has no ground-truth poses (so the self-supervised path runs without them). They share a
@@ -8,6 +9,7 @@ persistent compilation cache, so only the first one compiles.
 import json
 import os
 import pathlib
+import shutil
 import signal
 import subprocess
 import sys
@@ -52,11 +54,19 @@ def _lines(workdir):
     return [{k: v for k, v in r.items() if k != TIME_KEY} for r in MetricsLog(workdir / "metrics.jsonl").read()]
 
 
+def _uninterrupted(root, data, env) -> pathlib.Path:
+    """The reference run (made once per module)."""
+    straight = root / "straight"
+    if not (straight / "val_inliers.png").is_file():  # the curves are written after the last step
+        subprocess.run(_command(straight, data, root / "cache"), cwd=REPO, env=env, check=True,
+                       capture_output=True)
+    return straight
+
+
 def test_killed_and_restarted_run_matches_uninterrupted_run(setup):
     root, data, env = setup
     cache = root / "cache"
-    straight, killed = root / "straight", root / "killed"
-    subprocess.run(_command(straight, data, cache), cwd=REPO, env=env, check=True, capture_output=True)
+    straight, killed = _uninterrupted(root, data, env), root / "killed"
 
     process = subprocess.Popen(_command(killed, data, cache), cwd=REPO, env=env,
                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -78,6 +88,8 @@ def test_killed_and_restarted_run_matches_uninterrupted_run(setup):
     resumed = subprocess.run(_command(killed, data, cache), cwd=REPO, env=env, check=True,
                              capture_output=True, text=True)
     assert "resuming" in resumed.stdout
+    # The killed run's lock file was left behind; it did not block the resume.
+    assert "taking over the lock left by an earlier run" in resumed.stderr
 
     reference = _lines(straight)
     assert [r["step"] for r in reference if r["split"] == "train"] == list(range(1, NUM_STEPS + 1))
@@ -89,3 +101,35 @@ def test_killed_and_restarted_run_matches_uninterrupted_run(setup):
     for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=1e-7)
     assert json.loads((killed / checkpoints.CONFIG_FILE).read_text())["model"]["width"] == a.config.model.width
+
+
+def test_damaged_latest_checkpoint_resumes_from_the_previous_one(setup):
+    """The report of issue 17: one data file of the latest checkpoint cut to 200 bytes, then resume."""
+    root, data, env = setup
+    cache = root / "cache"
+    straight, damaged = _uninterrupted(root, data, env), root / "damaged"
+    shutil.copytree(straight, damaged)  # a finished run, then one file of its latest checkpoint is cut
+    latest = damaged / checkpoints.CHECKPOINT_DIR / str(NUM_STEPS)
+    assert _finished_steps(damaged)[-2:] == [NUM_STEPS - 2, NUM_STEPS]  # the two latest are kept
+    biggest = max((p for p in (latest / "state").rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    biggest.write_bytes(biggest.read_bytes()[:200])
+
+    again = subprocess.run(_command(damaged, data, cache), cwd=REPO, env=env, capture_output=True, text=True)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert f"checkpoint step {NUM_STEPS} ({latest}) cannot be used" in again.stderr
+    assert "200 bytes" in again.stderr
+    assert f"resuming {damaged} from step {NUM_STEPS - 2}" in again.stdout
+    assert (damaged / checkpoints.CORRUPT_DIR / str(NUM_STEPS)).is_dir()
+    # Steps NUM_STEPS-1 and NUM_STEPS were trained again: the log has each step once, as without damage.
+    assert _lines(damaged) == _lines(straight)
+    a = checkpoints.load_trained(straight, "latest")
+    b = checkpoints.load_trained(damaged, "latest")
+    assert b.step == NUM_STEPS
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=1e-7)
+    # The exported extractor next to the checkpoint holds that checkpoint's parameters.
+    with np.load(b.path / "extractor.npz") as artifact:
+        stored = [artifact[k] for k in sorted(artifact.files) if k.startswith("param_")]
+    for x, y in zip(stored, jax.tree.leaves(b.params), strict=True):
+        np.testing.assert_array_equal(x, np.asarray(y))
+    assert checkpoints.verify(b.path) is None
