@@ -1,17 +1,31 @@
-"""The main job end to end on the tiny world (`experiments/configs/run.py:smoke`), then reuse and refusal."""
+"""The main job end to end on the tiny world (`experiments/configs/run.py:smoke`), then reuse and refusal;
+a second job from scratch, killed during training and then during evaluation and started again each
+time, ends with the same report as the first, figure for figure (determinism and interruption).
+"""
 
 import json
+import os
+import subprocess
+import sys
 
+import numpy as np
 import pytest
 
 from experiments.configs import run as run_config
 from selfsup_jax.localization import main_job
+from selfsup_jax.training import checkpoints
 
 
-def test_main_job_smoke(tmp_path, capsys):
-    workdir = tmp_path / "run"
+@pytest.fixture(scope="module")
+def smoke(tmp_path_factory):
+    """The uninterrupted job: (workdir, report)."""
+    workdir = tmp_path_factory.mktemp("smoke") / "run"
+    return workdir, main_job.run_main_job(run_config.get_config("smoke"), workdir)
+
+
+def test_main_job_smoke(smoke, capsys):
+    workdir, report = smoke
     config = run_config.get_config("smoke")
-    report = main_job.run_main_job(config, workdir)
 
     for stage in ("world", "pairs", "train", "eval"):
         marker = json.loads((workdir / stage / main_job.MARKER).read_text())
@@ -59,6 +73,117 @@ def test_stage_with_missing_input_is_a_clear_error(tmp_path):
     main_job.run_stages([stage], log=lambda s: None)
     with pytest.raises(main_job.StageError, match=r"world/dataset.json: missing dataset.*'pairs'"):
         main_job.run_main_job(config, workdir)
+
+
+class _Killed(BaseException):
+    """Stands for kill -9: not an Exception, so no handler of the job catches it."""
+
+
+def _dead_pid() -> int:
+    process = subprocess.Popen([sys.executable, "-c", "pass"])
+    process.wait()
+    return process.pid
+
+
+def _figures(report: dict, workdir) -> dict:
+    """report.json without wall-clock times, with the work directory's path replaced."""
+    text = json.dumps({k: v for k, v in report.items() if k != "timings_s"}, sort_keys=True)
+    return json.loads(text.replace(str(workdir), "WORKDIR"))
+
+
+def _frames(workdir) -> dict:
+    with np.load(workdir / "eval" / "frames.npz") as frames:
+        return {k: frames[k] for k in frames.files}
+
+
+def _stale_lock(path, pid: int) -> None:
+    """The lock file as a killed job leaves it: its holder's record, no process holding the lock."""
+    path.write_text(json.dumps({"pid": pid, "host": os.uname().nodename, "started": "earlier",
+                                "what": "run", "command": "killed"}) + "\n")
+
+
+def test_interrupted_job_from_scratch_ends_with_the_same_report(smoke, tmp_path, monkeypatch, capsys):
+    reference_dir, reference = smoke
+    workdir = tmp_path / "run"
+    config = run_config.get_config("smoke")
+    dead = _dead_pid()
+
+    # 1. Killed during training: Orbax has written the last checkpoint, its extractor and checksums not.
+    def kill(*args, **kwargs):
+        raise _Killed
+
+    monkeypatch.setattr(checkpoints, "finish", kill)
+    with pytest.raises(_Killed):
+        main_job.run_main_job(config, workdir)
+    monkeypatch.undo()
+    train = workdir / "train"
+    assert not (train / main_job.MARKER).exists() and not (workdir / "eval").exists()
+    (last,) = [p for _, p in checkpoints.step_dirs(train)]
+    assert not (last / checkpoints.EXTRACTOR_FILE).exists()
+    # What kill -9 leaves besides: the locks' records, a metrics line cut short, Orbax's temporary folder.
+    _stale_lock(workdir / ".lock", dead)
+    _stale_lock(train / ".lock", dead)
+    with open(train / "metrics.jsonl", "a") as f:
+        f.write('{"step": 3, "split": "tra')
+    (train / "checkpoints" / "3.orbax-checkpoint-tmp-1").mkdir()
+    capsys.readouterr()
+    report = main_job.run_main_job(config, workdir)
+    captured = capsys.readouterr()
+    for stage in ("world", "pairs"):
+        assert f"{stage}] reusing" in captured.out
+    for stage in ("train", "eval"):
+        assert f"{stage}] running" in captured.out
+    assert "taking over the lock" in captured.err
+    assert f"resuming {train} from step {last.name}" in captured.out
+    assert (last / checkpoints.EXTRACTOR_FILE).is_file() and checkpoints.verify(last) is None
+    assert not (train / "checkpoints" / "3.orbax-checkpoint-tmp-1").exists()
+    # Determinism: a job from scratch gives the first job's report and per-frame results exactly.
+    assert _figures(report, workdir) == _figures(reference, reference_dir)
+    for name, values in _frames(reference_dir).items():
+        np.testing.assert_array_equal(_frames(workdir)[name], values, err_msg=name)
+    for name in ("pairs_train.csv", "pairs_val.csv"):
+        assert (workdir / "pairs" / name).read_bytes() == (reference_dir / "pairs" / name).read_bytes()
+
+    # 2. Killed during evaluation, twice: once while staging (a half-written temporary folder), once
+    # after the report was moved into place but before the stage's marker.
+    (workdir / "eval" / main_job.MARKER).unlink()
+    leftover = workdir / f".eval.{dead}.abcd1234"
+    leftover.mkdir()
+    (leftover / "report.json").write_text('{"data": ')
+    _stale_lock(workdir / ".lock", dead)
+    report = main_job.run_main_job(config, workdir)
+    captured = capsys.readouterr()
+    for stage in ("world", "pairs", "train"):
+        assert f"{stage}] reusing" in captured.out
+    assert "eval] removing the unfinished" in captured.out and "eval] running" in captured.out
+    assert not leftover.exists()
+    assert _figures(report, workdir) == _figures(reference, reference_dir)
+    assert json.loads((workdir / "eval" / "report.json").read_text())["results"] == reference["results"]
+
+
+def test_only_the_cut_stage_is_redone(tmp_path):
+    """Stages a, b, c; b was killed mid-way (output folder, no marker): a is reused, b and c run."""
+    runs = []
+
+    def stage(name, inputs=()):
+        def run(folder):
+            runs.append(name)
+            folder.mkdir(parents=True, exist_ok=True)
+            (folder / "out.txt").write_text(name)
+            return {"name": name}
+        return main_job.Stage(name, tmp_path / name, {"name": name}, inputs, run)
+
+    stages = [stage("a"), stage("b", ("a",)), stage("c", ("b",))]
+    main_job.run_stages(stages[:1], log=lambda s: None)
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "partial.txt").write_text("half")
+    runs.clear()
+    main_job.run_stages(stages, log=lambda s: None)
+    assert runs == ["b", "c"]
+    assert sorted(p.name for p in (tmp_path / "b").iterdir()) == [main_job.MARKER, "out.txt"]
+    runs.clear()
+    main_job.run_stages(stages, log=lambda s: None)
+    assert runs == []
 
 
 @pytest.mark.slow
