@@ -363,6 +363,43 @@ def test_full_disk_leaves_the_earlier_outputs_and_no_partial_file(tmp_path, monk
     assert log.read() == [{"step": 0, "split": "val", "median_inliers": 3.0}]
 
 
+def test_full_disk_keeps_the_earlier_extractor_and_dataset(tmp_path):
+    import jax
+
+    from experiments.configs import paper
+    from selfsup_jax.data import DatasetWriter, load_dataset
+    from selfsup_jax.localization import export, inference
+
+    config = paper.get_config().model
+    config.update(width=1 / 16, image_height=32, image_width=64)
+    shapes = jax.eval_shape(inference.build_model(config).init, jax.random.key(0),
+                            jnp.zeros((1, 32, 64, 3)))["params"]
+    path = tmp_path / "extractor.npz"
+    export.export_extractor(jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), shapes), config, path)
+    ones = jax.tree.map(lambda x: np.ones(x.shape, x.dtype), shapes)
+
+    calib = StereoCalibration(fu=30.0, fv=30.0, cu=9.5, cv=5.5, baseline=0.2, width=20, height=12)
+
+    def write_dataset(value: int, overwrite: bool = False):
+        with DatasetWriter(tmp_path / "world", overwrite=overwrite) as writer:
+            with writer.experience("exp", calib) as ew:
+                ew.add_frame(np.full((12, 20, 3), value, np.uint8), np.full((12, 20, 3), value, np.uint8), 0.0)
+
+    write_dataset(1)
+    before = _snapshot(tmp_path)
+    with _DiskFull(tmp_path, 1000):
+        with pytest.raises(atomic.WriteError, match=rf"{path}: could not be written \(No space left"):
+            export.export_extractor(ones, config, path, overwrite=True)
+        # Images go through OpenCV (not this simulation); the disk fills at the text files after them.
+        with pytest.raises(atomic.WriteError, match=rf"{tmp_path / 'world'}: could not be written .*while writing "
+                                                    rf"exp/"):
+            write_dataset(2, overwrite=True)
+    assert _snapshot(tmp_path) == before
+    with np.load(path) as artifact:
+        assert not artifact["param_00000"].any()  # still the earlier (zero) parameters
+    assert load_dataset(tmp_path / "world")[0].left(0)[0, 0, 0] == 1
+
+
 def test_full_disk_while_caching_is_reported_and_the_run_goes_on(tmp_path, capsys):
     left, right = _pair(1)
     params = DisparityParams(num_disparities=16)

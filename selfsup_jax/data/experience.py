@@ -15,6 +15,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from selfsup_jax.atomic import WriteError
 from selfsup_jax.data.calibration import StereoCalibration
 
 
@@ -94,7 +95,8 @@ def write_image(path: str | pathlib.Path, image: np.ndarray) -> None:
     if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
         raise DataError(f"{path}: expected an (H, W, 3) uint8 image, got {image.shape} {image.dtype}")
     if not cv2.imwrite(str(path), np.ascontiguousarray(image[:, :, ::-1])):
-        raise DataError(f"{path}: could not write image")
+        raise WriteError(path, OSError(None, "OpenCV could not write the image (full disk or no such "
+                                             "folder?)"), False)
 
 
 # (left, right) -> (left, right); used by readers that must rectify raw images (EuRoC).

@@ -26,7 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from selfsup_jax.atomic import atomic_write_text, refuse_existing, staged_folder  # noqa: F401 (re-exported)
+from selfsup_jax.atomic import (atomic_write_text, refuse_existing, staged_folder,  # noqa: F401 (re-exported)
+                                 write_text)
 from selfsup_jax.data.calibration import CalibrationError, StereoCalibration
 from selfsup_jax.data.experience import DataError, Dataset, Experience, read_text_file, write_image
 
@@ -208,18 +209,18 @@ class ExperienceWriter:
         n = len(self)
         if n == 0:
             raise DataError(f"experience '{self.name}': no frames were written")
-        (self.folder / "calib.json").write_text(json.dumps(self.calibration.to_dict(), indent=1))
-        (self.folder / "times.txt").write_text("".join(f"{t:.9f}\n" for t in self._times))
+        write_text(self.folder / "calib.json", json.dumps(self.calibration.to_dict(), indent=1))
+        write_text(self.folder / "times.txt", "".join(f"{t:.9f}\n" for t in self._times))
         has_pose = [p is not None for p in self._poses]
         if all(has_pose):
-            (self.folder / "poses_gt.txt").write_text(format_poses_txt(np.stack(self._poses)))
+            write_text(self.folder / "poses_gt.txt", format_poses_txt(np.stack(self._poses)))
         elif any(has_pose):
             raise DataError(f"experience '{self.name}': ground truth given for some frames only")
         if self._vo is not None:
             if self._vo.shape != (n - 1, 4, 4) or not np.all(np.isfinite(self._vo)):
                 raise DataError(f"experience '{self.name}': vo must be finite with shape "
                                 f"({n - 1}, 4, 4), got {self._vo.shape}")
-            (self.folder / "vo.txt").write_text(format_poses_txt(self._vo))
+            write_text(self.folder / "vo.txt", format_poses_txt(self._vo))
 
 
 class DatasetWriter:
