@@ -435,12 +435,15 @@ def test_leftovers_of_a_killed_writer_are_removed_and_a_moved_aside_output_is_pu
     assert (out / "report.json").read_text() == "new"
 
 
-def test_metrics_log_survives_a_damaged_line(tmp_path):
+def test_metrics_log_survives_damaged_lines(tmp_path, capsys):
     log = MetricsLog(tmp_path / "metrics.jsonl")
-    for step in range(3):
+    for step in range(4):
         log.write({"step": step, "split": "train"})
-    with open(log.path, "ab") as f:
-        f.write(b'{"step": 3, "spl\xff')  # a kill mid-line, garbage included
-    assert [r["step"] for r in log.read()] == [0, 1, 2]
-    log.truncate(1)
-    assert log.path.read_text() == '{"step": 0, "split": "train"}\n{"step": 1, "split": "train"}\n'
+    text = log.path.read_bytes()
+    second = text.index(b'{"step": 1')
+    damaged = text[:second + 3] + b"\xff" + text[second + 4:]  # a changed byte in the second line
+    log.path.write_bytes(damaged + b'{"step": 4, "spl')  # and a last line cut short by a kill
+    assert [r["step"] for r in log.read()] == [0, 2, 3]
+    log.truncate(2)
+    assert log.path.read_text() == '{"step": 0, "split": "train"}\n{"step": 2, "split": "train"}\n'
+    assert f"{log.path}: 2 damaged line(s) dropped" in capsys.readouterr().err

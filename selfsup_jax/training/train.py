@@ -26,6 +26,7 @@ import contextlib
 import json
 import os
 import pathlib
+import sys
 import time
 from typing import Any
 
@@ -63,25 +64,35 @@ class MetricsLog:
         self.path = path
 
     def read(self) -> list[dict]:
-        """Every complete line up to the first damaged one (a line cut short by a kill is dropped)."""
+        """Every intact line (a line cut short by a kill, or otherwise damaged, is left out)."""
+        return self._read()[0]
+
+    def _read(self) -> tuple[list[dict], int]:
         if not self.path.is_file():
-            return []
-        records = []
+            return [], 0
+        records, damaged = [], 0
         for line in self.path.read_bytes().split(b"\n"):
-            if not line:
+            if not line.strip():
                 continue
             try:
                 record = json.loads(line.decode("utf-8"))
             except (UnicodeDecodeError, json.JSONDecodeError):
-                break
-            if not isinstance(record, dict):
-                break
-            records.append(record)
-        return records
+                record = None
+            if isinstance(record, dict) and isinstance(record.get("step"), int):
+                records.append(record)
+            else:
+                damaged += 1
+        return records, damaged
 
     def truncate(self, last_step: int | None) -> None:
-        """Keeps the lines with step <= last_step (none for None), rewriting the file atomically."""
-        kept = [] if last_step is None else [r for r in self.read() if r.get("step", -1) <= last_step]
+        """Keeps the lines with step <= last_step (none for None), rewriting the file atomically.
+
+        Damaged lines are dropped and counted on stderr (a kill mid-write cuts the last one short).
+        """
+        records, damaged = self._read()
+        kept = [] if last_step is None else [r for r in records if r["step"] <= last_step]
+        if damaged:
+            print(f"{self.path}: {damaged} damaged line(s) dropped", file=sys.stderr, flush=True)
         atomic.atomic_write_text(self.path, "".join(json.dumps(r) + "\n" for r in kept))
 
     def write(self, record: dict) -> None:
