@@ -62,6 +62,8 @@ def test_second_run_is_refused_and_a_killed_runs_lock_blocks_nothing(tmp_path):
     finally:
         if holder.poll() is None:
             holder.kill()
+            holder.wait()
+        holder.stdout.close()
     assert json.loads((workdir / locking.LOCK_FILE).read_text())["pid"] == holder.pid  # the stale file
     with locking.WorkdirLock(workdir, "train") as lock:
         assert lock.previous_holder["pid"] == holder.pid
@@ -182,6 +184,48 @@ def test_failed_checkpoint_save_leaves_no_partial_folder(tmp_path):
     assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == before
     assert checkpoints.verify(tmp_path / "checkpoints" / "1") is None
     manager.close()
+
+
+def _tiny_extractor_inputs():
+    import jax
+
+    from experiments.configs import paper
+    from selfsup_jax.localization import inference
+
+    config = paper.get_config().model
+    config.update(width=1 / 16, image_height=32, image_width=64)
+    shapes = jax.eval_shape(inference.build_model(config).init, jax.random.key(0),
+                            jnp.zeros((1, 32, 64, 3)))["params"]
+    return config, shapes
+
+
+def test_missing_or_damaged_extractor_is_written_again_from_the_checkpoint(tmp_path):
+    import jax
+
+    config, shapes = _tiny_extractor_inputs()
+    params = jax.tree.map(lambda x: np.full(x.shape, 0.5, x.dtype), shapes)
+    manager = checkpoints.checkpoint_manager(tmp_path)
+    checkpoints.save(manager, 1, _state(1))
+    manager.close()
+    step_dir = tmp_path / "checkpoints" / "1"
+    extractor = step_dir / checkpoints.EXTRACTOR_FILE
+    checkpoints.finish(step_dir, params, config)  # as after a save
+    assert (step_dir / checkpoints.CHECKSUM_FILE).is_file() and checkpoints.extractor_intact(step_dir)
+
+    def contents():
+        with np.load(extractor) as artifact:
+            return {k: artifact[k] for k in artifact.files}
+
+    written = contents()
+    assert all(np.all(written[k] == 0.5) for k in written if k.startswith("param_"))
+    for damage in (lambda: extractor.write_bytes(extractor.read_bytes()[:1000]), extractor.unlink):
+        damage()
+        assert not checkpoints.extractor_intact(step_dir)
+        checkpoints.finish(step_dir, params, config)
+        assert checkpoints.extractor_intact(step_dir) and checkpoints.verify(step_dir) is None
+        again = contents()  # the same parameters and metadata (the module's bytes carry source locations)
+        assert again.keys() == written.keys()
+        assert [k for k in written if k != "module" and not np.array_equal(again[k], written[k])] == []
 
 
 # --------------------------------------------------------------------------------------------------
@@ -366,14 +410,10 @@ def test_full_disk_leaves_the_earlier_outputs_and_no_partial_file(tmp_path, monk
 def test_full_disk_keeps_the_earlier_extractor_and_dataset(tmp_path):
     import jax
 
-    from experiments.configs import paper
     from selfsup_jax.data import DatasetWriter, load_dataset
-    from selfsup_jax.localization import export, inference
+    from selfsup_jax.localization import export
 
-    config = paper.get_config().model
-    config.update(width=1 / 16, image_height=32, image_width=64)
-    shapes = jax.eval_shape(inference.build_model(config).init, jax.random.key(0),
-                            jnp.zeros((1, 32, 64, 3)))["params"]
+    config, shapes = _tiny_extractor_inputs()
     path = tmp_path / "extractor.npz"
     export.export_extractor(jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), shapes), config, path)
     ones = jax.tree.map(lambda x: np.ones(x.shape, x.dtype), shapes)

@@ -589,10 +589,12 @@ def load_learned(workdir: str | pathlib.Path, which: str = "best", requested_mod
 
 
 def export_next_to(trained) -> pathlib.Path:
-    """The jax.export extractor in the folder of a loaded checkpoint (written if missing)."""
+    """The jax.export extractor in the folder of a loaded checkpoint (written if missing or damaged)."""
     from selfsup_jax.localization import export
+    from selfsup_jax.training import checkpoints
 
-    return export.export_next_to_checkpoint(trained.params, trained.config.model, trained.path)
+    checkpoints.finish(trained.path, trained.params, trained.config.model)
+    return pathlib.Path(trained.path) / export.FILENAME
 
 
 # --------------------------------------------------------------------------------------------------
