@@ -6,7 +6,8 @@
 The lock is `flock` on WORKDIR/.lock (or, for an output folder that is created only at the end,
 `.NAME.lock` beside it). The kernel releases it when the process ends, however it ends, so the file
 a killed run leaves behind blocks nothing: the next run takes the lock and says so. The file holds
-the holder's pid, host, start time and command, which a refused run reports.
+the holder's pid, host, start time and command, which a refused run reports; a run that ends
+normally removes it (a taker checks that the file it locked is still the one at the path).
 """
 
 from __future__ import annotations
@@ -77,20 +78,28 @@ class WorkdirLock:
         if self._fd is not None:
             raise RuntimeError(f"{self.path}: already held by this lock object")
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError as e:
-            holder = _read_holder(fd)
-            os.close(fd)
-            if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
-                raise WorkdirInUse(
-                    f"{self.folder}: in use by another run ({_describe(holder)}); wait for it to finish "
-                    f"or use another work directory (lock file {self.path})") from None
-            raise
+        while True:
+            fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError as e:
+                holder = _read_holder(fd)
+                os.close(fd)
+                if e.errno in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                    raise WorkdirInUse(
+                        f"{self.folder}: in use by another run ({_describe(holder)}); wait for it to finish "
+                        f"or use another work directory (lock file {self.path})") from None
+                raise
+            try:
+                same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)  # the holder removed the file between our open and flock: take the new one
         self.previous_holder = _read_holder(fd)
         if self.previous_holder:
-            # A run that ended normally empties the file; content means it was killed (or crashed hard).
+            # A run that ended normally removes the file; content means it was killed (or crashed hard).
             print(f"{self.folder}: taking over the lock left by an earlier run that is no longer running "
                   f"({_describe(self.previous_holder)})", file=sys.stderr, flush=True)
         record = {"pid": os.getpid(), "host": socket.gethostname(),
@@ -109,9 +118,12 @@ class WorkdirLock:
             return
         fd, self._fd = self._fd, None
         try:
-            os.ftruncate(fd, 0)
+            os.unlink(self.path)  # while still holding the lock (see acquire)
         except OSError:
-            pass
+            try:
+                os.ftruncate(fd, 0)  # at least no stale description
+            except OSError:
+                pass
         finally:
             fcntl.flock(fd, fcntl.LOCK_UN)
             os.close(fd)

@@ -48,6 +48,7 @@ def test_second_run_is_refused_and_a_killed_runs_lock_blocks_nothing(tmp_path):
     with locking.WorkdirLock(workdir, "train"):
         with pytest.raises(locking.WorkdirInUse, match=rf"{workdir}: in use .*pid {os.getpid()}.*train"):
             locking.WorkdirLock(workdir, "train").acquire()
+    assert not (workdir / locking.LOCK_FILE).exists()  # a run that ends normally leaves no lock file
     # A real process holds the lock and is killed with SIGKILL: no clean-up runs, the file stays.
     holder = subprocess.Popen(
         [sys.executable, "-c", "import sys, time; from selfsup_jax.locking import WorkdirLock; "
