@@ -84,7 +84,7 @@ def remove_stale_temporaries(path: str | pathlib.Path) -> list[pathlib.Path]:
     parent = path.parent
     if not parent.is_dir():
         return []
-    pattern = re.compile(rf"^\.{re.escape(path.name)}\.(\d+)\.")
+    pattern = re.compile(rf"^\.{re.escape(path.name)}\.(\d+)\.[a-z0-9_]{{8}}(\.tmp.*)?$")  # tempfile's names
     removed = []
     for candidate in parent.iterdir():
         match = pattern.match(candidate.name)
@@ -99,7 +99,7 @@ def remove_stale_temporaries_in(folder: str | pathlib.Path) -> list[pathlib.Path
     folder = pathlib.Path(folder)
     if not folder.is_dir():
         return []
-    pattern = re.compile(r"^\..+\.(\d+)\.[^.]+\.tmp")
+    pattern = re.compile(r"^\..+\.(\d+)\.[a-z0-9_]{8}\.tmp")
     removed = []
     for candidate in folder.iterdir():
         match = pattern.match(candidate.name)

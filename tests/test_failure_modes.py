@@ -458,10 +458,10 @@ def test_leftovers_of_a_killed_writer_are_removed_and_a_moved_aside_output_is_pu
     out.mkdir()
     (out / "report.json").write_text("complete")
     # A writer killed while staging: its temporary folder and file stay behind.
-    (tmp_path / f".eval.{dead}.abcd").mkdir()
-    (tmp_path / f".eval.{dead}.abcd" / "report.json").write_text("half")
-    (tmp_path / f".report.md.{dead}.wxyz.tmp").write_text("half")
-    live = tmp_path / f".eval.{os.getpid()}.live"  # this process's own: never touched
+    (tmp_path / f".eval.{dead}.abcd1234").mkdir()
+    (tmp_path / f".eval.{dead}.abcd1234" / "report.json").write_text("half")
+    (tmp_path / f".report.md.{dead}.wxyz5678.tmp").write_text("half")
+    live = tmp_path / f".eval.{os.getpid()}.live0000"  # this process's own: never touched
     live.mkdir()
     with atomic.staged_folder(out, overwrite=True) as tmp:
         (tmp / "report.json").write_text("new")
