@@ -141,8 +141,8 @@ def atomic_path(path: str | pathlib.Path, suffix: str = "", clean: bool = True) 
     try:
         try:
             yield tmp
-        except WriteError:
-            raise
+        except WriteError as e:  # the writer named the temporary file; the error names the output
+            raise WriteError(path, e, existed, e.detail) from e
         except OSError as e:
             if not is_write_failure(e):
                 raise
