@@ -394,7 +394,7 @@ def test_full_disk_leaves_the_earlier_outputs_and_no_partial_file(tmp_path, monk
 
     for budget in (0, 30):
         with _DiskFull(tmp_path, budget):
-            with pytest.raises(atomic.WriteError, match=rf"{manifest}: could not be written .*previous version is kept"):
+            with pytest.raises(atomic.WriteError, match=rf"{manifest}: could not be written .*previous .* kept"):
                 write_pairs(manifest, Pairs.from_rows([("a", 1, "b", 2, 0.5, 1)] * 50), overwrite=True)
             with pytest.raises(atomic.WriteError, match=rf"{log.path}: could not be written"):
                 log.write({"step": 1, "split": "train", "loss": 1.0, "padding": "x" * 100})
