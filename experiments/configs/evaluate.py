@@ -50,6 +50,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.localization.dense_radius = 2       # full-resolution soft-argmax window half-width (pixels)
     c.localization.cycle_check_px = 0.0   # dense: keep a match only if searching back lands within this (0 = off)
     c.localization.search_radius_px = 0.0  # dense: search each live keypoint only this near its own position (0 = whole image)
+    c.localization.dense_temperature = 0.0  # dense: tau of the sub-pixel window (0 = the model's matching temperature)
 
     c.classical = ml_collections.ConfigDict()
     c.classical.max_keypoints = 500       # per frame, strongest first (OpenCV's ORB default)

@@ -235,7 +235,7 @@ class LearnedMethod:
         self.dense = settings.matcher == "dense"
         self.extractor = make_extractor(params, model_config)
         self.dense_extractor = make_extractor(params, model_config, dense=True) if self.dense else None
-        self.temperature = float(model_config.get("matching_temperature", 0.01))
+        self.temperature = float(settings.dense_temperature or model_config.get("matching_temperature", 0.01))
         self.eps = float(model_config.get("descriptor_eps", 1e-6))
         self.settings, self.batch_size = settings, batch_size
 

@@ -61,6 +61,9 @@ class LocalizationSettings:
       pixels (max norm) of its own position in the map frame, the window of a prior that puts the
       live camera near the map keyframe (teach & repeat follows the taught path, and the keyframe is
       the nearest one). It bounds how far a wrong match can land; it gives no pose (0 = whole image).
+    dense_temperature: tau of the full-resolution soft-argmax window of dense matching (0 = the
+      model's matching temperature). A tau much smaller than the ZNCC steps between neighbouring
+      pixels makes the window an argmax, whose matches sit on whole pixels.
     """
 
     match_threshold: float = 0.0
@@ -79,6 +82,7 @@ class LocalizationSettings:
     dense_radius: int = 2
     cycle_check_px: float = 0.0
     search_radius_px: float = 0.0
+    dense_temperature: float = 0.0
 
     def __post_init__(self):
         if self.matcher not in MATCHERS:
