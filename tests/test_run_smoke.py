@@ -1,6 +1,10 @@
 """The main job end to end on the tiny world (`experiments/configs/run.py:smoke`), then reuse and refusal;
 a second job from scratch, killed during training and then during evaluation and started again each
 time, ends with the same report as the first, figure for figure (determinism and interruption).
+
+The kills are simulated in-process (an exception no handler catches, raised where kill -9 would
+strike), with the files a killed process leaves behind added by hand: stale lock records, a cut
+metrics line, Orbax's temporary folder, a half-written staging folder, an output without its marker.
 """
 
 import json
@@ -103,15 +107,17 @@ def _stale_lock(path, pid: int) -> None:
 
 
 def test_interrupted_job_from_scratch_ends_with_the_same_report(smoke, tmp_path, monkeypatch, capsys):
+    from selfsup_jax.localization import evaluate as evaluate_lib
+
     reference_dir, reference = smoke
     workdir = tmp_path / "run"
     config = run_config.get_config("smoke")
     dead = _dead_pid()
 
-    # 1. Killed during training: Orbax has written the last checkpoint, its extractor and checksums not.
     def kill(*args, **kwargs):
         raise _Killed
 
+    # 1. Killed during training: Orbax has written the last checkpoint, its extractor and checksums not.
     monkeypatch.setattr(checkpoints, "finish", kill)
     with pytest.raises(_Killed):
         main_job.run_main_job(config, workdir)
@@ -126,39 +132,45 @@ def test_interrupted_job_from_scratch_ends_with_the_same_report(smoke, tmp_path,
     with open(train / "metrics.jsonl", "a") as f:
         f.write('{"step": 3, "split": "tra')
     (train / "checkpoints" / "3.orbax-checkpoint-tmp-1").mkdir()
+
+    # 2. Started again: training resumes and finishes; killed as the evaluation starts.
     capsys.readouterr()
-    report = main_job.run_main_job(config, workdir)
+    monkeypatch.setattr(evaluate_lib, "run_evaluation", kill)
+    with pytest.raises(_Killed):
+        main_job.run_main_job(config, workdir)
+    monkeypatch.undo()
     captured = capsys.readouterr()
     for stage in ("world", "pairs"):
         assert f"{stage}] reusing" in captured.out
-    for stage in ("train", "eval"):
-        assert f"{stage}] running" in captured.out
+    assert "train] running" in captured.out and "eval] running" in captured.out
     assert "taking over the lock" in captured.err
     assert f"resuming {train} from step {last.name}" in captured.out
+    assert (train / main_job.MARKER).is_file()
     assert (last / checkpoints.EXTRACTOR_FILE).is_file() and checkpoints.verify(last) is None
     assert not (train / "checkpoints" / "3.orbax-checkpoint-tmp-1").exists()
-    # Determinism: a job from scratch gives the first job's report and per-frame results exactly.
-    assert _figures(report, workdir) == _figures(reference, reference_dir)
-    for name, values in _frames(reference_dir).items():
-        np.testing.assert_array_equal(_frames(workdir)[name], values, err_msg=name)
-    for name in ("pairs_train.csv", "pairs_val.csv"):
-        assert (workdir / "pairs" / name).read_bytes() == (reference_dir / "pairs" / name).read_bytes()
-
-    # 2. Killed during evaluation, twice: once while staging (a half-written temporary folder), once
-    # after the report was moved into place but before the stage's marker.
-    (workdir / "eval" / main_job.MARKER).unlink()
+    # What a kill later in the evaluation leaves: a report moved into place but no marker (here a stale
+    # one that must not be trusted), a half-written staging folder of another attempt, the lock's record.
+    (workdir / "eval").mkdir()
+    (workdir / "eval" / "report.json").write_text('{"results": "stale"}')
     leftover = workdir / f".eval.{dead}.abcd1234"
     leftover.mkdir()
     (leftover / "report.json").write_text('{"data": ')
     _stale_lock(workdir / ".lock", dead)
+
+    # 3. Started again: only the evaluation runs.
     report = main_job.run_main_job(config, workdir)
     captured = capsys.readouterr()
     for stage in ("world", "pairs", "train"):
         assert f"{stage}] reusing" in captured.out
     assert "eval] removing the unfinished" in captured.out and "eval] running" in captured.out
     assert not leftover.exists()
+    # Determinism: a job from scratch gives the first job's report and per-frame results exactly.
     assert _figures(report, workdir) == _figures(reference, reference_dir)
     assert json.loads((workdir / "eval" / "report.json").read_text())["results"] == reference["results"]
+    for name, values in _frames(reference_dir).items():
+        np.testing.assert_array_equal(_frames(workdir)[name], values, err_msg=name)
+    for name in ("pairs_train.csv", "pairs_val.csv"):
+        assert (workdir / "pairs" / name).read_bytes() == (reference_dir / "pairs" / name).read_bytes()
 
 
 def test_only_the_cut_stage_is_redone(tmp_path):
