@@ -213,7 +213,8 @@ class PairLoader:
     def __len__(self) -> int:
         return len(self.pairs)
 
-    def _frame(self, name: str, k: int):
+    def frame(self, name: str, k: int):
+        """(left image, NaN-marked disparity, calibration) of one frame."""
         experience = self.dataset[name]
         left, right = experience.stereo(k)
         disparity = self.cache.get(left, right, calibration=experience.calibration)
@@ -228,8 +229,8 @@ class PairLoader:
         fields = {k: [] for k in ("source_image", "target_image", "source_disparity", "target_disparity")}
         cameras, frames = [], []
         for src_name, src_frame, trg_name, trg_frame in rows:
-            src = self._frame(src_name, src_frame)
-            trg = self._frame(trg_name, trg_frame)
+            src = self.frame(src_name, src_frame)
+            trg = self.frame(trg_name, trg_frame)
             a, b = intrinsics_of(src[2]), intrinsics_of(trg[2])
             if not np.allclose(a, b, rtol=1e-6):
                 raise DataError(f"{self.source}: pair ({src_name} {src_frame}, {trg_name} {trg_frame}) joins "

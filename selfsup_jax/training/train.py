@@ -35,7 +35,7 @@ import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
-from selfsup_jax import atomic, locking, plotting
+from selfsup_jax import atomic, geometry, locking, plotting
 from selfsup_jax.data import load_dataset
 from selfsup_jax.data.disparity import DisparityCache
 from selfsup_jax.data.pairs import TRAIN_FILE, VAL_FILE, read_pairs
@@ -190,9 +190,16 @@ def teacher_report(teacher, loader: data_lib.PairLoader, rows: np.ndarray, T_gt:
                    day: np.ndarray) -> dict:
     """Share of pairs where the classical teacher gives a pose, and how far it is from the truth
     (monitoring only: reads ground truth), over all and over day validation pairs."""
-    batch = loader.load(rows)  # the loader's teacher fills T_ts_prior / prior_valid
-    answers = np.asarray(batch.prior_valid, bool)
-    translation, rotation = metrics.pose_errors(np.asarray(batch.T_ts_prior, np.float64), T_gt)
+    poses, answers = [], []
+    for row in data_lib.manifest_rows(loader.pairs, rows):
+        (src_image, src_disparity, calibration), (trg_image, trg_disparity, _) = (
+            loader.frame(row[0], row[1]), loader.frame(row[2], row[3]))
+        camera = geometry.StereoCamera(*np.asarray(data_lib.intrinsics_of(calibration), np.float32))
+        answer = teacher.pose(tuple(row), src_image, trg_image, src_disparity, trg_disparity, camera)
+        poses.append(answer.T_ts)
+        answers.append(answer.accepted)
+    answers = np.asarray(answers, bool)
+    translation, rotation = metrics.pose_errors(np.stack(poses), T_gt)
     out = {}
     for name, sel in (("", np.ones(len(rows), bool)), ("day_", np.asarray(day, bool))):
         ok = answers & sel
