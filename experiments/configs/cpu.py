@@ -62,4 +62,12 @@ def get_config(arg=None):
     config.train.spread_cap = 10.0
     config.train.score_weight = 1.0
     config.model.match_valid_only = True
+    # Descriptors that tell places apart across lighting: every block-map channel standardised over the
+    # image removes the per-channel offset that ReLU features share at every pixel and that moves with
+    # the light (ZNCC 0.8-1.0 everywhere without it; -0.2-0.3 between unrelated keypoints with it).
+    config.model.descriptor_instance_norm = True
+    # Cross-drive pairs train against their SIFT stereo pose where it has >= 30 inliers making up >= 30 %
+    # of the matches (54 % of the day validation pairs, median error 2.5 cm, all within 0.1 m; BUILD_NOTES),
+    # else against the E-step: the network learns from real geometry from the first step.
+    config.train.classical_teacher = "sift"
     return config

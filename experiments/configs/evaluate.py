@@ -33,7 +33,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # The stereo + RANSAC pipeline, identical for every method.
     c.localization = ml_collections.ConfigDict()
     c.localization.match_threshold = 0.0  # minimum ZNCC of a learned mutual-nearest-neighbour match
-    c.localization.num_hypotheses = 512
+    # 512 minimal sets left a third of the best consensus unfound on learned day matches (median
+    # inliers 117 -> 138 with 2048, and Δy RMSE 0.15 -> 0.08 m on 10:00 -> 07:00; BUILD_NOTES).
+    c.localization.num_hypotheses = 2048
     c.localization.chunk_size = 64
     c.localization.threshold = 2.0        # pixels in (u, v, d)
     c.localization.threshold_space = "stereo"
@@ -49,7 +51,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.localization.dense_stride = 2       # coarse search grid (pixels)
     c.localization.dense_radius = 2       # full-resolution soft-argmax window half-width (pixels)
     c.localization.cycle_check_px = 0.0   # dense: keep a match only if searching back lands within this (0 = off)
-    c.localization.search_radius_px = 0.0  # dense: search each live keypoint only this near its own position (0 = whole image)
+    # dense: search each live keypoint only within this many pixels of its own position in the map
+    # keyframe (the window of the teach & repeat prior that the repeat is near its nearest keyframe;
+    # 0 = whole image). On the default world (relative offsets up to 1 m and a few degrees) 16 / 24 / 32 /
+    # 48 px gave Δy RMSE 0.23 / 0.17 / 0.15 / 0.15 m on 10:00 -> 07:00 (whole image: 0.68 m).
+    c.localization.search_radius_px = 32.0
     c.localization.dense_temperature = 0.0  # dense: tau of the sub-pixel window (0 = the model's matching temperature)
 
     c.classical = ml_collections.ConfigDict()

@@ -41,9 +41,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.ablation_gt_pairs.max_distance = 3.0   # metres between paired camera centres
     c.ablation_gt_pairs.seed = 0
     if not smoke:
-        # Every second repeat frame keeps the whole job within about 45 minutes on 2 cores
-        # (--config.evaluate.frame_stride=1 evaluates all of them).
-        c.evaluate.frame_stride = 2
+        # Every third repeat frame (100 per pair) keeps the whole job within about 45 minutes on 2 cores
+        # with 2048 RANSAC hypotheses (--config.evaluate.frame_stride=1 evaluates all of them).
+        c.evaluate.frame_stride = 3
         # The classical methods at the learned keypoint budget too, when that budget is the smaller one
         # (one keypoint per cell: 512 at 128x256 with 8x8 cells, above the classical 500, so not by default).
         cell = c.train.model.cell_size
