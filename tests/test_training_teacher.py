@@ -13,6 +13,7 @@ from selfsup_jax.geometry import se3
 from selfsup_jax.odometry import chain_odometry
 from selfsup_jax.training import data as data_lib
 from selfsup_jax.training import losses, parallel, step
+from selfsup_jax.training.classical_teacher import ClassicalPose
 from selfsup_jax.training.relight import NightRelight
 from selfsup_jax.training.train import create_state
 from training_data import tiny_config, write_plane_dataset
@@ -66,6 +67,27 @@ def test_loader_attaches_the_vo_prior_to_temporal_pairs_only(tmp_path):
                for j in range(3)]
     assert [sum(c) for c in changed] == [1, 0, 1], changed
     np.testing.assert_array_equal(a.source_disparity, batch.source_disparity)
+
+    # A classical teacher answers for the cross-drive pair only; a refused answer leaves no prior.
+    class Teacher:
+        def __init__(self, accept):
+            self.accept, self.rows = accept, []
+
+        def pose(self, row, src_image, trg_image, src_disparity, trg_disparity, camera):
+            self.rows.append(row)
+            assert src_image.shape == trg_image.shape and src_disparity.shape == src_image.shape[:2]
+            return ClassicalPose(_pose(np.random.default_rng(9)), self.accept, 50, 60)
+
+    for accept in (True, False):
+        teacher = Teacher(accept)
+        taught = data_lib.PairLoader(dataset, read_pairs(tmp_path / "world" / "pairs_train.csv"),
+                                     DisparityCache(tmp_path / "cache"), odometry=read, teacher=teacher)
+        t = taught.load_rows(rows)
+        assert teacher.rows == [rows[1]]
+        assert t.prior_valid.tolist() == [True, accept, True]
+        np.testing.assert_allclose(t.T_ts_prior[1], _pose(np.random.default_rng(9)) if accept else np.eye(4),
+                                   atol=1e-6)
+        np.testing.assert_allclose(t.T_ts_prior[0], batch.T_ts_prior[0], atol=1e-6)
 
 
 def _camera():

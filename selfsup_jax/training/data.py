@@ -259,7 +259,8 @@ class PairLoader:
                 if row[0] != row[2]:
                     answer = self.teacher.pose(tuple(row), src[0], trg[0], src[1], trg[1],
                                                geometry.StereoCamera(*np.asarray(camera, np.float32)))
-                    prior[j], valid[j] = answer.T_ts, answer.accepted
+                    if answer.accepted:
+                        prior[j], valid[j] = answer.T_ts, True
         return make_batch(
             **{k: np.stack(v) for k, v in fields.items()}, intrinsics=np.asarray(cameras),
             T_ts_gt=relative_ground_truth(self.dataset, rows) if self.with_ground_truth else None,
