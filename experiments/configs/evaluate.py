@@ -41,6 +41,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.localization.threshold_space = "stereo"
     c.localization.min_inliers = 10       # success = at least this many RANSAC inliers
     c.localization.refit = True
+    c.localization.rescore = False        # refit again on the refit pose's inliers
     c.localization.min_depth = 0.1
     c.localization.max_depth = 400.0
     c.localization.depth_weighting = True  # weights ÷ (z_live z_map): far points no longer dominate the refit

@@ -61,6 +61,8 @@ class LocalizationSettings:
       pixels (max norm) of its own position in the map frame, the window of a prior that puts the
       live camera near the map keyframe (teach & repeat follows the taught path, and the keyframe is
       the nearest one). It bounds how far a wrong match can land; it gives no pose (0 = whole image).
+    rescore: after the refit, take the inliers of the refit pose and refit once more (`ransac_pose`),
+      as the training E-step does with `train.rescore`.
     dense_temperature: tau of the full-resolution soft-argmax window of dense matching (0 = the
       model's matching temperature). A tau much smaller than the ZNCC steps between neighbouring
       pixels makes the window an argmax, whose matches sit on whole pixels.
@@ -83,6 +85,7 @@ class LocalizationSettings:
     cycle_check_px: float = 0.0
     search_radius_px: float = 0.0
     dense_temperature: float = 0.0
+    rescore: bool = False
 
     def __post_init__(self):
         if self.matcher not in MATCHERS:
@@ -177,6 +180,7 @@ def pose_from_matches(
         calib=_camera(calibration),
         min_inliers=settings.min_inliers,
         refit=settings.refit,
+        rescore=settings.rescore,
     )
 
 
