@@ -70,4 +70,7 @@ def get_config(arg=None):
     # of the matches (54 % of the day validation pairs, median error 2.5 cm, all within 0.1 m; BUILD_NOTES),
     # else against the E-step: the network learns from real geometry from the first step.
     config.train.classical_teacher = "sift"
+    # Half of the neighbouring-frame pairs (VO pose) get one image re-lit towards night from its own
+    # disparity: cross-lighting pairs with a known pose, the night bootstrap that needs no E-step.
+    config.train.relight_fraction = 0.5
     return config
