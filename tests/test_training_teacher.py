@@ -4,6 +4,7 @@ spread and score terms, and a training step with every lever on."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from selfsup_jax import geometry
 from selfsup_jax.data.disparity import DisparityCache
@@ -240,3 +241,27 @@ def test_train_step_with_every_lever_learns_without_nan(tmp_path):
     assert np.all(np.isfinite(losses_seen))
     assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(jax.device_get(state.params)))
     assert losses_seen[-1] < losses_seen[0]
+
+
+def test_teacher_report_counts_acceptances_and_errors(tmp_path):
+    from selfsup_jax.training.train import teacher_report
+
+    write_plane_dataset(tmp_path / "world", num_frames=5)
+    dataset = load_dataset(tmp_path / "world")
+    pairs = read_pairs(tmp_path / "world" / "pairs_train.csv")
+    loader = data_lib.PairLoader(dataset, pairs, DisparityCache(tmp_path / "cache"))
+    rows = np.arange(3)
+    shift = np.eye(4)
+    shift[0, 3] = 0.05  # every accepted answer is 5 cm off along x
+
+    class Teacher:
+        def pose(self, row, *args):
+            accepted = row != data_lib.manifest_rows(pairs, [1])[0]
+            return ClassicalPose(shift if accepted else np.eye(4), accepted, 40, 50)
+
+    T_gt = np.tile(np.eye(4), (3, 1, 1))
+    report = teacher_report(Teacher(), loader, rows, T_gt, np.array([True, True, False]))
+    assert report["accepted_share"] == pytest.approx(2 / 3)
+    assert report["accepted_median_translation_error_m"] == pytest.approx(0.05)
+    assert report["accepted_share_within_0.1m"] == 1.0
+    assert report["day_accepted_share"] == pytest.approx(1 / 2)
