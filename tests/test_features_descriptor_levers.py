@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from selfsup_jax.features import descriptors, matching
-from selfsup_jax.features.unet import FeatureNet
+from selfsup_jax.features.unet import FeatureNet, descriptor_dim
 
 
 def test_instance_norm_standardises_every_channel_over_the_image():
@@ -50,6 +50,7 @@ def test_descriptor_head_is_a_full_resolution_map_that_the_soft_assignment_train
     params = net.init(jax.random.key(4), images)
     out = net.apply(params, images)
     assert [m.shape for m in out.descriptor_maps][-1] == (2, 32, 64, 8)
+    assert sum(m.shape[-1] for m in out.descriptor_maps) == descriptor_dim(1 / 16, head=8) == 4 + 8 + 16 + 32 + 8
     assert descriptors.descriptor_scales(tuple(m[0] for m in out.descriptor_maps)) == [1, 2, 4, 8, 1]
 
     def loss(p):

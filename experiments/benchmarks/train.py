@@ -93,7 +93,7 @@ def soft_assign_forward_flops(config) -> float:
     m = config.model
     n = (m.image_height // m.cell_size) * (m.image_width // m.cell_size)
     targets = (m.image_height // m.match_stride) * (m.image_width // m.match_stride)
-    channels = unet.descriptor_dim(m.width)
+    channels = unet.descriptor_dim(m.width, m.get("descriptor_head", 0))
     return float(n * targets * (2 * channels + 4) + targets * channels * 8)
 
 

@@ -44,9 +44,10 @@ def block_channels(width: float = 1.0) -> tuple[int, ...]:
     return tuple(scaled_channels(layers[-1], width) for layers in VGG16_BLOCKS)
 
 
-def descriptor_dim(width: float = 1.0) -> int:
-    """Descriptor length C: sum of the channels of encoder blocks 1-4 (960 at width 1)."""
-    return sum(block_channels(width)[:NUM_DESCRIPTOR_BLOCKS])
+def descriptor_dim(width: float = 1.0, head: int = 0) -> int:
+    """Descriptor length C: sum of the channels of encoder blocks 1-4 (960 at width 1), plus the
+    channels of the learned descriptor head (`FeatureNet.descriptor_head`, 0 = none)."""
+    return sum(block_channels(width)[:NUM_DESCRIPTOR_BLOCKS]) + int(head)
 
 
 def _conv(features: int, kernel: int, dtype: Any, name: str) -> nn.Conv:
