@@ -149,3 +149,9 @@ def test_dense_match_prior_window_bounds_where_a_match_can_land():
     assert np.all(np.abs(np.asarray(windowed.uv) - np.asarray(centres)).max(-1) <= 4.0 + 0.5 + 2.0 + 1e-4)
     with pytest.raises(ValueError, match="src_uv"):
         matching.dense_match(many, maps, 1e-4, 2, 2, search_radius=4.0)
+
+
+def test_localization_settings_refuse_negative_windows():
+    for name in ("search_radius_px", "dense_temperature", "cycle_check_px"):
+        with pytest.raises(ValueError, match=name):
+            LocalizationSettings(**{name: -1.0})

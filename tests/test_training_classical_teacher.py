@@ -55,7 +55,7 @@ def scene():
 
 
 def test_the_teacher_recovers_the_pose_of_a_rendered_pair(scene):
-    teacher = ClassicalTeacher("sift", min_inliers=20, min_inlier_ratio=0.3)
+    teacher = ClassicalTeacher("sift")  # the shipped gate: 30 inliers, 30 % of the matches
     (live, d_live), (key, d_key) = scene["live"], scene["map"]
     answer = teacher.pose(("live", 0, "map", 0), live, key, d_live, d_key, scene["camera"])
     assert answer.accepted, answer
@@ -73,7 +73,7 @@ def test_the_teacher_recovers_the_pose_of_a_rendered_pair(scene):
 
 
 def test_the_teacher_refuses_a_black_frame_and_another_place(scene):
-    teacher = ClassicalTeacher("sift", min_inliers=20, min_inlier_ratio=0.3)
+    teacher = ClassicalTeacher("sift")
     (key, d_key), (far, d_far), (live, d_live) = scene["map"], scene["far"], scene["live"]
     black = teacher.pose(("black", 0, "map", 0), np.zeros_like(live), key, d_live, d_key, scene["camera"])
     other = teacher.pose(("far", 0, "map", 0), far, key, d_far, d_key, scene["camera"])
@@ -82,3 +82,15 @@ def test_the_teacher_refuses_a_black_frame_and_another_place(scene):
     # A teacher with an impossible gate refuses the good pair too (the gate is what decides).
     strict = ClassicalTeacher("sift", min_inliers=10_000)
     assert not strict.pose(("live", 0, "map", 0), live, key, d_live, d_key, scene["camera"]).accepted
+
+
+def test_from_config_names_the_field():
+    import ml_collections
+
+    from selfsup_jax.training.classical_teacher import from_config
+
+    assert from_config(ml_collections.ConfigDict({"classical_teacher": ""})) is None
+    teacher = from_config(ml_collections.ConfigDict({"classical_teacher": "sift", "classical_min_inliers": 40}))
+    assert (teacher.method, teacher.min_inliers, teacher.min_inlier_ratio) == ("sift", 40, 0.3)
+    with pytest.raises(ValueError, match="train.classical_teacher"):
+        from_config(ml_collections.ConfigDict({"classical_teacher": "surf"}))

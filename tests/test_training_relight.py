@@ -1,7 +1,5 @@
 """Night re-lighting of a day image from its disparity: inverse-square headlight, ambient, noise."""
 
-import dataclasses
-
 import numpy as np
 import pytest
 
@@ -28,7 +26,8 @@ def test_the_headlight_falls_off_with_the_square_of_the_distance():
     near, far = linear[15:17, 28:31].mean(), linear[15:17, 33:36].mean()
     # Rays a few pixels off the axis: distance = z · |ray|; the expected ratio from the same geometry.
     ray = lambda u: np.sqrt(1 + ((u - CU) / FU) ** 2 + ((15.5 - CV) / FV) ** 2)
-    expected = np.mean([(4.0 * ray(u)) ** 2 for u in (33, 34, 35)]) / np.mean([(2.0 * ray(u)) ** 2 for u in (28, 29, 30)])
+    expected = (np.mean([(4.0 * ray(u)) ** 2 for u in (33, 34, 35)])
+                / np.mean([(2.0 * ray(u)) ** 2 for u in (28, 29, 30)]))
     assert near / far == pytest.approx(expected, rel=0.05)
     # Exposure 1, headlight 0.2 at 1 m: at 2 m the day level × 0.2 / 4 (warm red channel = 1).
     assert near == pytest.approx(_DECODE(200.0) * 0.2 / (4.0 * ray(29) ** 2), rel=0.05)
@@ -62,4 +61,3 @@ def test_defaults_make_a_dark_noisy_image_and_are_reproducible():
         NightRelight()(image.astype(np.float32), disparity, FU, FV, CU, CV, BASELINE, np.random.default_rng(0))
     with pytest.raises(ValueError, match="disparity"):
         NightRelight()(image, disparity[:10], FU, FV, CU, CV, BASELINE, np.random.default_rng(0))
-    assert dataclasses.is_dataclass(NightRelight)

@@ -33,7 +33,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # The stereo + RANSAC pipeline, identical for every method.
     c.localization = ml_collections.ConfigDict()
     c.localization.match_threshold = 0.0  # minimum ZNCC of a learned mutual-nearest-neighbour match
-    # 512 minimal sets left a third of the best consensus unfound on learned day matches (median
+    # With 512 minimal sets RANSAC often missed the best consensus of the learned day matches (median
     # inliers 117 -> 138 with 2048, and Δy RMSE 0.15 -> 0.08 m on 10:00 -> 07:00; BUILD_NOTES).
     c.localization.num_hypotheses = 2048
     c.localization.chunk_size = 64

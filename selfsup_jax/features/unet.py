@@ -112,7 +112,8 @@ class UNetDecoder(nn.Module):
     the decoders cost about twice the encoder's FLOPs then, so small CPU configs use less). Layer
     names carry the index of the encoder block whose skip they use.
 
-    `features` > 1 gives a (B, H, W, features) map (the learned descriptor head) instead of one channel.
+    `features` > 1 gives a (B, H, W, features) map in the compute dtype (the learned descriptor head,
+    treated like the encoder's block maps) instead of one float32 channel.
     """
 
     decoder_width: float = 1.0

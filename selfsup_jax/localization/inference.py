@@ -135,7 +135,7 @@ def extract_features(params: Any, image: jax.Array, config: Any) -> Features:
         width, decoder_width, dtype, imagenet_normalize, cell_size (default 16), softmax_temperature
         (default 1.0), descriptor_eps (default 1e-6), image_height, image_width.
     Returns:
-      Features with N = (H / cell) · (W / cell) keypoints and C = `unet.descriptor_dim(width)`.
+      Features with N = (H / cell) · (W / cell) keypoints and C = `unet.descriptor_dim(width, descriptor_head)`.
     """
     return _sparse(_network_outputs(params, image, config), config)
 

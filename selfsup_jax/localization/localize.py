@@ -88,6 +88,9 @@ class LocalizationSettings:
     rescore: bool = False
 
     def __post_init__(self):
+        for name in ("search_radius_px", "dense_temperature", "cycle_check_px", "depth_edge_px"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"localization setting '{name}' must be >= 0, got {getattr(self, name)!r}")
         if self.matcher not in MATCHERS:
             raise ValueError(f"localization setting 'matcher' must be one of {MATCHERS}, got {self.matcher!r}")
         if self.depth_edge_px < 0:
@@ -280,7 +283,8 @@ def localize_dense(
             raise ValueError("localize_dense: cycle_check_px needs the live frame's DenseFeatures")
         back = matching.dense_match(descriptors_lib.sample_descriptors(map_dense.descriptor_maps, match.uv, eps),
                                     live_dense.descriptor_maps, temperature, settings.dense_stride,
-                                    settings.dense_radius, eps=eps)
+                                    settings.dense_radius, eps=eps, src_uv=match.uv,
+                                    search_radius=settings.search_radius_px)
         returns = jnp.linalg.norm(back.uv - live_features.keypoints, axis=-1) <= settings.cycle_check_px
         match = match.replace(valid=match.valid & back.valid & returns)
     live_points, live_valid = keypoint_points(live_features.keypoints, live_disparity, calibration, settings)

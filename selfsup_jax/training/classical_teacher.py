@@ -4,7 +4,8 @@ The learned E-step starts from a random network, whose matches across lighting a
 off; its pose is then a loose consensus that teaches the network little. A classical detector needs
 no training and no ground truth: SIFT keypoints of the two images, matched with the ratio test both
 ways and a mutual check, lifted to 3-D by the pair's own stereo disparity and fed to the same RANSAC
-+ weighted refit as localization (`localize.pose_from_matches`). Where that pose is well supported
++ weighted refit as localization (`localize.pose_from_matches`, with 512 hypotheses: SIFT's matches
+are mostly right, unlike the learned ones that the evaluation's 2048 are for). Where that pose is well supported
 (enough inliers, and enough of the matches agree with it) it is the pair's teacher; elsewhere (most
 night pairs, where SIFT finds few matches) the learned E-step stays the teacher.
 
@@ -42,8 +43,8 @@ class ClassicalPose(NamedTuple):
     num_matches: int
 
 
-# Localization's pipeline with its defaults (the evaluation's): 2 px in (u, v, d), refit, depth
-# weighting, no 3-D point across a depth edge.
+# Localization's pipeline: 2 px in (u, v, d), refit, depth weighting, no 3-D point across a depth
+# edge, 512 hypotheses.
 DEFAULT_SETTINGS = LocalizationSettings(num_hypotheses=512, threshold=2.0, min_inliers=10, refit=True,
                                         depth_weighting=True, depth_edge_px=1.0)
 
@@ -102,9 +103,17 @@ class ClassicalTeacher:
         Images (H, W, 3) RGB (uint8, or float in [0, 1]); disparities (H, W), NaN or ≤ 0 unknown.
         Answers are cached per row.
         """
+        # One answer at a time: the OpenCV detector is shared, and a row is computed once.
         with self._lock:
             if row in self._cache:
                 return self._cache[row]
+            answer = self._compute(row, src_image, trg_image, src_disparity, trg_disparity, camera)
+            self._cache[row] = answer
+            self.asked += 1
+            self.accepted += int(answer.accepted)
+        return answer
+
+    def _compute(self, row, src_image, trg_image, src_disparity, trg_disparity, camera) -> ClassicalPose:
         src, trg = self._features(src_image), self._features(trg_image)
         matches = classical.match(self.method, src, trg, self.ratio)
         key = jax.random.fold_in(jax.random.key(self.seed), zlib.crc32(repr(row).encode()) & 0x7FFFFFFF)
@@ -114,13 +123,8 @@ class ClassicalTeacher:
         inliers, usable = int(estimate.num_inliers), int(usable)
         accepted = bool(estimate.success) and inliers >= self.min_inliers \
             and inliers >= self.min_inlier_ratio * max(usable, 1) and bool(np.all(np.isfinite(estimate.T_ts)))
-        answer = ClassicalPose(np.asarray(estimate.T_ts, np.float64) if accepted else np.eye(4),
-                               accepted, inliers, usable)
-        with self._lock:
-            self._cache[row] = answer
-            self.asked += 1
-            self.accepted += int(accepted)
-        return answer
+        return ClassicalPose(np.asarray(estimate.T_ts, np.float64) if accepted else np.eye(4),
+                             accepted, inliers, usable)
 
 
 def from_config(train_config, seed: int = 0) -> ClassicalTeacher | None:
@@ -128,6 +132,9 @@ def from_config(train_config, seed: int = 0) -> ClassicalTeacher | None:
     method = str(train_config.get("classical_teacher", "") or "")
     if not method:
         return None
+    if method not in classical.METHODS:
+        raise ValueError(f"config field 'train.classical_teacher' must be '' or one of {classical.METHODS}, "
+                         f"got {method!r}")
     return ClassicalTeacher(method=method,
                             min_inliers=int(train_config.get("classical_min_inliers", 30)),
                             min_inlier_ratio=float(train_config.get("classical_min_inlier_ratio", 0.3)),

@@ -3,12 +3,14 @@
     python -m experiments.train --config=experiments/configs/cpu.py --workdir=/tmp/train \
         --config.data_dir=/tmp/world_default --config.pairs_dir=/tmp/pairs_default
 
-WORKDIR gets config.json, checkpoints/ (latest + best by validation median inliers, see
+WORKDIR gets config.json, checkpoints/ (the two latest + the best by validation median inliers, see
 `checkpoints.py`), metrics.jsonl and curves (loss.png, val_inliers.png, val_pose_error.png).
 
 metrics.jsonl has one JSON object per line: training lines {"step", "split": "train", "loss", ...}
 every `train.log_every` steps, validation lines {"step", "split": "val", "median_inliers", ...} at
-step 0 (the untrained network) and every `train.eval_every` steps. Wall-clock figures live only under
+step 0 (the untrained network) and every `train.eval_every` steps, and with a classical teacher one
+line {"step": 0, "split": "teacher", ...} of how often it answers on the validation pairs and how
+far its answers are from the truth (`teacher_report`, monitoring only). Wall-clock figures live only under
 the key "time", so two runs of the same config produce identical lines apart from it.
 
 Resuming: a run restarts from the latest intact checkpoint of WORKDIR (damaged ones are reported and
@@ -340,6 +342,11 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
     teacher = None if supervised else classical_teacher.from_config(train_cfg, seed=int(train_cfg.seed))
     # Pairs within one drive with a VO pose may have one image re-lit towards night.
     relight_fraction = float(train_cfg.get("relight_fraction", 0.0)) if odometry is not None else 0.0
+    if float(train_cfg.get("relight_fraction", 0.0)) > 0 and odometry is None:
+        print("warning: train.relight_fraction is ignored: re-lit pairs need the VO pose of temporal pairs "
+              "(train.temporal_target='vo', temporal_fraction > 0, the self-supervised loss)", file=sys.stderr)
+    if supervised and str(train_cfg.get("classical_teacher", "")):
+        print("warning: train.classical_teacher is ignored by the supervised loss", file=sys.stderr)
     train_loader = data_lib.PairLoader(dataset, read_pairs(pairs_dir / TRAIN_FILE), cache,
                                        with_ground_truth=supervised, source=str(pairs_dir / TRAIN_FILE),
                                        odometry=odometry, teacher=teacher,
