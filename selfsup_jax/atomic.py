@@ -29,7 +29,8 @@ class WriteError(OSError):
     def __init__(self, path: str | pathlib.Path, cause: BaseException, kept_previous: bool,
                  detail: str = "", kept: str | None = None):
         code = getattr(cause, "errno", None)
-        reason = (os.strerror(code) if code else "") or getattr(cause, "strerror", None) or str(cause) \
+        # The cause's own message first (it may carry a hint), else the errno's text, else the exception.
+        reason = getattr(cause, "strerror", None) or (os.strerror(code) if code else "") or str(cause) \
             or type(cause).__name__
         super().__init__(code, reason)
         self.path = pathlib.Path(path)
@@ -75,31 +76,19 @@ def _remove(path: pathlib.Path) -> None:
         pass
 
 
-def remove_stale_temporaries(path: str | pathlib.Path) -> list[pathlib.Path]:
-    """Removes the temporary siblings of `path` left by writers that are no longer running.
+def remove_stale_temporaries_in(folder: str | pathlib.Path, name: str | None = None) -> list[pathlib.Path]:
+    """Removes the temporaries in `folder` left by writers that are no longer running: those of every
+    output (temporary files), or with `name` those of the output NAME (its temporary files and folders).
 
     Returns the removed paths. Temporaries of live processes (this one included) are kept.
     """
-    path = pathlib.Path(path)
-    parent = path.parent
-    if not parent.is_dir():
-        return []
-    pattern = re.compile(rf"^\.{re.escape(path.name)}\.(\d+)\.[a-z0-9_]{{8}}(\.tmp.*)?$")  # tempfile's names
-    removed = []
-    for candidate in parent.iterdir():
-        match = pattern.match(candidate.name)
-        if match and not _pid_alive(int(match.group(1))):
-            _remove(candidate)
-            removed.append(candidate)
-    return removed
-
-
-def remove_stale_temporaries_in(folder: str | pathlib.Path) -> list[pathlib.Path]:
-    """Removes every temporary in `folder` (of any output) left by a writer that is no longer running."""
     folder = pathlib.Path(folder)
     if not folder.is_dir():
         return []
-    pattern = re.compile(r"^\..+\.(\d+)\.[a-z0-9_]{8}\.tmp")
+    if name is None:
+        pattern = re.compile(r"^\..+\.(\d+)\.[a-z0-9_]{8}\.tmp")
+    else:
+        pattern = re.compile(rf"^\.{re.escape(name)}\.(\d+)\.[a-z0-9_]{{8}}(\.tmp.*)?$")  # tempfile's names
     removed = []
     for candidate in folder.iterdir():
         match = pattern.match(candidate.name)
@@ -107,6 +96,15 @@ def remove_stale_temporaries_in(folder: str | pathlib.Path) -> list[pathlib.Path
             _remove(candidate)
             removed.append(candidate)
     return removed
+
+
+def remove_stale_temporaries(path: str | pathlib.Path) -> list[pathlib.Path]:
+    """Removes the temporary siblings of `path` left by writers that are no longer running.
+
+    Returns the removed paths. Temporaries of live processes (this one included) are kept.
+    """
+    path = pathlib.Path(path)
+    return remove_stale_temporaries_in(path.parent, path.name)
 
 
 def temporary_name(path: pathlib.Path) -> str:

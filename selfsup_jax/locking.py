@@ -8,6 +8,10 @@ The lock is `flock` on WORKDIR/.lock (or, for an output folder that is created o
 a killed run leaves behind blocks nothing: the next run takes the lock and says so. The file holds
 the holder's pid, host, start time and command, which a refused run reports; a run that ends
 normally removes it (a taker checks that the file it locked is still the one at the path).
+
+On a file system where `flock` does not work at all (ENOLCK on NFS without a lock service, ENOTSUP),
+the run refuses to start with `LockUnavailable`, naming the lock file and asking for a work directory
+on a local disk: running without the lock would let two runs write the same folder.
 """
 
 from __future__ import annotations
@@ -26,6 +30,14 @@ LOCK_FILE = ".lock"
 
 class WorkdirInUse(RuntimeError):
     """Another live process holds the work directory's lock."""
+
+
+class LockUnavailable(OSError):
+    """The lock file cannot be locked at all (not because another run holds it): e.g. `flock` is not
+    supported (ENOTSUP) or the lock service is missing (ENOLCK), as on some network file systems."""
+
+    def __str__(self) -> str:
+        return self.strerror or super().__str__()
 
 
 def lock_path_for(folder: str | pathlib.Path, inside: bool = True) -> pathlib.Path:
@@ -89,7 +101,10 @@ class WorkdirLock:
                     raise WorkdirInUse(
                         f"{self.folder}: in use by another run ({_describe(holder)}); wait for it to finish "
                         f"or use another work directory (lock file {self.path})") from None
-                raise
+                raise LockUnavailable(
+                    e.errno, f"{self.path}: cannot be locked ({e.strerror or e}); the file system of "
+                             f"{self.folder} does not support the file locks that keep two runs apart (a "
+                             f"network file system?): use a work directory on a local disk") from e
             try:
                 same = os.stat(self.path).st_ino == os.fstat(fd).st_ino
             except FileNotFoundError:

@@ -6,7 +6,6 @@ figures a person can read at a glance, not publication quality.
 
 from __future__ import annotations
 
-import errno
 import math
 import pathlib
 from collections.abc import Mapping, Sequence
@@ -27,7 +26,7 @@ def save_png(path: str | pathlib.Path, image: np.ndarray) -> pathlib.Path:
     path = pathlib.Path(path)
     with atomic.atomic_path(path, suffix=".png") as tmp:
         if not cv2.imwrite(str(tmp), np.ascontiguousarray(np.asarray(image, np.uint8)[:, :, ::-1])):
-            raise atomic.WriteError(path, OSError(errno.EIO, "OpenCV could not write the PNG (disk full?)"),
+            raise atomic.WriteError(path, OSError(None, "OpenCV could not write the PNG (disk full?)"),
                                     path.exists())
     return path
 

@@ -22,6 +22,7 @@ import pytest
 
 from selfsup_jax import atomic, locking
 from selfsup_jax.data import DisparityCache, DisparityParams, StereoCalibration, compute_disparity
+from selfsup_jax.data import experience as experience_module
 from selfsup_jax.data.experience import Experience, write_image
 from selfsup_jax.data.pairs import Pairs, read_pairs, write_pairs
 from selfsup_jax.localization import evaluate as evaluate_lib
@@ -68,6 +69,21 @@ def test_second_run_is_refused_and_a_killed_runs_lock_blocks_nothing(tmp_path):
     assert json.loads((workdir / locking.LOCK_FILE).read_text())["pid"] == holder.pid  # the stale file
     with locking.WorkdirLock(workdir, "train") as lock:
         assert lock.previous_holder["pid"] == holder.pid
+
+
+@pytest.mark.parametrize("code", [errno.ENOLCK, errno.ENOTSUP])
+def test_a_file_system_without_locks_is_named_with_a_remedy(tmp_path, monkeypatch, code):
+    def flock(fd, operation):  # what flock gives on NFS without a lock service, or on a FUSE mount
+        raise OSError(code, os.strerror(code))
+
+    monkeypatch.setattr(locking.fcntl, "flock", flock)
+    lock = locking.WorkdirLock(tmp_path / "work", "train")
+    with pytest.raises(OSError) as failure:
+        lock.acquire()
+    message = str(failure.value)
+    assert message.startswith(f"{tmp_path / 'work' / locking.LOCK_FILE}: cannot be locked ({os.strerror(code)})")
+    assert "use a work directory on a local disk" in message
+    assert isinstance(failure.value, locking.LockUnavailable) and failure.value.errno == code and not lock.held
 
 
 def test_train_run_and_build_pairs_refuse_a_work_directory_in_use(tmp_path):
@@ -164,6 +180,141 @@ def test_no_intact_checkpoint_is_an_error_naming_the_steps(tmp_path):
     assert not (tmp_path / checkpoints.CORRUPT_DIR).exists()
 
 
+def test_temporaries_in_a_checkpoint_folder_are_not_recorded(tmp_path):
+    """A writer killed while writing CHECKSUMS.json (or the extractor) leaves its temporary in the
+    checkpoint folder; recording it would make the good checkpoint 'damaged' once the temporary goes."""
+    manager = checkpoints.checkpoint_manager(tmp_path)
+    checkpoints.save(manager, 1, _state(1))
+    manager.close()
+    step_dir = tmp_path / "checkpoints" / "1"
+    files = sorted(p.relative_to(step_dir).as_posix() for p in step_dir.rglob("*") if p.is_file())
+    stale = step_dir / f".{checkpoints.CHECKSUM_FILE}.{_dead_pid()}.abcd1234.tmp"
+    stale.write_text('{"files": {')  # cut by the kill
+    live = step_dir / f".{checkpoints.EXTRACTOR_FILE}.{os.getpid()}.wxyz5678.tmp.npz"  # a live writer's
+    live.write_bytes(b"partial")
+    checkpoints.write_checksums(step_dir)
+    record = json.loads((step_dir / checkpoints.CHECKSUM_FILE).read_text())
+    assert sorted(record["files"]) == files
+    assert not stale.exists() and live.exists()  # the dead writer's removed, the live one's left alone
+    live.unlink()  # the live writer finishes
+    assert checkpoints.verify(step_dir) is None
+    # A record that names a temporary (as an earlier version wrote them) does not condemn the checkpoint.
+    record["files"][stale.name] = {"size": 11, "blake2b": "0" * 32}
+    (step_dir / checkpoints.CHECKSUM_FILE).write_text(json.dumps(record))
+    messages = []
+    step, state = checkpoints.restore_latest(tmp_path, _state(0), warn=messages.append)
+    assert step == 1 and float(state["w"][0, 0]) == 1.0 and messages == []
+    assert not (tmp_path / checkpoints.CORRUPT_DIR).exists()
+
+
+def test_unreadable_checksums_make_a_checkpoint_unusable_not_a_crash(tmp_path, monkeypatch):
+    manager = checkpoints.checkpoint_manager(tmp_path)
+    for step in (1, 2):
+        checkpoints.save(manager, step, _state(step))
+        checkpoints.write_checksums(tmp_path / "checkpoints" / str(step))
+    manager.close()
+    broken = tmp_path / "checkpoints" / "2" / checkpoints.CHECKSUM_FILE
+    real_read_text = pathlib.Path.read_text
+
+    def read_text(self, *args, **kwargs):  # a disk error on one file
+        if self == broken:
+            raise OSError(errno.EIO, os.strerror(errno.EIO), str(self))
+        return real_read_text(self, *args, **kwargs)
+
+    monkeypatch.setattr(pathlib.Path, "read_text", read_text)
+    messages = []
+    step, state = checkpoints.restore_latest(tmp_path, _state(0), warn=messages.append)
+    assert step == 1 and float(state["w"][0, 0]) == 1.0
+    assert messages[0].startswith(f"checkpoint step 2 ({broken.parent}) cannot be used: its CHECKSUMS.json "
+                                  f"cannot be read ({os.strerror(errno.EIO)})")
+
+
+def test_only_storage_errors_of_a_save_are_write_errors(tmp_path, monkeypatch):
+    manager = checkpoints.checkpoint_manager(tmp_path)
+    checkpoints.save(manager, 1, _state(1))
+    folder = tmp_path / "checkpoints"
+
+    def failing(error):
+        def save(step, *args, **kwargs):
+            (folder / f"{step}.orbax-checkpoint-tmp-7").mkdir()  # what Orbax leaves of a failed save
+            raise error
+        return save
+
+    monkeypatch.setattr(manager, "save", failing(TypeError("unsupported leaf type")))
+    with pytest.raises(TypeError, match="unsupported leaf type"):  # a bug: raised as it is
+        checkpoints.save(manager, 2, _state(2))
+    assert sorted(p.name for p in folder.iterdir()) == ["1"]
+    tensorstore = ValueError('OUT_OF_RANGE: Error writing "w/0.0": Failed to write 512 bytes to file 12: '
+                             "No space left on device [os_error_code='28']")
+    monkeypatch.setattr(manager, "save", failing(tensorstore))
+    with pytest.raises(atomic.WriteError) as failure:
+        checkpoints.save(manager, 2, _state(2))
+    assert failure.value.errno == errno.ENOSPC
+    message = str(failure.value)
+    assert message.startswith(f"{folder / '2'}: could not be written (ValueError: OUT_OF_RANGE")
+    assert "No space left on device" in message and "the earlier checkpoint (step 1) is kept" in message
+    assert sorted(p.name for p in folder.iterdir()) == ["1"]
+    monkeypatch.undo()
+    manager.close()
+
+
+def _trained_workdir(workdir: pathlib.Path) -> dict:
+    """A training work directory with checkpoints 1 (best), 2 (validated) and 3 (latest), each with
+    its checksums, as the training leaves them. Returns each step's parameters."""
+    import jax
+
+    from selfsup_jax.training.train import create_state
+
+    config = tiny_config()
+    state = create_state(config, jax.random.key(0))[0]
+    manager = checkpoints.checkpoint_manager(workdir)
+    params = {}
+    for step, metric in ((1, 5.0), (2, 1.0), (3, None)):
+        saved = state.replace(params=jax.tree.map(lambda x: x + float(step), state.params))
+        checkpoints.save(manager, step, saved, None if metric is None else {checkpoints.BEST_METRIC: metric})
+        checkpoints.write_checksums(workdir / "checkpoints" / str(step))
+        params[step] = jax.device_get(saved.params)
+    manager.close()
+    checkpoints.write_config(workdir, config)
+    return params
+
+
+def test_loading_a_checkpoint_checks_only_that_checkpoint(tmp_path, monkeypatch):
+    import jax
+
+    params = _trained_workdir(tmp_path)
+    folder = tmp_path / "checkpoints"
+    assert [s for s, _ in checkpoints.step_dirs(tmp_path)] == [1, 2, 3]
+    latest = _largest_file(folder / "3")
+    good = latest.read_bytes()
+    changed = bytearray(good)
+    changed[len(changed) // 2] ^= 0x01
+    latest.write_bytes(bytes(changed))
+    hashed = []
+    real_record = checkpoints._file_record
+    monkeypatch.setattr(checkpoints, "_file_record", lambda path: hashed.append(path) or real_record(path))
+
+    best = checkpoints.load_trained(tmp_path, "best")  # the damaged latest one is not asked for
+    assert best.step == 1 and best.path == folder / "1"
+    for x, y in zip(jax.tree.leaves(best.params), jax.tree.leaves(params[1]), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), y)
+    assert hashed and all(folder / "1" in p.parents for p in hashed)  # no other checkpoint is read
+    with pytest.raises(checkpoints.CheckpointError,
+                       match=rf"damaged checkpoint: step 3 \({folder / '3'}\): state/.* does not match its "
+                             rf"checksum.*Resume the training once") as failure:
+        checkpoints.load_trained(tmp_path, "latest")
+    assert "step 1" not in str(failure.value) and "step 2" not in str(failure.value)
+
+    # Step 2's metrics unreadable: the latest one still loads; which one is best cannot be told.
+    latest.write_bytes(good)
+    (folder / "2" / "metrics" / "metrics").write_bytes(b"\xff{")
+    assert checkpoints.load_trained(tmp_path, "latest").step == 3
+    with pytest.raises(checkpoints.CheckpointError,
+                       match=rf"best cannot be told: step 2 \({folder / '2'}\): metrics/metrics is unreadable"):
+        checkpoints.load_trained(tmp_path, "best")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoints", "config.json"]  # nothing moved
+
+
 def test_failed_checkpoint_save_leaves_no_partial_folder(tmp_path):
     manager = checkpoints.checkpoint_manager(tmp_path)
     checkpoints.save(manager, 1, _state(1))
@@ -229,6 +380,35 @@ def test_missing_or_damaged_extractor_is_written_again_from_the_checkpoint(tmp_p
         assert [k for k in written if k != "module" and not np.array_equal(again[k], written[k])] == []
 
 
+def test_evaluation_writes_a_missing_extractor_but_never_checksums(tmp_path):
+    import jax
+    import ml_collections
+
+    config, shapes = _tiny_extractor_inputs()
+    params = jax.tree.map(lambda x: np.full(x.shape, 0.25, x.dtype), shapes)
+    manager = checkpoints.checkpoint_manager(tmp_path)
+    checkpoints.save(manager, 1, _state(1))
+    manager.close()  # killed before the training wrote the extractor and checksums
+    step_dir = tmp_path / "checkpoints" / "1"
+    trained = checkpoints.Trained(params, ml_collections.ConfigDict({"model": config.to_dict()}), 1, step_dir)
+
+    extractor = evaluate_lib.export_next_to(trained)
+    assert extractor == step_dir / checkpoints.EXTRACTOR_FILE and checkpoints.extractor_intact(step_dir)
+    assert not (step_dir / checkpoints.CHECKSUM_FILE).exists()  # unverified: the training's to record
+    written = extractor.stat()
+    evaluate_lib.export_next_to(trained)  # intact: nothing is written
+    assert (extractor.stat().st_ino, extractor.stat().st_mtime_ns) == (written.st_ino, written.st_mtime_ns)
+
+    # With the training's record: a damaged extractor is written again, the record is left as it is.
+    checkpoints.finish(step_dir, params, config)
+    record = (step_dir / checkpoints.CHECKSUM_FILE).read_bytes()
+    extractor.write_bytes(extractor.read_bytes()[:1000])
+    evaluate_lib.export_next_to(trained)
+    with np.load(extractor) as artifact:
+        assert all(np.all(artifact[k] == 0.25) for k in artifact.files if k.startswith("param_"))
+    assert (step_dir / checkpoints.CHECKSUM_FILE).read_bytes() == record
+
+
 # --------------------------------------------------------------------------------------------------
 # Caches
 
@@ -239,7 +419,21 @@ def _pair(seed: int = 0, height: int = 24, width: int = 48):
     return np.ascontiguousarray(right[:, :width]), np.ascontiguousarray(right[:, 6:width + 6])
 
 
-def test_corrupt_disparity_entries_are_removed_and_recomputed(tmp_path, capsys):
+def _bare_npy(array: np.ndarray) -> bytes:
+    """An .npy file's bytes: np.load gives an array, not an archive."""
+    buffer = io.BytesIO()
+    np.save(buffer, array)
+    return buffer.getvalue()
+
+
+def _garbled_zip_directory(data: bytes) -> bytes:
+    """The archive with an unknown compression method in its first central directory entry: zipfile
+    raises NotImplementedError when the member is opened."""
+    start = data.index(b"PK\x01\x02")
+    return data[:start + 10] + (99).to_bytes(2, "little") + data[start + 12:]
+
+
+def test_corrupt_disparity_entries_are_removed_and_recomputed(tmp_path, capsys, monkeypatch):
     left, right = _pair()
     params = DisparityParams(num_disparities=16)
     expected = compute_disparity(left, right, params)
@@ -254,6 +448,8 @@ def test_corrupt_disparity_entries_are_removed_and_recomputed(tmp_path, capsys):
         "empty": b"",
         # A well-formed entry whose values are not what was computed (stale digest).
         "wrong values": None,
+        "bare .npy": _bare_npy(expected),
+        "garbled zip directory": _garbled_zip_directory(good),
     }
     for name, data in damaged.items():
         if data is None:
@@ -264,8 +460,25 @@ def test_corrupt_disparity_entries_are_removed_and_recomputed(tmp_path, capsys):
         np.testing.assert_array_equal(got, expected)
         assert f"{path}: corrupt disparity cache entry" in capsys.readouterr().err, name
         assert path.read_bytes() == good, name  # rewritten whole
-    assert (cache.discarded, cache.computes, cache.hits) == (3, 4, 0)
+    assert (cache.discarded, cache.computes, cache.hits) == (5, 6, 0)
     assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]
+
+    # An entry that cannot be removed (a permission problem) is recomputed all the same, and replaced.
+    path.write_bytes(b"")
+    real_unlink = pathlib.Path.unlink
+
+    def unlink(self, *args, **kwargs):
+        if self == path:
+            raise PermissionError(errno.EACCES, os.strerror(errno.EACCES), str(self))
+        return real_unlink(self, *args, **kwargs)
+
+    monkeypatch.setattr(pathlib.Path, "unlink", unlink)
+    np.testing.assert_array_equal(cache.get(left, right), expected)
+    monkeypatch.undo()
+    err = capsys.readouterr().err
+    assert f"{path}: corrupt disparity cache entry (unreadable (EOFError" in err
+    assert f"could not be removed ({os.strerror(errno.EACCES)}), recomputing" in err
+    assert path.read_bytes() == good
 
 
 def _constant_experience(root: pathlib.Path, n: int = 4, size=(48, 64)) -> Experience:
@@ -294,7 +507,8 @@ def test_corrupt_vo_cache_entries_are_removed_and_recomputed(tmp_path, capsys):
     assert start > 0  # np.savez stores the array's bytes as they are
     changed = bytearray(good)
     changed[start + 8 * 3 + 7] ^= 0x40  # the first step's x translation becomes 2 m, inside the zip member
-    for name, data in (("truncated", good[:len(good) - 100]), ("changed byte", bytes(changed))):
+    for name, data in (("truncated", good[:len(good) - 100]), ("changed byte", bytes(changed)),
+                       ("bare .npy", _bare_npy(identity)), ("garbled zip directory", _garbled_zip_directory(good))):
         entry.write_bytes(data)
         again, info_again = estimate_odometry(experience, cache, **options)
         assert not info_again["cached"], name
@@ -439,6 +653,30 @@ def test_full_disk_keeps_the_earlier_extractor_and_dataset(tmp_path):
     with np.load(path) as artifact:
         assert not artifact["param_00000"].any()  # still the earlier (zero) parameters
     assert load_dataset(tmp_path / "world")[0].left(0)[0, 0, 0] == 1
+
+
+def test_failed_image_write_leaves_no_partial_file(tmp_path, monkeypatch):
+    image = np.full((12, 20, 3), 7, np.uint8)
+    old = tmp_path / "old.png"
+    write_image(old, image)
+    before = old.read_bytes()
+
+    def partial(name, pixels):  # OpenCV on a full disk: a cut file, and False
+        with open(name, "wb") as f:
+            f.write(before[:20])
+        return False
+
+    monkeypatch.setattr(experience_module.cv2, "imwrite", partial)
+    path = tmp_path / "new.png"
+    with pytest.raises(atomic.WriteError, match=rf"{path}: could not be written \(OpenCV could not write the "
+                                                r"image.*nothing was left"):
+        write_image(path, image)
+    assert not path.exists()
+    # A failure before OpenCV touched the file (e.g. no encoder) leaves an existing file as it was.
+    monkeypatch.setattr(experience_module.cv2, "imwrite", lambda name, pixels: False)
+    with pytest.raises(atomic.WriteError, match=rf"{old}: could not be written .*previous version is kept"):
+        write_image(old, image)
+    assert old.read_bytes() == before
 
 
 def test_full_disk_while_caching_is_reported_and_the_run_goes_on(tmp_path, capsys):

@@ -2,8 +2,9 @@
 
 import cv2
 import numpy as np
+import pytest
 
-from selfsup_jax import plotting
+from selfsup_jax import atomic, plotting
 
 
 def test_save_png_round_trip_is_rgb(tmp_path):
@@ -38,3 +39,13 @@ def test_histogram_and_grid_shapes():
     tiles = [[np.zeros((8, 12, 3), np.uint8)] * 3] * 2
     grid = plotting.image_grid(tiles, gap=1)
     assert grid.shape == (2 * 9, 3 * 13, 3)
+
+
+def test_failed_png_write_keeps_the_hint(tmp_path, monkeypatch):
+    monkeypatch.setattr(plotting.cv2, "imwrite", lambda name, image: False)
+    path = tmp_path / "a.png"
+    with pytest.raises(atomic.WriteError) as failure:
+        plotting.save_png(path, np.zeros((4, 4, 3), np.uint8))
+    assert str(failure.value) == (f"{path}: could not be written (OpenCV could not write the PNG (disk full?)); "
+                                  f"nothing was left in its place")
+    assert list(tmp_path.iterdir()) == []

@@ -8,9 +8,10 @@ inputs, so it does not depend on file names and changes whenever anything that s
 does. Disparity is computed once per frame and reused by training and odometry.
 
 An entry is a `.npz` file whose members carry CRC-32 checksums (checked as they are read) and a
-BLAKE2 digest of the disparity bytes; an entry that is truncated, fails its checksum or has the wrong
-shape is reported on stderr, removed and recomputed, never used. Entries are written through a
-temporary file and a rename; one that cannot be written (a full disk) is reported and skipped.
+BLAKE2 digest of the disparity bytes; an entry that cannot be read for any reason (truncated, a
+damaged zip directory, not an .npz at all), fails its checksum or has the wrong shape is reported on
+stderr, removed and recomputed, never used. Entries are written through a temporary file and a
+rename; one that cannot be written (a full disk) is reported and skipped.
 """
 
 from __future__ import annotations
@@ -21,7 +22,6 @@ import json
 import os
 import pathlib
 import sys
-import zipfile
 from typing import Any
 
 import cv2
@@ -175,13 +175,38 @@ def _digest(array: np.ndarray) -> np.ndarray:
     return np.frombuffer(hashlib.blake2b(np.ascontiguousarray(array).data, digest_size=16).digest(), np.uint8)
 
 
+def _unreadable(error: BaseException) -> CacheEntryError:
+    text = " ".join(str(error).split())
+    return CacheEntryError(f"unreadable ({type(error).__name__}: {text[:300]}{'…' if len(text) > 300 else ''})")
+
+
+def read_entry(path: pathlib.Path) -> dict[str, np.ndarray]:
+    """Every member of a cache entry (an .npz), read in full so that each CRC-32 is checked.
+
+    Any failure to read it is a CacheEntryError: a damaged archive raises many types (BadZipFile,
+    EOFError, NotImplementedError for a garbled compression method, MemoryError for a garbled array
+    header, ...), and an entry can always be computed again.
+    """
+    try:
+        data = np.load(path, allow_pickle=False)
+    except Exception as e:  # noqa: BLE001 (see above)
+        raise _unreadable(e) from None
+    if not isinstance(data, np.lib.npyio.NpzFile):  # a bare .npy loads as an array
+        raise CacheEntryError(f"not an .npz archive (it holds a single {type(data).__name__})")
+    try:
+        with data:
+            return {name: data[name] for name in data.files}
+    except Exception as e:  # noqa: BLE001 (see above)
+        raise _unreadable(e) from None
+
+
 def read_disparity_entry(path: pathlib.Path, shape: tuple[int, int]) -> np.ndarray:
     """The disparity map of a cache entry; CacheEntryError saying why when it cannot be trusted."""
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            disparity, digest = data["disparity"], data["digest"]
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
-        raise CacheEntryError(f"unreadable ({type(e).__name__}: {e})") from None
+    members = read_entry(path)
+    missing = [name for name in ("disparity", "digest") if name not in members]
+    if missing:
+        raise CacheEntryError(f"member '{missing[0]}' is missing")
+    disparity, digest = members["disparity"], members["digest"]
     if disparity.dtype != np.float32 or disparity.shape != tuple(shape):
         raise CacheEntryError(f"holds a {disparity.dtype} {disparity.shape} array, expected float32 {shape}")
     if not np.array_equal(digest, _digest(disparity)):
@@ -190,12 +215,16 @@ def read_disparity_entry(path: pathlib.Path, shape: tuple[int, int]) -> np.ndarr
 
 
 def discard_entry(path: pathlib.Path, reason: str, what: str = "cache entry") -> None:
-    """Reports a corrupt cache entry on stderr and removes it."""
-    print(f"{path}: corrupt {what} ({reason}); removed, recomputing", file=sys.stderr, flush=True)
+    """Reports a corrupt cache entry on stderr and removes it (one that cannot be removed stays: the
+    next write of the entry replaces it)."""
     try:
         path.unlink()
+        outcome = "removed"
     except FileNotFoundError:
-        pass
+        outcome = "removed"
+    except OSError as e:
+        outcome = f"could not be removed ({e.strerror or e})"
+    print(f"{path}: corrupt {what} ({reason}); {outcome}, recomputing", file=sys.stderr, flush=True)
 
 
 _CLEANED: set[pathlib.Path] = set()

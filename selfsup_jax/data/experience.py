@@ -7,7 +7,9 @@ training and matching code must not call it (tests patch it to raise while runni
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import os
 import pathlib
 from collections.abc import Callable, Iterator, Mapping
 from typing import Any
@@ -89,14 +91,32 @@ def image_size(path: str | pathlib.Path) -> tuple[int, int]:
     return image.shape[1], image.shape[0]
 
 
+def _file_state(path: pathlib.Path) -> tuple | None:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return None
+    return st.st_ino, st.st_size, st.st_mtime_ns
+
+
 def write_image(path: str | pathlib.Path, image: np.ndarray) -> None:
-    """Writes an (H, W, 3) uint8 RGB image (PNG by extension)."""
+    """Writes an (H, W, 3) uint8 RGB image (PNG by extension).
+
+    When OpenCV fails (a full disk), the partial file it may have left is removed and `WriteError`
+    names the file.
+    """
+    path = pathlib.Path(path)
     image = np.asarray(image)
     if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
         raise DataError(f"{path}: expected an (H, W, 3) uint8 image, got {image.shape} {image.dtype}")
+    before = _file_state(path)
     if not cv2.imwrite(str(path), np.ascontiguousarray(image[:, :, ::-1])):
+        after = _file_state(path)
+        if after is not None and after != before:  # OpenCV started the file; a file it never touched stays
+            with contextlib.suppress(OSError):
+                path.unlink()
         raise WriteError(path, OSError(None, "OpenCV could not write the image (full disk or no such "
-                                             "folder?)"), False)
+                                             "folder?)"), before is not None and after == before)
 
 
 # (left, right) -> (left, right); used by readers that must rectify raw images (EuRoC).

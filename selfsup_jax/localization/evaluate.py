@@ -589,11 +589,16 @@ def load_learned(workdir: str | pathlib.Path, which: str = "best", requested_mod
 
 
 def export_next_to(trained) -> pathlib.Path:
-    """The jax.export extractor in the folder of a loaded checkpoint (written if missing or damaged)."""
+    """The jax.export extractor in the folder of a loaded checkpoint (written if missing or damaged).
+
+    Nothing else is written: the checkpoint's CHECKSUMS.json is the training's to write (a checkpoint
+    without one stays unverified until the training resumes from it), so a read-only checkpoint with an
+    intact extractor is never written to.
+    """
     from selfsup_jax.localization import export
     from selfsup_jax.training import checkpoints
 
-    checkpoints.finish(trained.path, trained.params, trained.config.model)
+    checkpoints.write_extractor(trained.path, trained.params, trained.config.model)
     return pathlib.Path(trained.path) / export.FILENAME
 
 

@@ -123,18 +123,6 @@ def export_extractor(
     return path
 
 
-def export_next_to_checkpoint(params: Any, model_config: Any, checkpoint_dir: str | pathlib.Path) -> pathlib.Path:
-    """Writes CHECKPOINT_DIR/extractor.npz for the parameters saved there (kept if it already exists).
-
-    Inside the checkpoint's own folder, the artifact goes away with the checkpoint when Orbax's
-    preservation policy deletes it, so every kept checkpoint has exactly its own extractor.
-    """
-    path = pathlib.Path(checkpoint_dir) / FILENAME
-    if not path.is_file():
-        export_extractor(params, model_config, path)
-    return path
-
-
 def _aval_json(aval) -> dict:
     return {"shape": [int(d) for d in aval.shape], "dtype": str(aval.dtype)}
 

@@ -36,7 +36,6 @@ import functools
 import hashlib
 import json
 import pathlib
-import zipfile
 from typing import Any
 
 import cv2
@@ -44,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from selfsup_jax.data.disparity import DisparityCache, discard_entry, store_entry
+from selfsup_jax.data.disparity import CacheEntryError, DisparityCache, discard_entry, read_entry, store_entry
 from selfsup_jax.data.experience import Experience
 from selfsup_jax.features.sampling import bilinear_sample_finite
 from selfsup_jax.geometry import se3
@@ -488,7 +487,7 @@ _INFO_LENGTHS = {"num_keypoints": 0, "num_matches": -1, "num_valid": -1, "num_in
 
 def _check_cached(vo: np.ndarray, info: dict[str, np.ndarray], num_frames: int) -> str | None:
     """Why a cached result cannot be the VO of `num_frames` frames (None when it can)."""
-    if vo.shape != (num_frames - 1, 4, 4) or not np.all(np.isfinite(vo)):
+    if vo.dtype.kind != "f" or vo.shape != (num_frames - 1, 4, 4) or not np.all(np.isfinite(vo)):
         return f"'vo' is {vo.dtype} {vo.shape}, expected finite ({num_frames - 1}, 4, 4)"
     if not np.allclose(vo[:, 3], [0.0, 0.0, 0.0, 1.0]):
         return "'vo' has a last row other than [0, 0, 0, 1]"
@@ -505,13 +504,12 @@ def _load_cached(path: pathlib.Path, num_frames: int) -> tuple[np.ndarray, dict[
     if not path.is_file():
         return None
     try:
-        with np.load(path, allow_pickle=False) as data:
-            vo = data["vo"]
-            info = {k: data[k] for k in data.files if k != "vo"}
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
-        discard_entry(path, f"unreadable ({type(e).__name__}: {e})", "VO cache entry")
+        info = read_entry(path)
+    except CacheEntryError as e:
+        discard_entry(path, str(e), "VO cache entry")
         return None
-    problem = _check_cached(vo, info, num_frames)
+    vo = info.pop("vo", None)
+    problem = "member 'vo' is missing" if vo is None else _check_cached(vo, info, num_frames)
     if problem is not None:
         discard_entry(path, problem, "VO cache entry")
         return None

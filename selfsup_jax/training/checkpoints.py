@@ -14,6 +14,13 @@ but killed before its checksums were written is verified by restoring it) and ta
 that is intact and restores; each damaged one is reported on stderr with its step, folder and
 reason, and moved to checkpoints_corrupt/. When none is usable the error names every step tried.
 Orbax alone would not notice most damage: a changed byte in an array file restores silently.
+
+Only the training writes CHECKSUMS.json (`finish`, for a checkpoint it just saved or resumed from),
+so a record always describes a checkpoint known to be intact. Evaluation verifies only the checkpoint
+it loads (`load_trained`) and writes at most that checkpoint's missing or damaged extractor
+(`write_extractor`).
+Hidden names in a checkpoint folder (temporaries of a writer, `.NAME.<pid>.<random>.tmp`) are not
+part of the checkpoint: they are neither recorded nor checked.
 """
 
 from __future__ import annotations
@@ -22,6 +29,7 @@ import hashlib
 import json
 import logging
 import pathlib
+import re
 import shutil
 import sys
 from collections.abc import Callable
@@ -96,14 +104,29 @@ def _file_record(path: pathlib.Path) -> dict:
     return {"size": path.stat().st_size, "blake2b": digest.hexdigest()}
 
 
+def _hidden(relative: str | pathlib.PurePath) -> bool:
+    """Whether a path inside a checkpoint folder has a hidden part: a writer's temporary file or folder."""
+    return any(part.startswith(".") for part in pathlib.PurePosixPath(relative).parts)
+
+
 def _checkpoint_files(step_dir: pathlib.Path) -> list[pathlib.Path]:
-    return sorted(p for p in step_dir.rglob("*") if p.is_file()
-                  and p.relative_to(step_dir).as_posix() not in (CHECKSUM_FILE, EXTRACTOR_FILE))
+    """The files CHECKSUMS.json records: all but itself, the extractor (recorded apart) and hidden names
+    (a temporary such as `.CHECKSUMS.json.<pid>.<random>.tmp` is deleted by the next atomic write)."""
+    found = []
+    for path in step_dir.rglob("*"):
+        relative = path.relative_to(step_dir).as_posix()
+        if not _hidden(relative) and relative not in (CHECKSUM_FILE, EXTRACTOR_FILE) and path.is_file():
+            found.append(path)
+    return sorted(found)
 
 
 def write_checksums(step_dir: str | pathlib.Path) -> pathlib.Path:
-    """STEP_DIR/CHECKSUMS.json: size and digest of every file of a complete checkpoint (and extractor)."""
+    """STEP_DIR/CHECKSUMS.json: size and digest of every file of a complete checkpoint (and extractor).
+
+    The temporaries that killed writers left in the folder are removed first.
+    """
     step_dir = pathlib.Path(step_dir)
+    atomic.remove_stale_temporaries_in(step_dir)
     record = {"files": {p.relative_to(step_dir).as_posix(): _file_record(p) for p in _checkpoint_files(step_dir)}}
     if (step_dir / EXTRACTOR_FILE).is_file():
         record["extractor"] = _file_record(step_dir / EXTRACTOR_FILE)
@@ -116,11 +139,18 @@ def _read_checksums(step_dir: pathlib.Path) -> dict | None:
     if not path.is_file():
         return None
     try:
-        record = json.loads(path.read_text())
+        text = path.read_text()
+    except OSError as e:
+        raise CheckpointError(f"its {CHECKSUM_FILE} cannot be read ({e.strerror or e})") from None
+    try:
+        record = json.loads(text)
         if not isinstance(record, dict) or not isinstance(record.get("files"), dict):
             raise ValueError("no 'files' object")
+        entries = list(record["files"].values()) + ([record["extractor"]] if "extractor" in record else [])
+        if not all(isinstance(entry, dict) for entry in entries):
+            raise ValueError("an entry is not an object")
         return record
-    except (ValueError, UnicodeDecodeError) as e:
+    except (ValueError, RecursionError) as e:  # UnicodeDecodeError is a ValueError
         raise CheckpointError(f"its {CHECKSUM_FILE} is unreadable ({e})") from None
 
 
@@ -135,14 +165,23 @@ def _compare(path: pathlib.Path, expected: dict, name: str) -> str | None:
     return None
 
 
-def verify(step_dir: str | pathlib.Path) -> str | None:
-    """Why the checkpoint in STEP_DIR is damaged, or None when it passes every check there is.
+def _read_metric(step_dir: pathlib.Path) -> float | None:
+    """The checkpoint's BEST_METRIC, None when it was not validated (no metrics file); ValueError saying
+    why when its metrics file cannot be read."""
+    path = step_dir / "metrics" / "metrics"
+    if not path.is_file():
+        return None
+    try:
+        value = json.loads(path.read_text())
+        if not isinstance(value, dict) or isinstance(value.get(BEST_METRIC), bool) \
+                or not isinstance(value.get(BEST_METRIC), (int, float)):
+            raise ValueError(f"no number '{BEST_METRIC}'")
+    except (ValueError, RecursionError, OSError) as e:  # UnicodeDecodeError is a ValueError
+        raise ValueError(f"metrics/metrics is unreadable ({e})") from None
+    return _best_value(value)
 
-    With CHECKSUMS.json every file is compared with it (the extractor is checked by
-    `extractor_intact`); without one (a save killed before it) only the metrics file, which Orbax
-    parses on start, is checked, and restoring the state is the test.
-    """
-    step_dir = pathlib.Path(step_dir)
+
+def _verify(step_dir: pathlib.Path) -> str | None:
     if not step_dir.is_dir():
         return "the folder is missing"
     try:
@@ -151,19 +190,33 @@ def verify(step_dir: str | pathlib.Path) -> str | None:
         return str(e)
     if record is not None:
         for name, expected in sorted(record["files"].items()):
+            if _hidden(name):  # a writer's temporary, recorded by an earlier version: not part of it
+                continue
             problem = _compare(step_dir / name, expected, name)
             if problem:
                 return problem
         return None
-    metrics = step_dir / "metrics" / "metrics"
-    if metrics.is_file():
-        try:
-            value = json.loads(metrics.read_text())
-            if not isinstance(value, dict) or not isinstance(value.get(BEST_METRIC), (int, float)):
-                raise ValueError(f"no number '{BEST_METRIC}'")
-        except (ValueError, UnicodeDecodeError) as e:
-            return f"metrics/metrics is unreadable ({e})"
+    try:
+        _read_metric(step_dir)
+    except ValueError as e:
+        return str(e)
     return None
+
+
+def verify(step_dir: str | pathlib.Path) -> str | None:
+    """Why the checkpoint in STEP_DIR is damaged, or None when it passes every check there is.
+
+    With CHECKSUMS.json every file is compared with it (the extractor is checked by
+    `extractor_intact`); without one (a save killed before it) only the metrics file, which Orbax
+    parses on start, is checked, and restoring the state is the test. A file that cannot be read (an
+    I/O error) makes the checkpoint unusable too.
+    """
+    step_dir = pathlib.Path(step_dir)
+    try:
+        return _verify(step_dir)
+    except OSError as e:
+        where = f": {e.filename}" if getattr(e, "filename", None) else ""
+        return f"a file cannot be read ({e.strerror or e}{where})"
 
 
 def extractor_intact(step_dir: str | pathlib.Path) -> bool:
@@ -177,7 +230,10 @@ def extractor_intact(step_dir: str | pathlib.Path) -> bool:
     except CheckpointError:
         record = None
     if record is not None and "extractor" in record:
-        return _compare(path, record["extractor"], EXTRACTOR_FILE) is None
+        try:
+            return _compare(path, record["extractor"], EXTRACTOR_FILE) is None
+        except OSError:
+            return False
     try:
         import numpy as np
 
@@ -189,16 +245,27 @@ def extractor_intact(step_dir: str | pathlib.Path) -> bool:
         return False
 
 
-def finish(step_dir: str | pathlib.Path, params: Any, model_config: Any) -> None:
-    """Completes a saved checkpoint: its exported extractor (written again when missing or damaged, so
-    that it always holds this step's parameters), then CHECKSUMS.json when missing or out of date."""
+def write_extractor(step_dir: str | pathlib.Path, params: Any, model_config: Any) -> bool:
+    """Writes STEP_DIR/extractor.npz again from `params` when it is missing or damaged (so that it always
+    holds this step's parameters); True when it did. Writes no checksums: evaluation calls this, and
+    only the training, which knows a checkpoint is intact, records checksums (`finish`)."""
     from selfsup_jax.localization import export
 
     step_dir = pathlib.Path(step_dir)
-    if not extractor_intact(step_dir):
-        export.export_extractor(params, model_config, step_dir / EXTRACTOR_FILE, overwrite=True)
-        write_checksums(step_dir)
-    elif not (step_dir / CHECKSUM_FILE).is_file():
+    if extractor_intact(step_dir):
+        return False
+    export.export_extractor(params, model_config, step_dir / EXTRACTOR_FILE, overwrite=True)
+    return True
+
+
+def finish(step_dir: str | pathlib.Path, params: Any, model_config: Any) -> None:
+    """Completes a checkpoint the training has just saved, or resumed from (restored, so intact): its
+    exported extractor (`write_extractor`), then CHECKSUMS.json when missing or out of date.
+
+    For the training only: a record written elsewhere would vouch for files nobody checked.
+    """
+    step_dir = pathlib.Path(step_dir)
+    if write_extractor(step_dir, params, model_config) or not (step_dir / CHECKSUM_FILE).is_file():
         write_checksums(step_dir)
 
 
@@ -207,23 +274,46 @@ def _short(error: BaseException, limit: int = 300) -> str:
     return f"{type(error).__name__}: {text[:limit]}{'…' if len(text) > limit else ''}"
 
 
+# How TensorStore (and Orbax through it) reports a failed file operation: a ValueError or RuntimeError
+# whose text carries the OS error, e.g. `... Failed to write 230692 bytes to file 12: File too large
+# [os_error_code='27']` (older versions: `[OS error: ...]`).
+_STORAGE_MESSAGE = re.compile(r"os_error_code|OS error|No space left|Disk quota|File too large|"
+                              r"Read-only file system|Input/output error")
+_OS_ERROR_CODE = re.compile(r"os_error_code\W*(\d+)")
+
+
+def _storage_error(error: BaseException) -> OSError | None:
+    """The OSError behind a failed save (the error itself, or one made from TensorStore's message), or
+    None when the failure is not a file operation's (a bug, a wrong state: those are not wrapped)."""
+    if isinstance(error, OSError):
+        return error
+    if isinstance(error, (ValueError, RuntimeError)) and _STORAGE_MESSAGE.search(str(error)):
+        code = _OS_ERROR_CODE.search(str(error))
+        return OSError(int(code.group(1)) if code else None, _short(error))
+    return None
+
+
 def save(manager: ocp.CheckpointManager, step: int, state: Any, metrics: dict | None = None) -> None:
     """Saves `state` at `step`; `metrics` (with BEST_METRIC) marks a validated checkpoint.
 
-    A save that fails (a full disk) leaves no partial folder: Orbax's temporary folder is removed, the
-    earlier checkpoints stay, and the `WriteError` names the step's folder.
+    A save that fails leaves no partial folder: Orbax's temporary folder is removed and the earlier
+    checkpoints stay. A failed file operation (a full disk: an OSError, or TensorStore's ValueError
+    naming the OS error) is a `WriteError` naming the step's folder; any other error is raised as it is.
     """
     directory = pathlib.Path(manager.directory)
     try:
         manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state)), metrics=metrics,
                      force=True)
         manager.wait_until_finished()
-    except Exception as e:  # noqa: BLE001 (TensorStore reports a full disk as ValueError, among others)
+    except Exception as e:  # noqa: BLE001 (re-raised below unless it is a storage error)
         for partial in directory.glob(f"{step}.orbax-checkpoint-tmp*"):
             shutil.rmtree(partial, ignore_errors=True)
+        cause = _storage_error(e)
+        if cause is None:
+            raise
         kept = [s for s, _ in step_dirs(directory.parent) if s != step]
         raise atomic.WriteError(
-            directory / str(step), e if isinstance(e, OSError) else OSError(None, _short(e)),
+            directory / str(step), cause,
             bool(kept), kept=(f"the earlier checkpoint (step {kept[0]}) is kept" if len(kept) == 1 else
                               f"the earlier checkpoints (steps {', '.join(map(str, kept))}) are kept" if kept
                               else "no checkpoint was left")) from e
@@ -324,36 +414,61 @@ class Trained(NamedTuple):
     path: pathlib.Path  # the checkpoint folder
 
 
+def _resume_hint(workdir: str | pathlib.Path) -> str:
+    return (f"resume the training once (same --workdir: damaged checkpoints are moved to {CORRUPT_DIR}/) "
+            f"or move the damaged one out of {pathlib.Path(workdir).absolute() / CHECKPOINT_DIR}")
+
+
+def _choose(workdir: str | pathlib.Path, which: str) -> tuple[int, pathlib.Path]:
+    """(step, folder) of the best or latest checkpoint, as Orbax's manager picks them (the best: the
+    highest BEST_METRIC, the later step on a tie; the latest when none was validated), without reading
+    more than the metrics files (a manager would fail on any damaged one, and 'latest' needs none)."""
+    found = step_dirs(workdir)
+    if not found:
+        raise FileNotFoundError(f"{pathlib.Path(workdir).absolute() / CHECKPOINT_DIR}: no checkpoint found")
+    if which == "best":
+        validated, unreadable = [], []
+        for step, step_dir in found:
+            try:
+                value = _read_metric(step_dir)
+            except ValueError as e:
+                unreadable.append(f"step {step} ({step_dir}): {e}")
+                continue
+            if value is not None:
+                validated.append((value, step, step_dir))
+        if unreadable:
+            raise CheckpointError("which checkpoint is the best cannot be told: " + "; ".join(unreadable)
+                                  + f". Ask for the latest checkpoint, or {_resume_hint(workdir)}")
+        if validated:
+            _, step, step_dir = sorted(validated, key=lambda v: v[0])[-1]
+            return step, step_dir
+    return found[-1]
+
+
 def load_trained(workdir: str | pathlib.Path, which: str = "best") -> Trained:
     """Parameters of the best (by validation inliers) or latest checkpoint of a work directory.
 
-    'best' falls back to the latest checkpoint when no checkpoint was validated. A damaged checkpoint
-    in the folder is a CheckpointError naming its step, folder and the damage (resuming the training
-    once sets damaged checkpoints aside).
+    'best' falls back to the latest checkpoint when no checkpoint was validated. Only the checkpoint
+    loaded is verified (`verify`); when it is damaged, the CheckpointError names its step, folder and
+    the damage (resuming the training once sets damaged checkpoints aside). Other checkpoints are not
+    read, except for their metrics files when the best one is asked for. Nothing is written.
     """
     from selfsup_jax.training.train import create_state  # the model and optimiser from the config
 
     if which not in ("best", "latest"):
         raise ValueError(f"checkpoint must be 'best' or 'latest', got {which!r}")
     config = read_config(workdir)
-    damaged = [(s, p, r) for s, p in step_dirs(workdir) if (r := verify(p)) is not None]
-    if damaged:
-        raise CheckpointError(
-            "damaged checkpoint(s): " + "; ".join(f"step {s} ({p}): {r}" for s, p, r in damaged)
-            + f". Resume the training once (same --workdir: damaged checkpoints are moved to {CORRUPT_DIR}/) "
-            f"or move them out of {pathlib.Path(workdir) / CHECKPOINT_DIR}")
-    manager = checkpoint_manager(workdir, read_only=True)
-    step = manager.best_step() if which == "best" else manager.latest_step()
-    if step is None:
-        step = manager.latest_step()
-    if step is None:
-        raise FileNotFoundError(f"{pathlib.Path(workdir) / CHECKPOINT_DIR}: no checkpoint found")
+    step, path = _choose(workdir, which)
+    reason = verify(path)
+    if reason is not None:
+        hint = _resume_hint(workdir)
+        raise CheckpointError(f"damaged checkpoint: step {step} ({path}): {reason}. "
+                              f"{hint[0].upper()}{hint[1:]}")
     target = jax.eval_shape(lambda: create_state(config, jax.random.key(0))[0])
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
     target = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), target)
-    path = pathlib.Path(manager.directory) / str(step)
     try:
-        state = restore(manager, step, target)
+        state = _restore_folder(path, target)
     except Exception as e:  # noqa: BLE001 (TensorStore raises many types for unreadable files)
         # A ValueError: evaluate.load_learned adds the arrays that do not fit the config, if any.
         raise CheckpointError(f"checkpoint step {step} ({path}) cannot be restored ({_short(e)})") from e
