@@ -182,3 +182,30 @@ def test_real_micro_sequence_is_rectified(shared_data):
         assert n > 300
         assert rect_dv < 0.5
         assert raw_dv > 2.0  # the check can fail: raw pairs are far from row-aligned
+
+
+def test_damaged_text_files_are_data_errors_naming_the_file(tmp_path):
+    rng = np.random.default_rng(5)
+    t0 = 1_000_000_000_000
+    gt = [(t0, [0.0, 0.0, 0.0, 1.0, 0, 0, 0]), (t0 + 20_000_000, [1.0, 0.0, 0.0, 1.0, 0, 0, 0])]
+    _write_euroc(tmp_path / "SEQ", rng, [t0 + 5_000_000, t0 + 10_000_000], gt=gt)
+    mav = tmp_path / "SEQ" / "mav0"
+    for path in (mav / "cam0" / "sensor.yaml", mav / "cam1" / "data.csv"):
+        good = path.read_bytes()
+        for damaged, why in ((good[:5] + b"\xff" + good[5:], "not UTF-8 text"),
+                             (good[:5] + b"\x00" + good[5:], "contains NUL bytes"),
+                             (good + "é".encode()[:1], "not UTF-8 text")):  # cut inside a character
+            path.write_bytes(damaged)
+            with pytest.raises(DataError, match=rf"{path}: {why}"):
+                load_dataset(tmp_path / "SEQ")
+        path.write_bytes(good)
+    truth = mav / "state_groundtruth_estimate0" / "data.csv"
+    experience = load_dataset(tmp_path / "SEQ")[0]
+    good = truth.read_bytes()
+    truth.write_bytes(good.replace(b",", b"\xff,", 1))
+    with pytest.raises(DataError, match=rf"{truth}: not UTF-8 text"):
+        experience.ground_truth()
+    truth.write_bytes(good.replace(b"\r\n", b"\n").replace(b"\n", b"\r\n"))  # Windows line ends: still read
+    truth_crlf = experience.ground_truth()
+    truth.write_bytes(good)
+    np.testing.assert_array_equal(truth_crlf, experience.ground_truth())

@@ -10,12 +10,13 @@ a digit changed in a text file of the user's is a different, valid file (manifes
 digest, and PNGs, whose chunks carry CRCs, still must not read differently).
 """
 
+import json
 import pathlib
 
 import numpy as np
 import pytest
 
-from selfsup_jax.data import DatasetWriter, StereoCalibration, image_size, load_dataset
+from selfsup_jax.data import CalibrationError, DatasetWriter, StereoCalibration, image_size, load_dataset
 from selfsup_jax.data.experience import DataError
 from selfsup_jax.data.pairs import Pairs, read_pairs, write_pairs
 
@@ -119,3 +120,29 @@ def test_manifest_cut_at_a_line_boundary_is_refused(data, tmp_path):
     plain = tmp_path / "plain.csv"
     plain.write_text(text.split("\n", 1)[1])
     assert list(read_pairs(plain).rows()) == list(read_pairs(paths["pairs.csv"]).rows())
+
+
+def test_numbers_beyond_range_are_data_errors_naming_the_file(tmp_path):
+    """Numbers that are valid JSON but overflow a float, or have more digits than Python parses."""
+    calib = StereoCalibration(fu=30.0, fv=30.0, cu=9.5, cv=5.5, baseline=0.2, width=W, height=H)
+    with DatasetWriter(tmp_path / "ds") as writer:
+        with writer.experience("exp", calib) as ew:
+            ew.add_frame(np.zeros((H, W, 3), np.uint8), np.zeros((H, W, 3), np.uint8), 0.0)
+    calib_file, index = tmp_path / "ds" / "exp" / "calib.json", tmp_path / "ds" / "dataset.json"
+    good_calib, good_index = calib_file.read_text(), index.read_text()
+    values = json.loads(good_calib)
+    cases = [
+        (calib_file, json.dumps({**values, "fu": 10**400}), r"field 'fu' must be a finite number"),
+        (calib_file, json.dumps({**values, "width": 10**400}), r"field 'width' must be a positive integer"),
+        (calib_file, json.dumps(values)[:-1] + ', "extra": ' + "7" * 5000 + "}", r"not valid JSON"),
+        (index, good_index.rstrip()[:-1] + ', "extra": ' + "7" * 5000 + "}", r"not valid JSON"),
+    ]
+    for path, text, why in cases:
+        path.write_text(text)
+        with pytest.raises(DataError, match=rf"{path}: .*{why}"):
+            load_dataset(tmp_path / "ds")
+        calib_file.write_text(good_calib)
+        index.write_text(good_index)
+    assert load_dataset(tmp_path / "ds")[0].calibration.to_dict() == calib.to_dict()  # the files were restored
+    with pytest.raises(CalibrationError, match=r"field 'baseline' must be a finite number, got 1000.*\(401 "):
+        StereoCalibration(**{**values, "baseline": 10**400})

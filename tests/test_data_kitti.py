@@ -144,3 +144,31 @@ def test_shared_kitti_pair_in_odometry_layout(tmp_path, shared_data):
     assert np.median(error) < 1.0 and np.mean(error < 2.0) > 0.85
     depth = f * b / disparity[np.isfinite(disparity)]
     assert depth.min() >= 0.1 and depth.max() <= 400.0
+
+
+def _not_text(good: bytes) -> dict[str, bytes]:
+    """Damaged copies of a text file: a byte that is not UTF-8, a NUL byte, a cut inside a UTF-8 character."""
+    return {"not UTF-8": good[:5] + b"\xff" + good[5:], "NUL": good[:5] + b"\x00" + good[5:],
+            "cut character": good + "é".encode()[:1]}
+
+
+def test_damaged_text_files_are_data_errors_naming_the_file(tmp_path):
+    rng = np.random.default_rng(4)
+    _write_sequence(tmp_path, "00", 2, rng)
+    seq = tmp_path / "sequences" / "00"
+    for path in (seq / "calib.txt", seq / "times.txt"):
+        good = path.read_bytes()
+        for name, damaged in _not_text(good).items():
+            path.write_bytes(damaged)
+            with pytest.raises(DataError, match=rf"{path}: (not UTF-8 text|contains NUL bytes)"):
+                load_dataset(tmp_path)
+        path.write_bytes(good)
+    poses = tmp_path / "poses" / "00.txt"
+    experience = load_dataset(tmp_path)[0]
+    good = poses.read_bytes()
+    poses.write_bytes(good[:good.index(b"\n") + 1])  # one row for two frames
+    with pytest.raises(DataError, match=rf"{poses}: 1 rows, expected 2 \(one per frame of {seq / 'times.txt'}\)"):
+        experience.ground_truth()
+    poses.write_bytes(good[:5] + b"\xff" + good[5:])
+    with pytest.raises(DataError, match=rf"{poses}: not UTF-8 text"):
+        experience.ground_truth()

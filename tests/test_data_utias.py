@@ -149,3 +149,23 @@ def test_utias_errors(tmp_path):
     temporal.write_text(lines[0][: lines[0].rindex(",")] + "\n")
     with pytest.raises(DataError, match=r"transforms_temporal\.txt: line 1 has 15"):
         load_dataset(root, calibration="inthedark", runs=[0])
+
+
+def test_damaged_text_files_are_data_errors_naming_the_file(tmp_path):
+    rng = np.random.default_rng(3)
+    root = tmp_path / "data"
+    _write_utias(root, rng, GRIZZLY)
+    for path in (root / "run_000000" / "transforms_temporal.txt", root / "run_000001" / "transforms_spatial.txt",
+                 root / "run_000001" / "timestamps_images.txt"):
+        good = path.read_bytes()
+        for damaged, why in ((good[:5] + b"\xff" + good[5:], "not UTF-8 text"),
+                             (good[:5] + b"\x00" + good[5:], "contains NUL bytes"),
+                             (good + "é".encode()[:1], "not UTF-8 text")):  # cut inside a character
+            path.write_bytes(damaged)
+            with pytest.raises(DataError, match=rf"{path}: {why}"):
+                load_dataset(root, calibration="inthedark").experiences[1].ground_truth()
+        path.write_bytes(good)
+    stamps = root / "run_000001" / "timestamps_images.txt"
+    stamps.write_text("inf,1500000000000000000\n")
+    with pytest.raises(DataError, match=rf"{stamps}: line 1 is not `pose_id, timestamp_ns`"):
+        load_dataset(root, calibration="inthedark")

@@ -15,6 +15,15 @@ class CalibrationError(ValueError):
     """A calibration value is missing, non-finite or out of range."""
 
 
+MAX_IMAGE_SIDE = 2**31 - 1  # pixels; beyond any camera (and OpenCV's int sizes)
+
+
+def _shown(value: Any, limit: int = 60) -> str:
+    """repr of a value for a message, shortened (a damaged file may hold a 4000-digit number)."""
+    text = repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}… ({len(text)} characters)"
+
+
 @dataclasses.dataclass(frozen=True)
 class StereoCalibration:
     """Rectified stereo pinhole camera.
@@ -46,19 +55,19 @@ class StereoCalibration:
             value = getattr(self, name)
             try:
                 value = float(value)
-            except (TypeError, ValueError):
-                fail(name, f"must be a number, got {value!r}")
+            except (TypeError, ValueError, OverflowError):  # OverflowError: an integer beyond float's range
+                fail(name, f"must be a finite number, got {_shown(value)}")
             if not math.isfinite(value):
                 fail(name, f"must be finite, got {value}")
             object.__setattr__(self, name, value)
         for name in ("width", "height"):
             value = getattr(self, name)
             try:
-                whole = int(value) == value and int(value) > 0
+                whole = int(value) == value and 0 < int(value) <= MAX_IMAGE_SIDE
             except (TypeError, ValueError, OverflowError):
                 whole = False
             if isinstance(value, bool) or not whole:
-                fail(name, f"must be a positive integer, got {value!r}")
+                fail(name, f"must be a positive integer (at most {MAX_IMAGE_SIDE}), got {_shown(value)}")
             object.__setattr__(self, name, int(value))
         for name in ("fu", "fv", "baseline"):
             if getattr(self, name) <= 0:
@@ -135,7 +144,7 @@ class StereoCalibration:
             values = json.loads(data.decode("utf-8"))
         except UnicodeDecodeError as e:
             raise CalibrationError(f"{path}: not UTF-8 text (byte {e.start}); the file is corrupt") from None
-        except (json.JSONDecodeError, RecursionError) as e:
+        except (ValueError, RecursionError) as e:  # ValueError: also an integer of over 4300 digits
             raise CalibrationError(f"{path}: not valid JSON ({e})") from None
         return cls.from_dict(values, source=str(path))
 

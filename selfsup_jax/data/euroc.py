@@ -26,6 +26,7 @@ maps by indentation, scalars, inline lists spanning lines, comments), so PyYAML 
 from __future__ import annotations
 
 import dataclasses
+import io
 import pathlib
 from typing import Any
 
@@ -34,7 +35,7 @@ import numpy as np
 
 from selfsup_jax.data import transforms
 from selfsup_jax.data.calibration import CalibrationError, StereoCalibration
-from selfsup_jax.data.experience import DataError, Dataset, Experience
+from selfsup_jax.data.experience import DataError, Dataset, Experience, read_text_file
 
 MAX_GT_GAP_S = 0.1
 
@@ -67,7 +68,7 @@ def read_simple_yaml(path: str | pathlib.Path) -> dict[str, Any]:
     path = pathlib.Path(path)
     if not path.is_file():
         raise DataError(f"{path}: file not found")
-    lines = path.read_text().splitlines()
+    lines = read_text_file(path).splitlines()
     root: dict[str, Any] = {}
     stack: list[tuple[int, dict[str, Any]]] = [(-1, root)]
     i = 0
@@ -256,7 +257,7 @@ def _image_list(cam_dir: pathlib.Path) -> dict[int, pathlib.Path]:
     if not csv.is_file():
         return {int(name[:-4]): data / name for name in present if name[:-4].isdigit()}
     frames = {}
-    for line_no, line in enumerate(csv.read_text().splitlines(), start=1):
+    for line_no, line in enumerate(read_text_file(csv).splitlines(), start=1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
         fields = [f.strip() for f in line.split(",")]
@@ -276,8 +277,10 @@ def _ground_truth_loader(mav: pathlib.Path, stamps_ns: np.ndarray, T_body_cam: n
         return None
 
     def load() -> np.ndarray:
+        text = read_text_file(path)
         try:
-            table = np.loadtxt(path, delimiter=",", comments="#", ndmin=2, dtype=np.float64)
+            table = np.loadtxt(io.StringIO(text, newline=None), delimiter=",", comments="#", ndmin=2,
+                               dtype=np.float64)
         except ValueError as e:
             raise DataError(f"{path}: cannot parse ground truth ({e})") from None
         if table.shape[1] < 8 or len(table) < 2:

@@ -72,7 +72,7 @@ def _read_json(path: pathlib.Path) -> Any:
     text = read_text_file(path)
     try:
         return json.loads(text)
-    except (json.JSONDecodeError, RecursionError) as e:
+    except (ValueError, RecursionError) as e:  # ValueError: also an integer of over 4300 digits
         raise DataError(f"{path}: not valid JSON ({e})") from None
 
 

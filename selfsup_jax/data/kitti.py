@@ -25,7 +25,7 @@ from collections.abc import Iterable
 import numpy as np
 
 from selfsup_jax.data.calibration import CalibrationError, StereoCalibration, default_T_sv
-from selfsup_jax.data.experience import DataError, Dataset, Experience, image_size
+from selfsup_jax.data.experience import DataError, Dataset, Experience, image_size, read_text_file
 from selfsup_jax.data.folder import read_poses_txt
 
 CAMERA_HEIGHT = 1.65  # metres, camera 0 above the road (KITTI set-up)
@@ -51,7 +51,7 @@ def read_calib_txt(path: str | pathlib.Path) -> dict[str, np.ndarray]:
     if not path.is_file():
         raise DataError(f"{path}: calibration file not found")
     entries = {}
-    for line_no, line in enumerate(path.read_text().splitlines(), start=1):
+    for line_no, line in enumerate(read_text_file(path).splitlines(), start=1):
         if not line.strip():
             continue
         key, sep, values = line.partition(":")
@@ -99,7 +99,7 @@ def _read_times(path: pathlib.Path) -> np.ndarray:
     if not path.is_file():
         raise DataError(f"{path}: file not found")
     try:
-        times = np.array([float(x) for x in path.read_text().split()], dtype=np.float64)
+        times = np.array([float(x) for x in read_text_file(path).split()], dtype=np.float64)
     except ValueError as e:
         raise DataError(f"{path}: cannot parse timestamps ({e})") from None
     if times.size == 0:
@@ -161,7 +161,14 @@ def read_sequence(path: str | pathlib.Path, camera: str = "auto",
         poses_file = pathlib.Path(poses_file)
         T_cam0_left = np.eye(4)
         T_cam0_left[:3, 3] = -t_left
-        loader = lambda: read_poses_txt(poses_file) @ T_cam0_left  # noqa: E731
+        n = len(times)
+
+        def loader() -> np.ndarray:
+            poses = read_poses_txt(poses_file)
+            if poses.shape[0] != n:
+                raise DataError(f"{poses_file}: {poses.shape[0]} rows, expected {n} (one per frame of "
+                                f"{times_file})")
+            return poses @ T_cam0_left
     return Experience(
         name=path.name, calibration=calib, left_paths=left, right_paths=right, timestamps=times,
         metadata={"sequence": path.name, "camera": camera}, ground_truth_loader=loader,

@@ -37,7 +37,7 @@ import numpy as np
 
 from selfsup_jax.data import transforms
 from selfsup_jax.data.calibration import StereoCalibration
-from selfsup_jax.data.experience import DataError, Dataset, Experience, image_size
+from selfsup_jax.data.experience import DataError, Dataset, Experience, image_size, read_text_file
 
 TEACH_RUN = 0
 WIDTH, HEIGHT = 512, 384
@@ -87,7 +87,7 @@ def read_transforms(path: str | pathlib.Path,
     if not path.is_file():
         raise DataError(f"{path}: file not found")
     rows = []
-    for line_no, line in enumerate(path.read_text().splitlines(), start=1):
+    for line_no, line in enumerate(read_text_file(path).splitlines(), start=1):
         if not line.strip() or line.lstrip().startswith("#"):
             continue
         fields = [f.strip() for f in line.split(",")]
@@ -204,13 +204,13 @@ def _timestamps(run_dir: pathlib.Path, pose_ids: list[int]) -> tuple[np.ndarray,
     if not path.is_file():
         return np.asarray(pose_ids, dtype=np.float64), "pose_id"
     stamps = {}
-    for line_no, line in enumerate(path.read_text().splitlines(), start=1):
+    for line_no, line in enumerate(read_text_file(path).splitlines(), start=1):
         if not line.strip():
             continue
         fields = line.split(",")
         try:
             stamps[int(float(fields[0]))] = float(fields[1]) * 1e-9
-        except (ValueError, IndexError):
+        except (ValueError, IndexError, OverflowError):  # OverflowError: a pose id of 'inf'
             raise DataError(f"{path}: line {line_no} is not `pose_id, timestamp_ns`") from None
     missing = [p for p in pose_ids if p not in stamps]
     if missing:
