@@ -10,7 +10,7 @@ import json
 from absl import app, flags
 from ml_collections import config_flags
 
-from selfsup_jax.locking import WorkdirInUse
+from selfsup_jax import cli
 from selfsup_jax.place_recognition.pipeline import build_pairs
 
 _CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/pairs.py", "Stage-1 configuration.",
@@ -22,10 +22,8 @@ _OVERWRITE = flags.DEFINE_bool("overwrite", False, "Replace an existing output f
 
 def main(argv):
     del argv
-    try:
+    with cli.user_errors():  # the project's errors (damaged data, a full disk, ...) as one line, exit status 1
         report = build_pairs(_CONFIG.value, _DATA.value, _OUT.value, overwrite=_OVERWRITE.value)
-    except WorkdirInUse as e:
-        raise SystemExit(f"error: {e}") from None
     summary = {"out": _OUT.value, "sampling": report["sampling"], "edges": report["edges"]}
     evaluation = report["ground_truth_evaluation"]
     if isinstance(evaluation, dict):

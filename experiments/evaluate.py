@@ -12,6 +12,7 @@ import pathlib
 from absl import app, flags
 from ml_collections import config_flags
 
+from selfsup_jax import cli
 from selfsup_jax.localization.evaluate import evaluate
 
 _CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/evaluate.py", "Evaluation config.",
@@ -27,7 +28,8 @@ def main(argv):
     out = _OUT.value or (str(pathlib.Path(_WORKDIR.value) / "eval") if _WORKDIR.value else None)
     if out is None:
         raise app.UsageError("--out is required without --workdir")
-    evaluate(_CONFIG.value, _WORKDIR.value, _DATA.value, out, overwrite=_OVERWRITE.value)
+    with cli.user_errors():  # the project's errors (damaged data, a full disk, ...) as one line, exit status 1
+        evaluate(_CONFIG.value, _WORKDIR.value, _DATA.value, out, overwrite=_OVERWRITE.value)
 
 
 if __name__ == "__main__":

@@ -10,8 +10,8 @@ reuses the stages that finished (see `selfsup_jax.localization.main_job`).
 from absl import app, flags
 from ml_collections import config_flags
 
+from selfsup_jax import cli
 from selfsup_jax.localization.main_job import run_main_job
-from selfsup_jax.locking import WorkdirInUse
 
 _CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/run.py", "Main job config.",
                                           lock_config=True)
@@ -20,10 +20,8 @@ _WORKDIR = flags.DEFINE_string("workdir", None, "Work directory of the job.", re
 
 def main(argv):
     del argv
-    try:
+    with cli.user_errors():  # the project's errors (damaged data, a full disk, ...) as one line, exit status 1
         run_main_job(_CONFIG.value, _WORKDIR.value)
-    except WorkdirInUse as e:
-        raise SystemExit(f"error: {e}") from None
 
 
 if __name__ == "__main__":

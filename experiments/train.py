@@ -12,7 +12,7 @@ import json
 from absl import app, flags
 from ml_collections import config_flags
 
-from selfsup_jax.locking import WorkdirInUse
+from selfsup_jax import cli
 from selfsup_jax.training.train import train_and_evaluate
 
 config_flags.DEFINE_config_file("config", None, "Training config file.", lock_config=True)
@@ -22,10 +22,8 @@ flags.mark_flags_as_required(["config", "workdir"])
 
 def main(argv):
     del argv
-    try:
+    with cli.user_errors():  # the project's errors (damaged data, a full disk, ...) as one line, exit status 1
         final = train_and_evaluate(flags.FLAGS.config, flags.FLAGS.workdir)
-    except WorkdirInUse as e:
-        raise SystemExit(f"error: {e}") from None
     print(json.dumps(final, indent=1))
 
 

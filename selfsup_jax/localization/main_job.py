@@ -83,8 +83,11 @@ def read_marker(folder: pathlib.Path) -> dict | None:
     if not path.is_file():
         return None
     try:
-        return json.loads(path.read_text())
-    except json.JSONDecodeError as e:
+        marker = json.loads(path.read_text())
+        if not isinstance(marker, dict):
+            raise ValueError(f"a JSON {type(marker).__name__}, not an object")
+        return marker
+    except ValueError as e:  # also UnicodeDecodeError (not UTF-8)
         raise StageError(f"{path}: corrupt completion marker ({e}); delete {folder} to redo the stage") from None
 
 
