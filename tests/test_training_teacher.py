@@ -265,3 +265,12 @@ def test_teacher_report_counts_acceptances_and_errors(tmp_path):
     assert report["accepted_median_translation_error_m"] == pytest.approx(0.05)
     assert report["accepted_share_within_0.1m"] == 1.0
     assert report["day_accepted_share"] == pytest.approx(1 / 2)
+
+
+def test_read_odometry_names_the_file_for_a_bare_array(tmp_path):
+    from selfsup_jax.data import DataError
+
+    np.save(tmp_path / "vo.npy", np.zeros(3))
+    (tmp_path / "vo.npy").rename(tmp_path / "correspondences.npz")
+    with pytest.raises(DataError, match="correspondences.npz"):
+        data_lib.read_odometry(tmp_path / "correspondences.npz")

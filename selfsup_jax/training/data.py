@@ -108,7 +108,7 @@ def read_odometry(path: str | pathlib.Path) -> dict[str, np.ndarray]:
         with np.load(path, allow_pickle=False) as f:
             names = [str(n) for n in f["names"]]
             odometry = {name: np.asarray(f[f"vo_{i}"], np.float64) for i, name in enumerate(names)}
-    except (KeyError, ValueError, OSError, EOFError) as e:
+    except (KeyError, ValueError, OSError, EOFError, TypeError, NotImplementedError) as e:
         raise DataError(f"{path}: cannot read the stage-1 VO ({type(e).__name__}: {e})") from None
     for name, vo in odometry.items():
         if vo.ndim != 3 or vo.shape[1:] != (4, 4) or not np.all(np.isfinite(vo)):
