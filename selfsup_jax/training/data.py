@@ -181,7 +181,8 @@ class PairLoader:
         its classical stereo pose as T_ts_prior where the teacher accepts it (prior_valid).
       relight, relight_fraction, seed: optional `relight.NightRelight`; then one image of a pair
         within one drive that has its VO prior is re-lit towards night with probability
-        `relight_fraction` (the draw and the night are functions of (seed, pair)).
+        `relight_fraction` (the draw and the night are functions of (seed, pair): a pair drawn again gets
+        the same night; temporal pairs are drawn at random, so each night is seen about once).
     """
 
     def __init__(self, dataset: Dataset, pairs: Pairs, cache: DisparityCache,
