@@ -10,6 +10,8 @@ from typing import Any
 
 import numpy as np
 
+from selfsup_jax.data import textfile
+
 
 class CalibrationError(ValueError):
     """A calibration value is missing, non-finite or out of range."""
@@ -134,16 +136,9 @@ class StereoCalibration:
     @classmethod
     def load(cls, path: str | pathlib.Path) -> "StereoCalibration":
         path = pathlib.Path(path)
+        text = textfile.read_text(path, CalibrationError, what="calibration file")
         try:
-            data = path.read_bytes()
-        except FileNotFoundError:
-            raise CalibrationError(f"{path}: calibration file not found") from None
-        except OSError as e:
-            raise CalibrationError(f"{path}: cannot be read ({e.strerror or e})") from None
-        try:
-            values = json.loads(data.decode("utf-8"))
-        except UnicodeDecodeError as e:
-            raise CalibrationError(f"{path}: not UTF-8 text (byte {e.start}); the file is corrupt") from None
+            values = json.loads(text)
         except (ValueError, RecursionError) as e:  # ValueError: also an integer of over 4300 digits
             raise CalibrationError(f"{path}: not valid JSON ({e})") from None
         return cls.from_dict(values, source=str(path))

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from selfsup_jax.atomic import WriteError
+from selfsup_jax.data import textfile
 from selfsup_jax.data.calibration import StereoCalibration
 
 
@@ -26,31 +27,9 @@ class DataError(ValueError):
 
 
 def read_text_file(path: str | pathlib.Path, complete_lines: bool = False) -> str:
-    """The UTF-8 text of a data file; DataError naming it when it is missing, unreadable or not text.
-
-    With `complete_lines`, a non-empty file must end with a newline: a line-based file cut short (a
-    full disk, an interrupted copy) almost always ends mid-line, and its last number would otherwise
-    be read, shortened, as if it were whole.
-    """
-    path = pathlib.Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise DataError(f"{path}: file not found") from None
-    except OSError as e:
-        raise DataError(f"{path}: cannot be read ({e.strerror or e})") from None
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as e:
-        raise DataError(f"{path}: not UTF-8 text (byte {e.start}: {data[e.start:e.start + 1]!r}); "
-                        f"the file is corrupt or not the expected file") from None
-    if "\x00" in text:
-        raise DataError(f"{path}: contains NUL bytes; the file is corrupt or not the expected file")
-    if complete_lines and text.strip() and not text.endswith("\n"):
-        raise DataError(f"{path}: the last line does not end with a newline, so the file looks truncated "
-                        f"(cut short while it was written or copied); if it is complete, end it with a "
-                        f"newline")
-    return text
+    """The UTF-8 text of a data file; DataError naming it when it is missing, unreadable or not text
+    (`textfile.read_text`; with `complete_lines` a non-empty file must end with a newline)."""
+    return textfile.read_text(path, DataError, complete_lines)
 
 
 def read_image(path: str | pathlib.Path) -> np.ndarray:
