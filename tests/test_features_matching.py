@@ -81,6 +81,41 @@ def test_invalid_targets_are_never_assigned():
     np.testing.assert_allclose(got, (p / p.sum(-1, keepdims=True)) @ coords[valid], rtol=1e-5, atol=1e-4)
 
 
+def test_windowed_soft_assign_is_the_softmax_over_each_window(block_maps):
+    rng = np.random.default_rng(6)
+    src = _normalised(rng, (4, 18))
+    dense, uv = features.dense_descriptors(block_maps, 2)
+    trg, coords = np.asarray(dense).reshape(-1, 18), np.asarray(uv).reshape(-1, 2)
+    valid = rng.uniform(size=(16, 32)) > 0.2
+    grid_valid = valid.reshape(8, 2, 16, 2).all(axis=(1, 3)).reshape(-1)
+    # The last centre lies far outside the image: its window holds no target.
+    centres = np.array([[5.0, 3.0], [20.0, 10.0], [31.0, 15.0], [200.0, 200.0]], np.float32)
+    radius, temperature = 4.5, 0.05
+    uv_got, found = jax.jit(lambda s, m: matching.soft_assign_maps(
+        s, m, temperature, 40, 2, trg_valid=jnp.asarray(valid), centres=jnp.asarray(centres), radius=radius,
+        with_found=True))(jnp.asarray(src), block_maps)
+    np.testing.assert_array_equal(np.asarray(found), [True, True, True, False])
+    for i in range(3):
+        inside = grid_valid & (np.abs(coords - centres[i]).max(-1) <= radius)
+        logits = src[i].astype(np.float64) @ trg[inside].T / 18 / temperature
+        p = np.exp(logits - logits.max())
+        np.testing.assert_allclose(uv_got[i], p @ coords[inside] / p.sum(), rtol=1e-5, atol=1e-4)
+    np.testing.assert_array_equal(np.asarray(uv_got[3]), [0.0, 0.0])
+    # The spread pass sees the same windows.
+    targets = centres + 1.0
+    _, spread = matching.soft_assign_maps(jnp.asarray(src), block_maps, temperature, 40, 2,
+                                          trg_valid=jnp.asarray(valid), targets=jnp.asarray(targets), cap=3.0,
+                                          centres=jnp.asarray(centres), radius=radius)
+    inside = grid_valid & (np.abs(coords - centres[0]).max(-1) <= radius)
+    logits = src[0].astype(np.float64) @ trg[inside].T / 18 / temperature
+    p = np.exp(logits - logits.max())
+    d2 = np.minimum(np.sum((coords[inside] - targets[0]) ** 2, -1), 9.0)
+    np.testing.assert_allclose(spread[0], p @ d2 / p.sum(), rtol=1e-4)
+    assert float(spread[3]) == 0.0
+    with pytest.raises(ValueError, match="centres of shape"):
+        matching.soft_assign_maps(jnp.asarray(src), block_maps, temperature, 40, 2, radius=radius)
+
+
 @pytest.fixture(scope="module")
 def block_maps():
     """Random encoder-like block maps for a 16x32 image (scales 1, 2, 4, 8)."""

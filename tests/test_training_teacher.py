@@ -208,6 +208,26 @@ def test_rescored_inliers_are_those_of_the_returned_pose():
     np.testing.assert_allclose(rescored.T_ts, expected, atol=1e-4)
 
 
+def test_search_centres_are_the_prior_projections_or_the_own_pixel():
+    rng = np.random.default_rng(11)
+    camera = geometry.StereoCamera(*(jnp.float32(x) for x in (100.0, 110.0, 64.0, 32.0, 0.2)))
+    p_src = np.c_[rng.uniform(-2, 2, (6, 2)), rng.uniform(3, 9, 6)].astype(np.float32)
+    p_src[5] = [0.0, 0.0, 1.0]  # moved behind the target camera by the prior below
+    uv_src = rng.uniform(0, 100, (6, 2)).astype(np.float32)
+    valid = np.array([True, True, True, True, False, True])
+    T = np.eye(4)
+    T[:3, 3] = [0.4, -0.1, -2.0]
+    got = np.asarray(losses.search_centres(jnp.asarray(uv_src), jnp.asarray(p_src), jnp.asarray(valid), camera,
+                                           jnp.asarray(T, jnp.float32)))
+    q = p_src.astype(np.float64) + T[:3, 3]
+    expected = np.c_[64.0 + 100.0 * q[:, 0] / q[:, 2], 32.0 + 110.0 * q[:, 1] / q[:, 2]]
+    np.testing.assert_allclose(got[:4], expected[:4], rtol=1e-5)
+    # No depth, or behind the camera: the point's own pixel; no prior: every point's own pixel.
+    np.testing.assert_array_equal(got[4:], uv_src[4:])
+    no_prior = losses.search_centres(jnp.asarray(uv_src), jnp.asarray(p_src), jnp.asarray(valid), camera, None)
+    np.testing.assert_array_equal(np.asarray(no_prior), uv_src)
+
+
 def test_train_step_with_every_lever_learns_without_nan(tmp_path):
     write_plane_dataset(tmp_path / "world", num_frames=5)
     dataset = load_dataset(tmp_path / "world")
@@ -221,6 +241,7 @@ def test_train_step_with_every_lever_learns_without_nan(tmp_path):
     config = tiny_config(temporal_fraction=0.5, spread_weight=1.0, score_weight=1.0, rescore=True,
                          min_inlier_ratio=0.05, depth_weighting=True, loss_space="image", loss_cap=10.0)
     config.model.match_valid_only = True
+    config.model.match_search_radius = 12.0  # windows centred on the VO prior's projections
     config.model.image_height, config.model.image_width = 64, 128
     settings = losses.settings_from_config(config)
     assert settings.uses_teacher

@@ -33,6 +33,8 @@ def get_config(arg=None):
     config.model.match_stride = 1  # target grid stride of the soft assignment; 1 = every pixel
     config.model.descriptor_eps = 1e-6  # variance guard of the per-pixel descriptor normalisation
     config.model.match_valid_only = False  # soft assignment over target pixels with a valid disparity only
+    # Soft assignment only within this many pixels of each point's prior location (0 = whole image).
+    config.model.match_search_radius = 0.0
     config.model.descriptor_block_norm = False  # every encoder block weighs the same in the descriptor ZNCC
     config.model.descriptor_instance_norm = False  # every descriptor channel standardised over the image
     config.model.descriptor_head = 0  # channels of a learned full-resolution descriptor map (0 = none)

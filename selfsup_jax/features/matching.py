@@ -40,6 +40,8 @@ def _streaming_soft_assign(
     temperature: float,
     targets: jnp.ndarray | None = None,
     cap: float = 0.0,
+    centres: jnp.ndarray | None = None,
+    radius: float = 0.0,
 ):
     """Online-softmax weighted mean of target coordinates (and, optionally, the spread around a target).
 
@@ -51,10 +53,13 @@ def _streaming_soft_assign(
       targets: optional (N, 2) points t_i; then the expected capped squared distance
         sum_j p_ij min(|q_j - t_i|^2, cap^2) is accumulated in the same pass.
       cap: cap of that squared distance in pixels (0 = no cap).
+      centres, radius: with radius > 0, source i only takes the targets within `radius` pixels (max
+        norm) of centres[i], (N, 2) (u, v): a prior search window.
 
     Returns:
-      (N, 2) float32 expected coordinates; (0, 0) for a source whose targets are all invalid. With
-      `targets`, a tuple (coordinates, (N,) expected capped squared distances; 0 where all invalid).
+      (coordinates, spread, found): (N, 2) float32 expected coordinates, (0, 0) for a source without
+      any valid target; (N,) expected capped squared distances (zeros without `targets`); (N,) bool,
+      the source had at least one valid target.
     """
     num_src, channels = src_desc.shape
     # Folding 1 / (C * tau) into the source descriptors makes the chunk logits one matmul.
@@ -65,6 +70,12 @@ def _streaming_soft_assign(
     with_spread = targets is not None
     if with_spread:
         targets = targets.astype(jnp.float32)
+    windowed = radius > 0
+    if windowed:
+        if centres is None or tuple(centres.shape) != (num_src, 2):
+            raise ValueError(f"soft assignment: a search radius needs centres of shape ({num_src}, 2), "
+                             f"got {None if centres is None else centres.shape}")
+        centres = jax.lax.stop_gradient(centres.astype(jnp.float32))
 
     @jax.checkpoint
     def body(carry, chunk):
@@ -72,7 +83,11 @@ def _streaming_soft_assign(
         desc, coords, valid = chunk_fn(chunk)
         coords = coords.astype(jnp.float32)
         logits = jnp.dot(src, desc.astype(jnp.float32).T)
-        logits = jnp.where(valid[None, :], logits, -jnp.inf)
+        allowed = valid[None, :]
+        if windowed:
+            offset = jnp.abs(coords[None, :, :] - centres[:, None, :]).max(axis=-1)
+            allowed = allowed & (offset <= radius)
+        logits = jnp.where(allowed, logits, -jnp.inf)
         # The result does not depend on the shift, so it carries no gradient.
         new_max = jax.lax.stop_gradient(jnp.maximum(running_max, logits.max(axis=-1)))
         weights = jnp.exp(logits - new_max[:, None])
@@ -93,9 +108,9 @@ def _streaming_soft_assign(
         jnp.zeros((num_src,), jnp.float32),
     )
     (_, total, weighted, spread), _ = jax.lax.scan(body, init, chunks)
-    safe_total = jnp.where(total > 0, total, 1.0)
-    mean = weighted / safe_total[:, None]
-    return (mean, spread / safe_total) if with_spread else mean
+    found = total > 0
+    safe_total = jnp.where(found, total, 1.0)
+    return weighted / safe_total[:, None], spread / safe_total, found
 
 
 def soft_assign(
@@ -147,7 +162,7 @@ def soft_assign(
         jnp.pad(trg_coords, ((0, pad), (0, 0))).reshape(num_chunks, chunk, 2),
         jnp.pad(valid, (0, pad)).reshape(num_chunks, chunk),
     )
-    return _streaming_soft_assign(src_desc, chunks, lambda c: c, temperature)
+    return _streaming_soft_assign(src_desc, chunks, lambda c: c, temperature)[0]
 
 
 def _grid_row_chunks(image_hw, stride: int, chunk_size: int, valid=None, every_pixel: bool = True):
@@ -188,6 +203,9 @@ def soft_assign_maps(
     trg_valid: jnp.ndarray | None = None,
     targets: jnp.ndarray | None = None,
     cap: float = 0.0,
+    centres: jnp.ndarray | None = None,
+    radius: float = 0.0,
+    with_found: bool = False,
 ):
     """Soft assignment over the target's descriptor grid, built chunk by chunk from the block maps.
 
@@ -208,10 +226,13 @@ def soft_assign_maps(
         part only when every pixel of its stride x stride cell is valid.
       targets, cap: optional (N, 2) points and cap: also return the expected capped squared distance
         of each source's assignment from its target (`_streaming_soft_assign`).
+      centres, radius: with radius > 0, source i is assigned only over the grid points within `radius`
+        pixels (max norm) of centres[i], (N, 2) (u, v): a prior window (no gradient through centres).
+      with_found: also return (N,) bool, the source had a valid grid point to be assigned to.
 
     Returns:
       (N, 2) float32 (u, v) pixels, differentiable in src_desc and the block maps; with `targets`, the
-      tuple (uv, (N,) expected capped squared distance).
+      tuple (uv, (N,) expected capped squared distance); `with_found` appends the found mask.
     """
     image_hw = trg_descriptor_maps[0].shape[:2]
     if trg_valid is not None and tuple(trg_valid.shape) != tuple(image_hw):
@@ -225,7 +246,11 @@ def soft_assign_maps(
         coords = jnp.stack([u, v], axis=-1).reshape(-1, 2)
         return desc.reshape(-1, desc.shape[-1]), coords, valid.reshape(-1)
 
-    return _streaming_soft_assign(src_desc, chunks, chunk_fn, temperature, targets, cap)
+    uv, spread, found = _streaming_soft_assign(src_desc, chunks, chunk_fn, temperature, targets, cap,
+                                               centres, radius)
+    out = (uv, spread) if targets is not None else (uv,)
+    out = out + (found,) if with_found else out
+    return out if len(out) > 1 else out[0]
 
 
 @flax.struct.dataclass
@@ -236,11 +261,13 @@ class SoftMatch:
       uv: (N, 2) float32, soft-assigned target points (u, v) pixels.
       descriptors: (N, C) float32, normalised target descriptors bilinearly sampled at uv.
       scores: (N,) float32, target scores bilinearly sampled at uv.
+      found: (N,) bool, the source had a valid target point (within its window, if any).
     """
 
     uv: jnp.ndarray
     descriptors: jnp.ndarray
     scores: jnp.ndarray
+    found: jnp.ndarray
 
 
 def soft_match(
@@ -252,6 +279,8 @@ def soft_match(
     stride: int = 1,
     eps: float = 1e-6,
     trg_valid: jnp.ndarray | None = None,
+    centres: jnp.ndarray | None = None,
+    radius: float = 0.0,
 ) -> SoftMatch:
     """`soft_assign_maps`, then the target descriptor and score at each soft-assigned point.
 
@@ -259,13 +288,15 @@ def soft_match(
       src_desc: (N, C) normalised source descriptors.
       trg_descriptor_maps: target block maps of one image (see `soft_assign_maps`).
       trg_scores: (H, W) target score map.
-      temperature, chunk_size, stride, eps, trg_valid: as in `soft_assign_maps`.
+      temperature, chunk_size, stride, eps, trg_valid, centres, radius: as in `soft_assign_maps`.
     """
-    uv = soft_assign_maps(src_desc, trg_descriptor_maps, temperature, chunk_size, stride, eps, trg_valid)
+    uv, found = soft_assign_maps(src_desc, trg_descriptor_maps, temperature, chunk_size, stride, eps, trg_valid,
+                                 centres=centres, radius=radius, with_found=True)
     return SoftMatch(
         uv=uv,
         descriptors=descriptors_lib.sample_descriptors(trg_descriptor_maps, uv, eps),
         scores=sampling.bilinear_sample(trg_scores, uv),
+        found=found,
     )
 
 

@@ -73,6 +73,10 @@ class LossSettings:
         gradient, as in the paper's default).
       match_valid_only: the soft assignment only takes target pixels with a valid disparity (a match
         without depth is no use to the E-step).
+      match_search_radius: with r > 0, each source point's soft assignment only takes target grid points
+        within r pixels (max norm) of a prior location: its projection under the pair's prior pose (VO
+        or classical teacher) where it has one, else its own position (the teach & repeat prior: the two
+        cameras are close; as localization's `search_radius_px`). 0 = the whole image (the paper).
       visibility_threshold: with a prior pose (temporal pairs, `Teacher`), a source point is in the
         loss when its projection t_i lies in the target image and the target disparity there agrees
         with its projected disparity within this many pixels (not occluded).
@@ -108,6 +112,7 @@ class LossSettings:
     score_weight: float = 0.0
     score_threshold: float = 2.0
     match_valid_only: bool = False
+    match_search_radius: float = 0.0
     visibility_threshold: float = 1.0
 
     @property
@@ -132,7 +137,7 @@ class LossSettings:
                              f"got {self.loss_space!r}")
         if not 0 <= self.min_inlier_ratio <= 1:
             raise ValueError(f"config field 'train.min_inlier_ratio' must be in [0, 1], got {self.min_inlier_ratio}")
-        for name in ("spread_weight", "score_weight", "spread_cap"):
+        for name in ("spread_weight", "score_weight", "spread_cap", "match_search_radius"):
             if getattr(self, name) < 0:
                 raise ValueError(f"config field 'train.{name}' must be >= 0, got {getattr(self, name)}")
         if self.uses_teacher and (self.svd_gradient or self.weighted_loss):
@@ -157,7 +162,9 @@ class Correspondences:
       valid_src: (N,) bool, the source point has a valid disparity and depth.
       desc_src: (N, C) float32 normalised source descriptors.
       score_src: (N,) float32 source scores at the keypoints.
-      (The last three are always set by `correspondences`; the teacher and its loss terms need them.)
+      search_centres: (N, 2) float32 centres of the soft assignment's prior windows (None without).
+      (valid_src, desc_src and score_src are always set by `correspondences`; the teacher and its loss
+      terms need them.)
     """
 
     uv_src: jax.Array
@@ -169,6 +176,7 @@ class Correspondences:
     valid_src: jax.Array | None = None
     desc_src: jax.Array | None = None
     score_src: jax.Array | None = None
+    search_centres: jax.Array | None = None
 
 
 def sample_disparity(disparity: jax.Array, valid: jax.Array, uv: jax.Array):
@@ -202,6 +210,7 @@ def correspondences(
     trg_valid: jax.Array,
     camera: geometry.StereoCamera,
     settings: LossSettings,
+    prior_pose: jax.Array | None = None,
 ) -> Correspondences:
     """Differentiable soft correspondences of one image pair.
 
@@ -211,28 +220,49 @@ def correspondences(
       src_disparity, trg_disparity: (H, W) float32, 0 where invalid; src_valid, trg_valid: (H, W) bool.
       camera: stereo intrinsics (scalar fields).
       settings: static settings.
+      prior_pose: optional (4, 4) T_ts prior; with `settings.match_search_radius` > 0 each source
+        point's window is centred on its projection under it (None = identity: its own position).
     """
     uv_src = keypoints_lib.spatial_softmax_keypoints(
         src_logits, settings.cell_size, settings.keypoint_temperature
     )
     desc_src = descriptors_lib.sample_descriptors(src_maps, uv_src, settings.descriptor_eps)
     score_src = sampling.bilinear_sample(src_scores, uv_src)
+    d_src, ok_src = sample_disparity(src_disparity, src_valid, uv_src)
+    depth = dict(min_depth=settings.min_depth, max_depth=settings.max_depth)
+    p_src, in_src = geometry.stereo_to_points(jnp.concatenate([uv_src, d_src[:, None]], -1), camera, **depth)
+    centres = search_centres(uv_src, p_src, ok_src & in_src, camera, prior_pose) \
+        if settings.match_search_radius > 0 else None
     match = matching.soft_match(
         desc_src, trg_maps, trg_scores, settings.match_temperature, settings.match_chunk_size,
         settings.match_stride, settings.descriptor_eps, trg_valid if settings.match_valid_only else None,
+        centres=centres, radius=settings.match_search_radius,
     )
-    d_src, ok_src = sample_disparity(src_disparity, src_valid, uv_src)
     d_trg, ok_trg = sample_disparity(trg_disparity, trg_valid, match.uv)
-    depth = dict(min_depth=settings.min_depth, max_depth=settings.max_depth)
-    p_src, in_src = geometry.stereo_to_points(jnp.concatenate([uv_src, d_src[:, None]], -1), camera, **depth)
     p_trg, in_trg = geometry.stereo_to_points(jnp.concatenate([match.uv, d_trg[:, None]], -1), camera, **depth)
-    valid = ok_src & ok_trg & in_src & in_trg
+    valid = ok_src & ok_trg & in_src & in_trg & match.found
     weights = 0.5 * (matching.zncc(desc_src, match.descriptors) + 1.0) * score_src * match.scores
     return Correspondences(
         uv_src=uv_src, uv_trg=match.uv, p_src=p_src, p_trg=p_trg,
         weights=jnp.where(valid, weights, 0.0), valid=valid, valid_src=ok_src & in_src,
-        desc_src=desc_src, score_src=score_src,
+        desc_src=desc_src, score_src=score_src, search_centres=centres,
     )
+
+
+def search_centres(uv_src: jax.Array, p_src: jax.Array, valid_src: jax.Array, camera,
+                   prior_pose: jax.Array | None) -> jax.Array:
+    """(N, 2) centres of the soft assignment's prior windows, without gradient.
+
+    Each source point's projection g(T p_src) under the prior pose T where the point has a depth and
+    lies in front of the target camera; its own position otherwise, and everywhere when there is no
+    prior (identity: the teach & repeat assumption that the cameras are close).
+    """
+    if prior_pose is None:
+        return jax.lax.stop_gradient(uv_src)
+    p = geometry.transform_points(jax.lax.stop_gradient(prior_pose).astype(p_src.dtype), p_src)
+    in_front = valid_src & (p[..., 2] > 1e-3)
+    uv, _ = _project(jnp.where(in_front[..., None], p, 1.0), camera, "image")
+    return jax.lax.stop_gradient(jnp.where(in_front[..., None], uv, uv_src))
 
 
 def e_step(corr: Correspondences, key: jax.Array, camera: geometry.StereoCamera,
@@ -495,5 +525,6 @@ def settings_from_config(config: Any) -> LossSettings:
         score_weight=float(train.get("score_weight", 0.0)),
         score_threshold=float(train.get("score_threshold", 2.0)),
         match_valid_only=bool(model.get("match_valid_only", False)),
+        match_search_radius=float(model.get("match_search_radius", 0.0)),
         visibility_threshold=float(train.get("visibility_threshold", 1.0)),
     )

@@ -72,10 +72,11 @@ def _network(model: nn.Module, params: Any, batch: Batch):
     return split(out.keypoint_logits), split(out.scores), tuple(split(m) for m in out.descriptor_maps)
 
 
-def _pair_e_step(logits, scores, maps, src_disp, src_valid, trg_disp, trg_valid, camera, key, settings):
+def _pair_e_step(logits, scores, maps, src_disp, src_valid, trg_disp, trg_valid, camera, key, settings,
+                 prior_pose=None):
     corr = losses.correspondences(
         logits[0], scores[0], tuple(m[0] for m in maps), scores[1], tuple(m[1] for m in maps),
-        src_disp, src_valid, trg_disp, trg_valid, camera, settings,
+        src_disp, src_valid, trg_disp, trg_valid, camera, settings, prior_pose,
     )
     return corr, losses.e_step(corr, key, camera, settings)
 
@@ -103,15 +104,18 @@ def _teacher_losses(model: nn.Module, params: Any, batch: Batch, keys: jax.Array
     use_prior = batch.prior_valid if batch.prior_valid is not None else jnp.zeros((b,), bool)
 
     def per_pair(logits, scores, maps, src_disp, src_valid, trg_disp, trg_valid, camera, key, T_prior, use):
+        # The soft assignment's prior windows sit where the prior pose puts each point, else at its own pixel.
+        window_pose = None if T_prior is None else jnp.where(use, T_prior, jnp.eye(4, dtype=T_prior.dtype))
         corr, estimate = _pair_e_step(logits, scores, maps, src_disp, src_valid, trg_disp, trg_valid, camera,
-                                      key, settings)
+                                      key, settings, window_pose)
         teacher = losses.make_teacher(corr, estimate, settings, camera, trg_disp, trg_valid, T_prior, use)
         spread = None
         if settings.spread_weight > 0:
             _, spread = matching.soft_assign_maps(
                 corr.desc_src, tuple(m[1] for m in maps), settings.match_temperature, settings.match_chunk_size,
                 settings.match_stride, settings.descriptor_eps, trg_valid if settings.match_valid_only else None,
-                targets=losses.spread_targets(corr, teacher, camera), cap=settings.spread_cap)
+                targets=losses.spread_targets(corr, teacher, camera), cap=settings.spread_cap,
+                centres=corr.search_centres, radius=settings.match_search_radius)
         loss, terms = losses.teacher_loss(corr, teacher, settings, camera, spread)
         return corr, estimate, teacher, loss, terms
 
