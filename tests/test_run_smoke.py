@@ -40,6 +40,14 @@ def test_main_job_smoke(smoke, capsys):
     checkpoint = report["checkpoints"]["learned"]
     assert checkpoint.startswith(str(workdir / "train" / "checkpoints"))
     assert list((workdir / "train" / "checkpoints").glob("*/extractor.npz"))
+    # Each validation also logs which target the monitored training pairs trained against (the world has
+    # ground truth): every pair of the sample has one kind.
+    records = [json.loads(line) for line in (workdir / "train" / "metrics.jsonl").read_text().splitlines()]
+    val_steps = [r["step"] for r in records if r["split"] == "val"]
+    monitored = [r for r in records if r["split"] == "targets"]
+    assert [r["step"] for r in monitored] == val_steps
+    assert monitored[0]["num_pairs"] == config.train.train.num_target_pairs
+    assert sum(monitored[0][f"{k}_share"] for k in ("vo", "vo_relit", "classical", "estep")) == pytest.approx(1.0)
     for name in ("report.md", "report.json", "frames.npz"):
         assert (workdir / "eval" / name).is_file()
     assert list((workdir / "eval").glob("inliers_*.png"))

@@ -51,6 +51,9 @@ def get_config(arg=None):
     config.train.grad_clip_norm = 0.0  # clip gradients to this global norm (0 = off)
     config.train.num_devices = 0  # data-parallel devices (0 = all); batch_size must divide evenly
     config.train.num_val_pairs = 256  # validation pairs evaluated at each eval (0 = all of pairs_val)
+    # Training pairs (the first steps' batches) whose target kind and error are logged at each validation
+    # (split 'targets'; monitoring with ground truth; 0 = off).
+    config.train.num_target_pairs = 64
     config.train.loss = "selfsup"  # 'selfsup' (EM keypoint loss) or 'supervised' (ground-truth pose, ablation)
     config.train.svd_gradient = False  # ablation: differentiate through the weighted-SVD refit of T_ts
     config.train.weighted_loss = False  # ablation: weight the keypoint loss by the normalised w_i

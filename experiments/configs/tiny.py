@@ -25,6 +25,7 @@ def get_config(arg=None):
     config.train.eval_every = 2  # steps between validation runs
     config.train.checkpoint_every = 1  # steps between checkpoints
     config.train.num_val_pairs = 4  # validation pairs per evaluation
+    config.train.num_target_pairs = 2  # training pairs whose target is monitored
     config.train.ransac_hypotheses = 32  # few minimal sets: 8 keypoints per image
     config.train.ransac_chunk_size = 32  # hypotheses scored at once
     return config

@@ -214,6 +214,18 @@ class PairLoader:
     def __len__(self) -> int:
         return len(self.pairs)
 
+    def _relight_draw(self, row: Row):
+        """(side re-lit or None, the generator that draws its night): a function of (seed, row)."""
+        rng = np.random.default_rng([self.seed, zlib.crc32(repr(tuple(row)).encode())])
+        if self.relight is None or self.relight_fraction <= 0 or row[0] != row[2] or self.drive_poses is None \
+                or row[0] not in self.drive_poses or not rng.random() < self.relight_fraction:
+            return None, rng
+        return ("source" if rng.random() < 0.5 else "target"), rng
+
+    def relit_side(self, row: Row) -> str | None:
+        """'source' or 'target' where `load_rows` re-lights that image of the pair, else None."""
+        return self._relight_draw(row)[0]
+
     def frame(self, name: str, k: int):
         """(left image, NaN-marked disparity, calibration) of one frame."""
         experience = self.dataset[name]
@@ -250,9 +262,8 @@ class PairLoader:
                     prior[j], valid[j] = odometry_pose(self.drive_poses[s], ks, kt), True
         if self.relight is not None and self.relight_fraction > 0:
             for j, (row, camera) in enumerate(zip(rows, cameras)):
-                rng = np.random.default_rng([self.seed, zlib.crc32(repr(tuple(row)).encode())])
-                if valid[j] and row[0] == row[2] and rng.random() < self.relight_fraction:
-                    side = "source" if rng.random() < 0.5 else "target"
+                side, rng = self._relight_draw(row)
+                if valid[j] and side is not None:
                     fields[f"{side}_image"][j] = self.relight(fields[f"{side}_image"][j],
                                                               fields[f"{side}_disparity"][j], *camera, rng=rng)
         if self.teacher is not None:

@@ -49,6 +49,7 @@ from selfsup_jax.training import checkpoints, classical_teacher, losses, paralle
 from selfsup_jax.training import data as data_lib
 from selfsup_jax.training import state as state_lib
 from selfsup_jax.training import step as step_lib
+from selfsup_jax.training import targets as targets_lib
 
 METRICS_FILE = "metrics.jsonl"
 # What temporal pairs (neighbouring frames of one drive) train against: the E-step's pose, as every
@@ -57,6 +58,7 @@ TEMPORAL_TARGETS = ("estep", "vo")
 TIME_KEY = "time"
 # Validation RANSAC keys do not depend on the step, so the curves show the network's progress alone.
 _VAL_KEY_FOLD = 0x7A11D
+_TARGET_KEY_FOLD = 0x7A26E
 
 
 class MetricsLog:
@@ -394,6 +396,18 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
         log.write({"step": 0, "split": "teacher", **report})
         print(f"classical teacher on the validation pairs: {report}", flush=True)
 
+    # Which target a fixed sample of training pairs (the first steps' batches) trains against, and how
+    # often each kind is right (monitoring only).
+    temporal = float(train_cfg.temporal_fraction), int(train_cfg.temporal_max_gap)
+    num_target = int(train_cfg.get("num_target_pairs", 0)) if not supervised else 0
+    target_rows = [r for s in range(1, -(-num_target // batch_size) + 1)
+                   for r in data_lib.training_rows(s, batch_size, train_loader.pairs, dataset, seed, *temporal)]
+    target_names = {n for r in target_rows for n in (r[0], r[2])}
+    with_target_gt = bool(target_rows) and all(dataset[n].has_ground_truth for n in target_names)
+    target_gt = data_lib.relative_ground_truth(dataset, target_rows) if with_target_gt else None
+    target_night = np.array([r[0] in night or r[2] in night for r in target_rows], bool)
+    target_key = jax.random.fold_in(root_key, _TARGET_KEY_FOLD)
+
     t0 = time.time()
     last_val: dict = {}
 
@@ -402,6 +416,16 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
         result = validator(state.params)
         log.write({"step": step, "split": "val", **result,
                    TIME_KEY: {"wall": time.time(), "seconds": time.perf_counter() - t}})
+        if with_target_gt:
+            t = time.perf_counter()
+            # The validation step (no priors in its batch: one compiled shape for both).
+            estimate = lambda batch: jax.device_get(eval_step(
+                state.params, parallel.shard_batch(batch.replace(T_ts_prior=None, prior_valid=None), mesh),
+                target_key))
+            report = targets_lib.target_report(train_loader, target_rows, estimate, target_gt, target_night,
+                                               batch_size, settings.min_inlier_ratio)
+            log.write({"step": step, "split": "targets", **report,
+                       TIME_KEY: {"wall": time.time(), "seconds": time.perf_counter() - t}})
         return result
 
     if start == 0:
@@ -410,7 +434,6 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
 
     eval_every, log_every = int(train_cfg.eval_every), int(train_cfg.log_every)
     ckpt_every = int(train_cfg.checkpoint_every)
-    temporal = float(train_cfg.temporal_fraction), int(train_cfg.temporal_max_gap)
     prefetch = data_lib.Prefetcher(
         lambda s: train_loader.load_rows(data_lib.training_rows(s, batch_size, train_loader.pairs, dataset, seed,
                                                                 *temporal)),
