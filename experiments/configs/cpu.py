@@ -49,10 +49,10 @@ def get_config(arg=None):
     config.train.temporal_target = "vo"
     config.train.temporal_max_gap = 3  # 1..3 frames apart: with the VO teacher larger gaps need no E-step
     # A teacher that beats identity: depth-weighted E-step, enough hypotheses for inlier ratios of 10 %
-    # (1024 minimal sets: 64 % chance of an all-inlier set), inliers re-scored after the refit, and a
-    # pair in the loss only with a well-supported pose.
+    # (2048 minimal sets: 87 % chance of an all-inlier set; the step costs the same as with 1024),
+    # inliers re-scored after the refit, and a pair in the loss only with a well-supported pose.
     config.train.depth_weighting = True
-    config.train.ransac_hypotheses = 1024
+    config.train.ransac_hypotheses = 2048
     config.train.rescore = True
     config.train.min_inliers = 10
     config.train.min_inlier_ratio = 0.05
@@ -62,6 +62,10 @@ def get_config(arg=None):
     config.train.spread_cap = 10.0
     config.train.score_weight = 1.0
     config.model.match_valid_only = True
+    # The soft assignment looks for each source point only within 32 px of where its prior puts it (the
+    # VO or classical pose where the pair has one, else its own pixel, as localization searches): the
+    # E-step beat the identity on 96 % of the day validation pairs at step 800 instead of 85 % (BUILD_NOTES).
+    config.model.match_search_radius = 32.0
     # Descriptors that tell places apart across lighting: every block-map channel standardised over the
     # image removes the per-channel offset that ReLU features share at every pixel and that moves with
     # the light (ZNCC 0.8-1.0 everywhere without it; -0.2-0.3 between unrelated keypoints with it).
