@@ -17,7 +17,7 @@ projection leaves the target image (or lies behind the camera), and those occlud
 E-step pose's lateral slope against the true lateral offset over the pairs (least squares through
 the origin over the successful pairs, vehicle frame; 1 = right, 0 = the identity's answer) and the
 share of pairs whose E-step translation error is below the identity's, |t_true| (failures count as
-not below).
+not below), over all pairs and over the day pairs (neither experience labelled night).
 """
 
 from __future__ import annotations
@@ -84,6 +84,8 @@ def _pair_figures(fwd, params, loader, dataset, rows) -> dict:
             T_sv.append(dataset[chunk[b][0]].calibration.T_sv)
     e, pose_error = np.concatenate(errors), np.array(pose_error)
     T_est, T_true, T_sv, ok = np.stack(T_est), np.stack(T_true), np.stack(T_sv), np.array(success)
+    night = {e.name for e in dataset if str(e.metadata.get("label", "")).lower() == "night"}
+    day = np.array([s not in night and t not in night for s, _, t, _ in rows], bool)
     _, true_lateral, _ = metrics.vehicle_offsets(T_true, T_sv)
     _, estimated_lateral, _ = metrics.vehicle_offsets(T_est, T_sv)
     median = lambda x: float(np.median(x)) if x.size else None
@@ -95,7 +97,10 @@ def _pair_figures(fwd, params, loader, dataset, rows) -> dict:
             "median_inliers": float(np.median(inliers)), "success_rate": float(np.mean(success)),
             "pose_within_0.5m": float(np.mean(pose_error < 0.5)), "pose_within_2m": float(np.mean(pose_error < 2.0)),
             "lateral_slope": metrics.slope_through_origin(estimated_lateral, true_lateral, ok),
-            **metrics.identity_comparison(T_est, T_true, ok)}
+            **metrics.identity_comparison(T_est, T_true, ok),
+            "day_pairs": int(day.sum()),
+            "day_share_beats_identity": metrics.identity_comparison(T_est[day], T_true[day], ok[day])[
+                "share_beats_identity"]}
 
 
 def main(argv):
@@ -149,7 +154,8 @@ def main(argv):
               f"within 2 m {r['pose_within_2m']:.0%}; E-step lateral slope against the true lateral offset "
               f"{fmt(r['lateral_slope'], '.2f')} (1 = right, 0 = no motion), beats the identity (translation error "
               f"below |t_true|, median {fmt(r['median_identity_translation_error_m'], '.2f')} m) on "
-              f"{fmt(r['share_beats_identity'], '.0%')} of the pairs ({r['pairs']} pairs)", flush=True)
+              f"{fmt(r['share_beats_identity'], '.0%')} of the pairs ({r['pairs']} pairs; "
+              f"{fmt(r['day_share_beats_identity'], '.0%')} of the {r['day_pairs']} day pairs)", flush=True)
     if _JSON.value:
         pathlib.Path(_JSON.value).write_text(json.dumps(report, indent=1))
 
