@@ -22,7 +22,8 @@ from selfsup_jax import geometry
 from selfsup_jax.data import load_dataset
 from selfsup_jax.data.disparity import DisparityCache
 from selfsup_jax.features import matching
-from selfsup_jax.localization import evaluate, inference
+from selfsup_jax.extractor import inference
+from selfsup_jax.localization import evaluate
 from selfsup_jax.localization.localize import keypoint_points
 from selfsup_jax.training.checkpoints import load_trained
 

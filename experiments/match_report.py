@@ -39,7 +39,7 @@ from selfsup_jax.localization import metrics
 from selfsup_jax.training import checkpoints, losses
 from selfsup_jax.training import data as data_lib
 from selfsup_jax.training import step as step_lib
-from selfsup_jax.training import train as train_lib
+from selfsup_jax.training import state as state_lib
 
 _CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/cpu.py", "Training config file.")
 _DATA = flags.DEFINE_string("data", None, "Dataset folder with ground truth.", required=True)
@@ -107,7 +107,7 @@ def main(argv):
     loader = data_lib.PairLoader(dataset, val_pairs, cache, source=str(pathlib.Path(_PAIRS.value) / VAL_FILE))
     # The initialisation `experiments.train` starts from.
     init_key = jax.random.fold_in(jax.random.key(int(config.train.seed)), 0)
-    state, model, _ = train_lib.create_state(config, init_key)
+    state, model, _ = state_lib.create_state(config, init_key)
     if _WORKDIR.value:
         manager = checkpoints.checkpoint_manager(pathlib.Path(_WORKDIR.value))
         step = manager.best_step() or manager.latest_step()

@@ -161,7 +161,7 @@ def test_checkpoint_from_another_config_names_the_field(tmp_path):
 
     from experiments.configs import tiny
     from selfsup_jax.training import checkpoints
-    from selfsup_jax.training.train import create_state
+    from selfsup_jax.training.state import create_state
 
     config = tiny.get_config()
     state = create_state(config, jax.random.key(0))[0]

@@ -263,7 +263,7 @@ def _trained_workdir(workdir: pathlib.Path) -> dict:
     its checksums, as the training leaves them. Returns each step's parameters."""
     import jax
 
-    from selfsup_jax.training.train import create_state
+    from selfsup_jax.training.state import create_state
 
     config = tiny_config()
     state = create_state(config, jax.random.key(0))[0]
@@ -342,7 +342,7 @@ def _tiny_extractor_inputs():
     import jax
 
     from experiments.configs import paper
-    from selfsup_jax.localization import inference
+    from selfsup_jax.extractor import inference
 
     config = paper.get_config().model
     config.update(width=1 / 16, image_height=32, image_width=64)
@@ -626,7 +626,7 @@ def test_full_disk_keeps_the_earlier_extractor_and_dataset(tmp_path):
     import jax
 
     from selfsup_jax.data import DatasetWriter, load_dataset
-    from selfsup_jax.localization import export
+    from selfsup_jax.extractor import export
 
     config, shapes = _tiny_extractor_inputs()
     path = tmp_path / "extractor.npz"

@@ -8,8 +8,9 @@ import pytest
 
 from experiments.configs import paper
 from selfsup_jax.data import StereoCalibration
+from selfsup_jax.extractor import inference
 from selfsup_jax.geometry import StereoCamera
-from selfsup_jax.localization import classical, inference
+from selfsup_jax.localization import classical
 from selfsup_jax.localization.localize import LocalizationSettings, localize
 
 CONFIG = paper.get_config().model

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from experiments.configs import paper
-from selfsup_jax.localization import export, inference
+from selfsup_jax.extractor import export, inference
 
 CONFIG = paper.get_config().model
 CONFIG.update(width=1 / 16, image_height=32, image_width=64)
@@ -43,7 +43,7 @@ def test_exported_runs_without_model_code(artifact, tmp_path):
     np.save(tmp_path / "image.npy", image)
     script = f"""
 import sys, numpy as np
-from selfsup_jax.localization.export import load_exported
+from selfsup_jax.extractor.export import load_exported
 out = load_exported({str(path)!r})(np.load({str(tmp_path / 'image.npy')!r}))
 np.savez({str(tmp_path / 'out.npz')!r}, *[np.asarray(x) for x in out])
 loaded = sorted(m for m in sys.modules if m.startswith(('selfsup_jax.features', 'flax')))

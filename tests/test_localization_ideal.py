@@ -21,7 +21,7 @@ from selfsup_jax.data import StereoCalibration
 from selfsup_jax.features import descriptors as descriptors_lib
 from selfsup_jax.features import matching
 from selfsup_jax.geometry import path_errors
-from selfsup_jax.localization.inference import DenseFeatures, Features
+from selfsup_jax.extractor.inference import DenseFeatures, Features
 from selfsup_jax.localization.localize import LocalizationSettings, localize, localize_dense
 from selfsup_jax.world import build_world, calibration, cast, make_drives
 from selfsup_jax.world.generate import as_plain

@@ -16,7 +16,7 @@ from selfsup_jax.training import data as data_lib
 from selfsup_jax.training import losses, parallel, step
 from selfsup_jax.training.classical_teacher import ClassicalPose
 from selfsup_jax.training.relight import NightRelight
-from selfsup_jax.training.train import create_state
+from selfsup_jax.training.state import create_state
 from training_data import tiny_config, write_plane_dataset
 
 

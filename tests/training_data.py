@@ -116,7 +116,7 @@ def compiled_step(num_devices: int):
     import jax
 
     from selfsup_jax.training import losses, parallel, step
-    from selfsup_jax.training.train import create_state
+    from selfsup_jax.training.state import create_state
 
     config = tiny_config()
     state, model, tx = create_state(config, jax.random.key(0))

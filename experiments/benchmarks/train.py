@@ -32,11 +32,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from selfsup_jax.localization.inference import extract_features
+from selfsup_jax.extractor.inference import extract_features
 from selfsup_jax.training import losses, parallel
 from selfsup_jax.training import step as step_lib
 from selfsup_jax.training.data import make_batch
-from selfsup_jax.training.train import create_state
+from selfsup_jax.training.state import create_state
 
 
 def _time(fn, repeats):

@@ -230,7 +230,7 @@ class LearnedMethod:
     name = "learned"
 
     def __init__(self, params: Any, model_config: Any, settings: LocalizationSettings, batch_size: int):
-        from selfsup_jax.localization.inference import make_extractor
+        from selfsup_jax.extractor.inference import make_extractor
 
         self.dense = settings.matcher == "dense"
         self.extractor = make_extractor(params, model_config)
@@ -523,7 +523,7 @@ def _shape_mismatches(checkpoint_dir: pathlib.Path, config: Any) -> list[str]:
     """Parameter arrays whose shape in the checkpoint differs from the network that `config` builds."""
     import orbax.checkpoint as ocp
 
-    from selfsup_jax.training.train import create_state
+    from selfsup_jax.training.state import create_state
 
     expected = jax.eval_shape(lambda: create_state(config, jax.random.key(0))[0]).params
     try:
@@ -595,7 +595,7 @@ def export_next_to(trained) -> pathlib.Path:
     without one stays unverified until the training resumes from it), so a read-only checkpoint with an
     intact extractor is never written to.
     """
-    from selfsup_jax.localization import export
+    from selfsup_jax.extractor import export
     from selfsup_jax.training import checkpoints
 
     checkpoints.write_extractor(trained.path, trained.params, trained.config.model)

@@ -26,7 +26,7 @@ from selfsup_jax.features import descriptors as descriptors_lib
 from selfsup_jax.features import matching, sampling
 from selfsup_jax.geometry import (PoseEstimate, StereoCamera, inverse_depth_weights, ransac_pose,
                                   stereo_to_points)
-from selfsup_jax.localization.inference import DenseFeatures, Features
+from selfsup_jax.extractor.inference import DenseFeatures, Features
 
 MATCHERS = ("dense", "sparse")
 

@@ -37,16 +37,19 @@ from typing import Any, NamedTuple
 
 import jax
 import ml_collections
+import numpy as np
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers
 
 from selfsup_jax import atomic
+from selfsup_jax.extractor import export
+from selfsup_jax.training.state import create_state
 
 CONFIG_FILE = "config.json"
 CHECKPOINT_DIR = "checkpoints"
 CORRUPT_DIR = "checkpoints_corrupt"
 CHECKSUM_FILE = "CHECKSUMS.json"
-EXTRACTOR_FILE = "extractor.npz"  # localization.export.FILENAME
+EXTRACTOR_FILE = export.FILENAME
 BEST_METRIC = "val_median_inliers"
 KEEP_LATEST = 2  # so that a damaged latest checkpoint leaves an intact one to resume from
 
@@ -235,8 +238,6 @@ def extractor_intact(step_dir: str | pathlib.Path) -> bool:
         except OSError:
             return False
     try:
-        import numpy as np
-
         with np.load(path, allow_pickle=False) as data:
             for name in data.files:
                 data[name]
@@ -249,8 +250,6 @@ def write_extractor(step_dir: str | pathlib.Path, params: Any, model_config: Any
     """Writes STEP_DIR/extractor.npz again from `params` when it is missing or damaged (so that it always
     holds this step's parameters); True when it did. Writes no checksums: evaluation calls this, and
     only the training, which knows a checkpoint is intact, records checksums (`finish`)."""
-    from selfsup_jax.localization import export
-
     step_dir = pathlib.Path(step_dir)
     if extractor_intact(step_dir):
         return False
@@ -453,8 +452,6 @@ def load_trained(workdir: str | pathlib.Path, which: str = "best") -> Trained:
     the damage (resuming the training once sets damaged checkpoints aside). Other checkpoints are not
     read, except for their metrics files when the best one is asked for. Nothing is written.
     """
-    from selfsup_jax.training.train import create_state  # the model and optimiser from the config
-
     if which not in ("best", "latest"):
         raise ValueError(f"checkpoint must be 'best' or 'latest', got {which!r}")
     config = read_config(workdir)

@@ -1,4 +1,8 @@
-"""Training state, optimiser and model construction from a config (SPEC §6)."""
+"""Training state, optimiser and model construction from a config (SPEC §6).
+
+`create_state(config, key)` builds all three from a training config; the checkpoint reader uses it
+for the structure it restores into, the loop for step 0.
+"""
 
 from __future__ import annotations
 
@@ -7,7 +11,11 @@ from typing import Any
 import flax.struct
 import jax
 import jax.numpy as jnp
+import ml_collections
 import optax
+
+from selfsup_jax.features import pretrained
+from selfsup_jax.features.unet import FeatureNet, feature_net_from_config
 
 
 @flax.struct.dataclass
@@ -53,3 +61,20 @@ def create_train_state(params: Any, tx: optax.GradientTransformation) -> TrainSt
         opt_state=tx.init(params),
         skipped_steps=jnp.zeros((), jnp.int32),
     )
+
+
+def init_params(config: ml_collections.ConfigDict, key: jax.Array) -> Any:
+    """The network's 'params' collection at initialisation (VGG16 weights loaded when configured)."""
+    model = feature_net_from_config(config.model)
+    height, width = int(config.model.image_height), int(config.model.image_width)
+    params = model.init(key, jnp.zeros((1, height, width, 3), jnp.float32))["params"]
+    if config.model.pretrained_weights:
+        params = pretrained.load_vgg16_weights(config.model.pretrained_weights, params)
+    return params
+
+
+def create_state(config: ml_collections.ConfigDict,
+                 key: jax.Array) -> tuple[TrainState, FeatureNet, optax.GradientTransformation]:
+    """(TrainState at step 0, model, optimiser) described by a training config."""
+    tx = create_optimizer(config.train)
+    return create_train_state(init_params(config, key), tx), feature_net_from_config(config.model), tx

@@ -41,8 +41,6 @@ from selfsup_jax import atomic, geometry, locking, plotting
 from selfsup_jax.data import load_dataset
 from selfsup_jax.data.disparity import DisparityCache
 from selfsup_jax.data.pairs import TRAIN_FILE, VAL_FILE, read_pairs
-from selfsup_jax.features import pretrained
-from selfsup_jax.features.unet import feature_net_from_config
 from selfsup_jax.localization import metrics
 from selfsup_jax.progress import Progress
 from selfsup_jax.training import checkpoints, classical_teacher, losses, parallel, relight
@@ -110,22 +108,6 @@ class MetricsLog:
                 os.truncate(self.path, size)
             raise atomic.WriteError(self.path, e, True, kept=f"its first {size} bytes (the earlier lines) "
                                     "are kept") from e
-
-
-def _init_params(config: ml_collections.ConfigDict, key: jax.Array) -> Any:
-    model = feature_net_from_config(config.model)
-    height, width = int(config.model.image_height), int(config.model.image_width)
-    params = model.init(key, jnp.zeros((1, height, width, 3), jnp.float32))["params"]
-    if config.model.pretrained_weights:
-        params = pretrained.load_vgg16_weights(config.model.pretrained_weights, params)
-    return params
-
-
-def create_state(config: ml_collections.ConfigDict, key: jax.Array):
-    """(TrainState at step 0, model, optimiser) described by a training config."""
-    tx = state_lib.create_optimizer(config.train)
-    return (state_lib.create_train_state(_init_params(config, key), tx), feature_net_from_config(config.model),
-            tx)
 
 
 def _check_resumable(workdir: pathlib.Path, config: ml_collections.ConfigDict) -> None:
@@ -362,7 +344,7 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
     checkpoints.write_config(workdir, config)
     seed = int(train_cfg.seed)
     root_key = jax.random.key(seed)
-    state, model, tx = create_state(config, jax.random.fold_in(root_key, 0))
+    state, model, tx = state_lib.create_state(config, jax.random.fold_in(root_key, 0))
     state = parallel.replicate(state, mesh)
     start, state = checkpoints.restore_latest(workdir, state)
     manager = checkpoints.checkpoint_manager(workdir)

@@ -74,7 +74,8 @@ def export_extractor(
     Returns:
       The path written.
     """
-    from selfsup_jax.localization.inference import extract_features, image_shape
+    # Imported here, not at the top: loading an artifact (`load_exported`) must not import the model code.
+    from selfsup_jax.extractor.inference import extract_features, image_shape
 
     path = pathlib.Path(path)
     if path.exists() and not overwrite:
