@@ -13,7 +13,7 @@ from absl import app, flags
 from ml_collections import config_flags
 
 from selfsup_jax import cli
-from selfsup_jax.localization.evaluate import evaluate
+from selfsup_jax.evaluation.runner import evaluate
 
 _CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/evaluate.py", "Evaluation config.",
                                           lock_config=True)

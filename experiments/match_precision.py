@@ -21,9 +21,9 @@ from absl import app, flags
 from selfsup_jax import geometry
 from selfsup_jax.data import load_dataset
 from selfsup_jax.data.disparity import DisparityCache
-from selfsup_jax.features import matching
+from selfsup_jax.evaluation import associations
 from selfsup_jax.extractor import inference
-from selfsup_jax.localization import evaluate
+from selfsup_jax.features import matching
 from selfsup_jax.localization.localize import keypoint_points
 from selfsup_jax.training.checkpoints import load_trained
 
@@ -44,7 +44,7 @@ def main(argv):
     model = trained.config.model
     dense = jax.jit(lambda x: inference.extract_dense_features(trained.params, x, model))
     teach, repeat = dataset[_TEACH.value], dataset[_REPEAT.value]
-    keyframes = evaluate.ground_truth_association(teach, repeat)
+    keyframes = associations.ground_truth_association(teach, repeat)
     T_world_teach, T_world_repeat = teach.ground_truth(), repeat.ground_truth()
     calib = teach.calibration
     camera = geometry.StereoCamera.from_calibration(calib)

@@ -4,14 +4,14 @@
         [--config.ablations=True]
 
 Outputs go to WORKDIR/{world,pairs,train,eval} (and WORKDIR/ablations/* with ablations); a re-run
-reuses the stages that finished (see `selfsup_jax.localization.main_job`).
+reuses the stages that finished (see `selfsup_jax.pipeline`).
 """
 
 from absl import app, flags
 from ml_collections import config_flags
 
 from selfsup_jax import cli
-from selfsup_jax.localization.main_job import run_main_job
+from selfsup_jax.pipeline import run_main_job
 
 _CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/run.py", "Main job config.",
                                           lock_config=True)

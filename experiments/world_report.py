@@ -22,6 +22,7 @@ from selfsup_jax import plotting
 from selfsup_jax.data import load_dataset
 from selfsup_jax.data.disparity import compute_disparity
 from selfsup_jax.data.folder import staged_folder
+from selfsup_jax.evaluation import world_inliers
 from selfsup_jax.progress import track
 from selfsup_jax.world import exact_disparity, render_depth, world_from_metadata
 from selfsup_jax.world import report as wr
@@ -102,9 +103,9 @@ def build_report(data: str, out: pathlib.Path) -> dict:
 
     # (d) ORB across experiences at the same places.
     orb_frames = wr.place_frames(poses, wr.reference_places(poses, _ORB_PLACES.value))
-    matrix = wr.orb_inlier_matrix(dataset, orb_frames, calib)
-    per_pair = wr.pair_means(matrix)
-    by_gap = wr.inliers_by_gap(matrix)
+    matrix = world_inliers.orb_inlier_matrix(dataset, orb_frames, calib)
+    per_pair = world_inliers.pair_means(matrix)
+    by_gap = world_inliers.inliers_by_gap(matrix)
     noon_night = float(per_pair[noon, night])
     ratio = by_gap[1] / max(noon_night, 1e-9)
     cell = max(1, 480 // len(per_pair))  # heatmap draws one pixel per entry: enlarge the cells
@@ -113,7 +114,7 @@ def build_report(data: str, out: pathlib.Path) -> dict:
                             xlabel="experience index (0 = first)", ylabel="experience index")
     plotting.save_png(out / "orb_inliers.png", heat)
 
-    counts = [wr.feature_counts([dataset[e].left(int(k)) for k in orb_frames[e][::3]])
+    counts = [world_inliers.feature_counts([dataset[e].left(int(k)) for k in orb_frames[e][::3]])
               for e in range(len(dataset))]
     report = {
         "dataset": str(data),

@@ -27,8 +27,8 @@ USER_ERRORS = (
     ("selfsup_jax.locking", "WorkdirInUse"),
     ("selfsup_jax.locking", "LockUnavailable"),
     ("selfsup_jax.training.checkpoints", "CheckpointError"),
-    ("selfsup_jax.localization.main_job", "StageError"),
-    ("selfsup_jax.localization.evaluate", "EvaluationError"),
+    ("selfsup_jax.pipeline", "StageError"),
+    ("selfsup_jax.evaluation.errors", "EvaluationError"),
 )
 
 

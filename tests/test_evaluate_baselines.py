@@ -12,7 +12,9 @@ from experiments.configs import evaluate as evaluate_config
 from selfsup_jax import plotting
 from selfsup_jax.data import Dataset, load_dataset
 from selfsup_jax.data.calibration import default_T_sv
-from selfsup_jax.localization import evaluate, metrics
+from selfsup_jax.evaluation import methods, runner
+from selfsup_jax.evaluation import report as report_lib
+from selfsup_jax.localization import metrics
 from selfsup_jax.training.train import validation_pose_metrics
 
 T_SV = default_T_sv(1.5, 15.0)
@@ -49,21 +51,21 @@ YAW = np.radians([2.0, -3.0, 1.0, 4.0, -1.5, 0.5, -2.5, 3.5])
 
 def test_true_offsets_are_the_vehicle_frame_lateral_offset_and_yaw():
     T_world_map, T_world_live, _ = _scene(LATERAL, YAW)
-    lateral, yaw = evaluate.true_offsets(T_world_map, T_world_live, T_SV)
+    lateral, yaw = report_lib.true_offsets(T_world_map, T_world_live, T_SV)
     np.testing.assert_allclose(lateral, LATERAL, atol=1e-4)
     np.testing.assert_allclose(yaw, YAW, atol=1e-5)
 
 
 def test_slopes_and_share_of_perfect_identity_and_doubled_estimates():
     T_world_map, T_world_live, V = _scene(LATERAL, YAW)
-    true = evaluate.true_offsets(T_world_map, T_world_live, T_SV)
+    true = report_lib.true_offsets(T_world_map, T_world_live, T_SV)
     n = len(LATERAL)
-    _, identity_lateral, _ = evaluate.frame_errors(np.tile(np.eye(4), (n, 1, 1)), T_world_map, T_world_live, T_SV)
+    _, identity_lateral, _ = report_lib.frame_errors(np.tile(np.eye(4), (n, 1, 1)), T_world_map, T_world_live, T_SV)
 
     def summary(T_est, success):
-        _, lateral, heading = evaluate.frame_errors(T_est, T_world_map, T_world_live, T_SV)
+        _, lateral, heading = report_lib.frame_errors(T_est, T_world_map, T_world_live, T_SV)
         _, est_lateral, est_yaw = metrics.vehicle_offsets(T_est, T_SV)
-        return evaluate.summarize(success, np.full(n, 50), lateral, heading, true_offset=true,
+        return report_lib.summarize(success, np.full(n, 50), lateral, heading, true_offset=true,
                                   estimated_offset=(est_lateral, est_yaw), identity_lateral=identity_lateral)
 
     every = np.ones(n, bool)
@@ -97,18 +99,18 @@ def test_slopes_and_share_of_perfect_identity_and_doubled_estimates():
 def test_identity_lateral_rmse_is_the_rms_of_the_true_offsets():
     # No yaw: the identity's lateral error is minus the true lateral offset.
     T_world_map, T_world_live, _ = _scene(LATERAL, np.zeros_like(YAW))
-    T_id, success, inliers = evaluate.identity_estimates(len(LATERAL))
+    T_id, success, inliers = methods.identity_estimates(len(LATERAL))
     assert success.all() and not inliers.any() and np.array_equal(T_id, np.tile(np.eye(4), (len(LATERAL), 1, 1)))
-    _, lateral, heading = evaluate.frame_errors(T_id, T_world_map, T_world_live, T_SV)
-    s = evaluate.summarize(success, inliers, lateral, heading)
+    _, lateral, heading = report_lib.frame_errors(T_id, T_world_map, T_world_live, T_SV)
+    s = report_lib.summarize(success, inliers, lateral, heading)
     assert s["lateral_rmse_m"] == pytest.approx(np.sqrt(np.mean(LATERAL ** 2)), rel=1e-5)
     assert s["heading_rmse_deg"] == pytest.approx(0.0, abs=1e-4)
     # With yaw, the map vehicle seen from the live one: y of V⁻¹ = −cos(yaw) · lateral (V's x is 0.2 m).
     T_world_map, T_world_live, V = _scene(LATERAL, YAW)
-    _, lateral, heading = evaluate.frame_errors(T_id, T_world_map, T_world_live, T_SV)
+    _, lateral, heading = report_lib.frame_errors(T_id, T_world_map, T_world_live, T_SV)
     by_hand = -(np.cos(YAW) * LATERAL - np.sin(YAW) * 0.2)
     np.testing.assert_allclose(lateral, by_hand, atol=1e-4)
-    assert evaluate.summarize(success, inliers, lateral, heading)["heading_rmse_deg"] == pytest.approx(
+    assert report_lib.summarize(success, inliers, lateral, heading)["heading_rmse_deg"] == pytest.approx(
         np.sqrt(np.mean(np.degrees(YAW) ** 2)), rel=1e-4)
 
 
@@ -119,7 +121,7 @@ def test_metric_helpers_edge_cases():
     assert metrics.share_below(np.zeros(0), np.zeros(0)) is None
     assert metrics.share_below([0.1, -0.1, 0.3], [0.2, 0.2, -0.2]) == pytest.approx(2 / 3)
     assert metrics.share_below([0.1, 0.1], [0.2, 0.2], [True, False]) == 0.5
-    s = evaluate.summarize(np.zeros(0, bool), np.zeros(0), np.zeros(0), np.zeros(0), true_offset=(np.zeros(0),) * 2,
+    s = report_lib.summarize(np.zeros(0, bool), np.zeros(0), np.zeros(0), np.zeros(0), true_offset=(np.zeros(0),) * 2,
                            estimated_offset=(np.zeros(0),) * 2, identity_lateral=np.zeros(0))
     assert s["lateral_slope"] is None and s["share_lateral_below_identity"] is None
     assert s["lateral_rmse_over_identity"] is None
@@ -214,9 +216,9 @@ def test_identity_row_needs_no_features(side_mounted, tmp_path, monkeypatch):
     def refuse(*args, **kwargs):
         raise AssertionError("the identity must not detect features")
 
-    monkeypatch.setattr(evaluate.classical, "detect", refuse)
-    monkeypatch.setattr(evaluate.classical, "make_detector", refuse)
-    report, frames = evaluate.run_evaluation(_config(()), side_mounted, cache_root=tmp_path / "cache")
+    monkeypatch.setattr(methods.classical, "detect", refuse)
+    monkeypatch.setattr(methods.classical, "make_detector", refuse)
+    report, frames = runner.run_evaluation(_config(()), side_mounted, cache_root=tmp_path / "cache")
     assert report["methods"] == [] and report["reference_methods"] == {"identity": "identity (no motion)"}
     row = report["results"]["ground_truth"]["all"]["exp_00_exp_01"]["identity"]
     prefix = "ground_truth/exp_00_exp_01/identity"
@@ -235,7 +237,7 @@ def test_identity_row_needs_no_features(side_mounted, tmp_path, monkeypatch):
 
 
 def test_sift_next_to_identity(side_mounted, tmp_path):
-    report, frames = evaluate.run_evaluation(_config(("sift",)), side_mounted, cache_root=tmp_path / "cache")
+    report, frames = runner.run_evaluation(_config(("sift",)), side_mounted, cache_root=tmp_path / "cache")
     rows = report["results"]["ground_truth"]["all"]["exp_00_exp_01"]
     sift, identity = rows["sift"], rows["identity"]
     assert sift["success_rate"] == 1.0
@@ -246,7 +248,7 @@ def test_sift_next_to_identity(side_mounted, tmp_path):
     true = frames["ground_truth/exp_00_exp_01/true_lateral"]
     est = frames["ground_truth/exp_00_exp_01/sift/estimated_lateral"]
     assert sift["lateral_slope"] == pytest.approx(np.sum(est * true) / np.sum(true ** 2))
-    out = evaluate.write_outputs(tmp_path / "eval", report, frames, 6)
+    out = report_lib.write_outputs(tmp_path / "eval", report, frames, 6)
     text = (out / "report.md").read_text()
     assert "| identity (no motion) |" in text and "| sift |" in text and "Δy RMSE ÷ identity's" in text
     saved = json.loads((out / "report.json").read_text())
@@ -263,5 +265,5 @@ def test_rmse_ratio_compares_the_same_frames():
     lateral_identity = np.array([0.1, -0.1, 2.0, -2.0])
     lateral = np.array([0.1, -0.1, 0.0, 0.0])  # as bad as the identity where it succeeds
     success = np.array([True, True, False, False])
-    s = evaluate.summarize(success, np.zeros(4), lateral, np.zeros(4), identity_lateral=lateral_identity)
+    s = report_lib.summarize(success, np.zeros(4), lateral, np.zeros(4), identity_lateral=lateral_identity)
     assert s["lateral_rmse_over_identity"] == pytest.approx(1.0)

@@ -25,7 +25,7 @@ from selfsup_jax.data import DisparityCache, DisparityParams, StereoCalibration,
 from selfsup_jax.data import experience as experience_module
 from selfsup_jax.data.experience import Experience, write_image
 from selfsup_jax.data.pairs import Pairs, read_pairs, write_pairs
-from selfsup_jax.localization import evaluate as evaluate_lib
+from selfsup_jax.evaluation import report as report_lib
 from selfsup_jax.odometry.stereo_vo import estimate_odometry
 from selfsup_jax.training import checkpoints
 from selfsup_jax.training.train import MetricsLog
@@ -89,7 +89,7 @@ def test_a_file_system_without_locks_is_named_with_a_remedy(tmp_path, monkeypatc
 def test_train_run_and_build_pairs_refuse_a_work_directory_in_use(tmp_path):
     from experiments.configs import pairs as pairs_config
     from experiments.configs import run as run_config
-    from selfsup_jax.localization.main_job import run_main_job
+    from selfsup_jax.pipeline import run_main_job
     from selfsup_jax.place_recognition.pipeline import build_pairs
     from selfsup_jax.training.train import train_and_evaluate
 
@@ -392,18 +392,18 @@ def test_evaluation_writes_a_missing_extractor_but_never_checksums(tmp_path):
     step_dir = tmp_path / "checkpoints" / "1"
     trained = checkpoints.Trained(params, ml_collections.ConfigDict({"model": config.to_dict()}), 1, step_dir)
 
-    extractor = evaluate_lib.export_next_to(trained)
+    extractor = checkpoints.export_next_to(trained)
     assert extractor == step_dir / checkpoints.EXTRACTOR_FILE and checkpoints.extractor_intact(step_dir)
     assert not (step_dir / checkpoints.CHECKSUM_FILE).exists()  # unverified: the training's to record
     written = extractor.stat()
-    evaluate_lib.export_next_to(trained)  # intact: nothing is written
+    checkpoints.export_next_to(trained)  # intact: nothing is written
     assert (extractor.stat().st_ino, extractor.stat().st_mtime_ns) == (written.st_ino, written.st_mtime_ns)
 
     # With the training's record: a damaged extractor is written again, the record is left as it is.
     checkpoints.finish(step_dir, params, config)
     record = (step_dir / checkpoints.CHECKSUM_FILE).read_bytes()
     extractor.write_bytes(extractor.read_bytes()[:1000])
-    evaluate_lib.export_next_to(trained)
+    checkpoints.export_next_to(trained)
     with np.load(extractor) as artifact:
         assert all(np.all(artifact[k] == 0.25) for k in artifact.files if k.startswith("param_"))
     assert (step_dir / checkpoints.CHECKSUM_FILE).read_bytes() == record
@@ -586,8 +586,8 @@ def _report(tag: str) -> tuple[dict, dict]:
 
 def test_full_disk_leaves_the_earlier_outputs_and_no_partial_file(tmp_path, monkeypatch):
     out = tmp_path / "eval"
-    monkeypatch.setattr(evaluate_lib, "format_report", lambda report: f"# report {report['tag']}\n")
-    evaluate_lib.write_outputs(out, *_report("first"), min_inliers=6, plots=False)
+    monkeypatch.setattr(report_lib, "format_report", lambda report: f"# report {report['tag']}\n")
+    report_lib.write_outputs(out, *_report("first"), min_inliers=6, plots=False)
     manifest = write_pairs(tmp_path / "pairs_train.csv", Pairs.from_rows([("a", 0, "b", 1, 0.5, 1)]))
     log = MetricsLog(tmp_path / "metrics.jsonl")
     log.write({"step": 0, "split": "val", "median_inliers": 3.0})
@@ -599,7 +599,7 @@ def test_full_disk_leaves_the_earlier_outputs_and_no_partial_file(tmp_path, monk
     for budget, where in ((0, "report.json"), (report_json // 2, "report.json"), (report_json + 5, "report.md"),
                           (12000, "frames.npz")):
         with _DiskFull(tmp_path, budget), pytest.raises(atomic.WriteError) as failure:
-            evaluate_lib.write_outputs(out, *_report("second"), min_inliers=6, plots=False, overwrite=True)
+            report_lib.write_outputs(out, *_report("second"), min_inliers=6, plots=False, overwrite=True)
         assert failure.value.errno == errno.ENOSPC
         message = str(failure.value)
         assert str(out) in message and "previous version is kept" in message

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from experiments.configs import run as run_config
-from selfsup_jax.localization import main_job
+from selfsup_jax import pipeline
 from selfsup_jax.training import checkpoints
 
 
@@ -24,7 +24,7 @@ from selfsup_jax.training import checkpoints
 def smoke(tmp_path_factory):
     """The uninterrupted job: (workdir, report)."""
     workdir = tmp_path_factory.mktemp("smoke") / "run"
-    return workdir, main_job.run_main_job(run_config.get_config("smoke"), workdir)
+    return workdir, pipeline.run_main_job(run_config.get_config("smoke"), workdir)
 
 
 def test_main_job_smoke(smoke, capsys):
@@ -32,7 +32,7 @@ def test_main_job_smoke(smoke, capsys):
     config = run_config.get_config("smoke")
 
     for stage in ("world", "pairs", "train", "eval"):
-        marker = json.loads((workdir / stage / main_job.MARKER).read_text())
+        marker = json.loads((workdir / stage / pipeline.MARKER).read_text())
         assert marker["stage"] == stage
     assert (workdir / "world" / "dataset.json").is_file()
     for name in ("pairs_train.csv", "pairs_val.csv", "correspondences.npz"):
@@ -61,11 +61,11 @@ def test_main_job_smoke(smoke, capsys):
 
     # A second run reuses every stage; a changed stage config is refused, naming the field.
     capsys.readouterr()
-    main_job.run_main_job(config, workdir)
+    pipeline.run_main_job(config, workdir)
     assert capsys.readouterr().out.count("reusing") == 4
     config.evaluate.localization.min_inliers = 7
-    with pytest.raises(main_job.StageError, match=r"eval.*localization\.min_inliers"):
-        main_job.run_main_job(config, workdir)
+    with pytest.raises(pipeline.StageError, match=r"eval.*localization\.min_inliers"):
+        pipeline.run_main_job(config, workdir)
 
 
 def test_stage_with_missing_input_is_a_clear_error(tmp_path):
@@ -73,10 +73,10 @@ def test_stage_with_missing_input_is_a_clear_error(tmp_path):
     workdir = tmp_path / "run"
     (workdir / "world").mkdir(parents=True)
     # A finished world stage whose dataset is gone: pairs must say what is missing and where.
-    stage = main_job.Stage("world", workdir / "world", config.world, (), lambda f: {})
-    main_job.run_stages([stage], log=lambda s: None)
-    with pytest.raises(main_job.StageError, match=r"world/dataset.json: missing dataset.*'pairs'"):
-        main_job.run_main_job(config, workdir)
+    stage = pipeline.Stage("world", workdir / "world", config.world, (), lambda f: {})
+    pipeline.run_stages([stage], log=lambda s: None)
+    with pytest.raises(pipeline.StageError, match=r"world/dataset.json: missing dataset.*'pairs'"):
+        pipeline.run_main_job(config, workdir)
 
 
 class _Killed(BaseException):
@@ -107,7 +107,7 @@ def _stale_lock(path, pid: int) -> None:
 
 
 def test_interrupted_job_from_scratch_ends_with_the_same_report(smoke, tmp_path, monkeypatch, capsys):
-    from selfsup_jax.localization import evaluate as evaluate_lib
+    from selfsup_jax.evaluation import runner
 
     reference_dir, reference = smoke
     workdir = tmp_path / "run"
@@ -120,10 +120,10 @@ def test_interrupted_job_from_scratch_ends_with_the_same_report(smoke, tmp_path,
     # 1. Killed during training: Orbax has written the last checkpoint, its extractor and checksums not.
     monkeypatch.setattr(checkpoints, "finish", kill)
     with pytest.raises(_Killed):
-        main_job.run_main_job(config, workdir)
+        pipeline.run_main_job(config, workdir)
     monkeypatch.undo()
     train = workdir / "train"
-    assert not (train / main_job.MARKER).exists() and not (workdir / "eval").exists()
+    assert not (train / pipeline.MARKER).exists() and not (workdir / "eval").exists()
     (last,) = [p for _, p in checkpoints.step_dirs(train)]
     assert not (last / checkpoints.EXTRACTOR_FILE).exists()
     # What kill -9 leaves besides: the locks' records, a metrics line cut short, Orbax's temporary folder.
@@ -135,9 +135,9 @@ def test_interrupted_job_from_scratch_ends_with_the_same_report(smoke, tmp_path,
 
     # 2. Started again: training resumes and finishes; killed as the evaluation starts.
     capsys.readouterr()
-    monkeypatch.setattr(evaluate_lib, "run_evaluation", kill)
+    monkeypatch.setattr(runner, "run_evaluation", kill)
     with pytest.raises(_Killed):
-        main_job.run_main_job(config, workdir)
+        pipeline.run_main_job(config, workdir)
     monkeypatch.undo()
     captured = capsys.readouterr()
     for stage in ("world", "pairs"):
@@ -145,7 +145,7 @@ def test_interrupted_job_from_scratch_ends_with_the_same_report(smoke, tmp_path,
     assert "train] running" in captured.out and "eval] running" in captured.out
     assert "taking over the lock" in captured.err
     assert f"resuming {train} from step {last.name}" in captured.out
-    assert (train / main_job.MARKER).is_file()
+    assert (train / pipeline.MARKER).is_file()
     assert (last / checkpoints.EXTRACTOR_FILE).is_file() and checkpoints.verify(last) is None
     assert not (train / "checkpoints" / "3.orbax-checkpoint-tmp-1").exists()
     # What a kill later in the evaluation leaves: a report moved into place but no marker (here a stale
@@ -158,7 +158,7 @@ def test_interrupted_job_from_scratch_ends_with_the_same_report(smoke, tmp_path,
     _stale_lock(workdir / ".lock", dead)
 
     # 3. Started again: only the evaluation runs.
-    report = main_job.run_main_job(config, workdir)
+    report = pipeline.run_main_job(config, workdir)
     captured = capsys.readouterr()
     for stage in ("world", "pairs", "train"):
         assert f"{stage}] reusing" in captured.out
@@ -183,18 +183,18 @@ def test_only_the_cut_stage_is_redone(tmp_path):
             folder.mkdir(parents=True, exist_ok=True)
             (folder / "out.txt").write_text(name)
             return {"name": name}
-        return main_job.Stage(name, tmp_path / name, {"name": name}, inputs, run)
+        return pipeline.Stage(name, tmp_path / name, {"name": name}, inputs, run)
 
     stages = [stage("a"), stage("b", ("a",)), stage("c", ("b",))]
-    main_job.run_stages(stages[:1], log=lambda s: None)
+    pipeline.run_stages(stages[:1], log=lambda s: None)
     (tmp_path / "b").mkdir()
     (tmp_path / "b" / "partial.txt").write_text("half")
     runs.clear()
-    main_job.run_stages(stages, log=lambda s: None)
+    pipeline.run_stages(stages, log=lambda s: None)
     assert runs == ["b", "c"]
-    assert sorted(p.name for p in (tmp_path / "b").iterdir()) == [main_job.MARKER, "out.txt"]
+    assert sorted(p.name for p in (tmp_path / "b").iterdir()) == [pipeline.MARKER, "out.txt"]
     runs.clear()
-    main_job.run_stages(stages, log=lambda s: None)
+    pipeline.run_stages(stages, log=lambda s: None)
     assert runs == []
 
 
@@ -202,7 +202,7 @@ def test_only_the_cut_stage_is_redone(tmp_path):
 def test_main_job_smoke_with_ablations(tmp_path):
     config = run_config.get_config("smoke")
     config.ablations = True
-    report = main_job.run_main_job(config, tmp_path / "run")
+    report = pipeline.run_main_job(config, tmp_path / "run")
     assert report["methods"][:3] == ["learned", "learned_supervised_gt_pose", "learned_gt_pairs"]
     for name in ("supervised", "gt_pairs"):
         assert list((tmp_path / "run" / "ablations" / name / "checkpoints").glob("*/extractor.npz"))

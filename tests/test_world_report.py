@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from experiments.configs.world import get_config
+from selfsup_jax.evaluation import world_inliers
 from selfsup_jax.world import build_world, calibration, exact_disparity, experience_conditions, make_drives, render_stereo
 from selfsup_jax.world.generate import as_plain
 from selfsup_jax.world import report as wr
@@ -38,7 +39,7 @@ def test_inliers_by_gap_averages_each_diagonal():
         for b in range(4):
             if a != b:
                 m[a, b] = [10 * abs(a - b) + a, 10 * abs(a - b) + b]
-    gaps = wr.inliers_by_gap(m)
+    gaps = world_inliers.inliers_by_gap(m)
     # Gap g pairs (a, a+g): mean over places of (10g + a, 10g + a + g), then over a.
     for g in (1, 2, 3):
         expected = np.mean([10 * g + a + g / 2 for a in range(4 - g)])

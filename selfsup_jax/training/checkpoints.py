@@ -17,7 +17,7 @@ Orbax alone would not notice most damage: a changed byte in an array file restor
 
 Only the training writes CHECKSUMS.json (`finish`, for a checkpoint it just saved or resumed from),
 so a record always describes a checkpoint known to be intact. Evaluation verifies only the checkpoint
-it loads (`load_trained`) and writes at most that checkpoint's missing or damaged extractor
+it loads (`load_trained`, `load_learned`) and writes at most that checkpoint's missing or damaged extractor
 (`write_extractor`).
 Hidden names in a checkpoint folder (temporaries of a writer, `.NAME.<pid>.<random>.tmp`) are not
 part of the checkpoint: they are neither recorded nor checked.
@@ -41,7 +41,7 @@ import numpy as np
 import orbax.checkpoint as ocp
 from orbax.checkpoint import checkpoint_managers
 
-from selfsup_jax import atomic
+from selfsup_jax import atomic, plain
 from selfsup_jax.extractor import export
 from selfsup_jax.training.state import create_state
 
@@ -467,6 +467,80 @@ def load_trained(workdir: str | pathlib.Path, which: str = "best") -> Trained:
     try:
         state = _restore_folder(path, target)
     except Exception as e:  # noqa: BLE001 (TensorStore raises many types for unreadable files)
-        # A ValueError: evaluate.load_learned adds the arrays that do not fit the config, if any.
+        # A ValueError: load_learned adds the arrays that do not fit the config, if any.
         raise CheckpointError(f"checkpoint step {step} ({path}) cannot be restored ({_short(e)})") from e
     return Trained(state.params, config, int(step), path)
+
+
+def _shape_mismatches(checkpoint_dir: pathlib.Path, config: Any) -> list[str]:
+    """Parameter arrays whose shape in the checkpoint differs from the network that `config` builds."""
+    expected = jax.eval_shape(lambda: create_state(config, jax.random.key(0))[0]).params
+    try:
+        metadata = ocp.StandardCheckpointer().metadata(checkpoint_dir / "state")
+        saved = metadata.item_metadata.tree["params"]
+    except Exception:  # the metadata layout is Orbax's; without it only the original error remains
+        return []
+    flat_saved = {jax.tree_util.keystr(k): v for k, v in jax.tree_util.tree_leaves_with_path(saved)}
+    out = []
+    first = flat_saved.get("['encoder']['conv1_1']['kernel']")
+    if first is not None and len(getattr(first, "shape", ())) == 4:
+        # VGG16's first block has 64 channels at width 1: the saved count reveals the trained width.
+        implied = first.shape[-1] / 64
+        if abs(implied - float(config.model.width)) > 0.5 / 64:
+            out.append(f"model.width: the checkpoint's conv1_1 has {first.shape[-1]} channels (width ≈ "
+                       f"{implied:g}) but the config says {config.model.width}")
+    for path, leaf in jax.tree_util.tree_leaves_with_path(expected):
+        name = jax.tree_util.keystr(path)
+        shape = tuple(getattr(flat_saved.get(name), "shape", ()) or ())
+        if name not in flat_saved:
+            out.append(f"{name}: missing in the checkpoint")
+        elif shape != tuple(leaf.shape):
+            out.append(f"{name}: {shape} in the checkpoint vs {tuple(leaf.shape)} from the config")
+    return out
+
+
+def load_learned(workdir: str | pathlib.Path, which: str = "best", requested_model: Any = None) -> Trained:
+    """The trained network of a work directory (`load_trained`), with errors that name the remedy.
+
+    Args:
+      workdir: training work directory (config.json, checkpoints/).
+      which: 'best' or 'latest'.
+      requested_model: optional model config the caller expects; any field that differs from the
+        saved config.json's model section is an error naming it.
+    """
+    workdir = pathlib.Path(workdir)
+    config_path = workdir / CONFIG_FILE
+    if not config_path.is_file():
+        raise CheckpointError(f"{config_path}: not found; {workdir} is not a training work directory "
+                              f"(run experiments.train first)")
+    saved = read_config(workdir)
+    if requested_model is not None:
+        differences = plain.config_differences(saved.model, requested_model, "model.")
+        if differences:
+            raise CheckpointError(f"{config_path}: the checkpoint was trained with a different model config: "
+                                  + "; ".join(differences))
+    directory = workdir / CHECKPOINT_DIR
+    if not directory.is_dir() or not any(p.name.isdigit() for p in directory.iterdir()):
+        raise CheckpointError(f"{directory}: no checkpoint found (train first: python -m experiments.train "
+                              f"--workdir={workdir} ...)")
+    try:
+        return load_trained(workdir, which)
+    except (ValueError, TypeError, KeyError) as e:
+        folders = sorted((p for p in directory.iterdir() if p.name.isdigit()), key=lambda p: int(p.name))
+        mismatches = _shape_mismatches(folders[-1], saved) if folders else []
+        if mismatches:
+            raise CheckpointError(
+                f"{folders[-1]}: the checkpoint does not fit the network described by {config_path} "
+                f"(model section {saved.model.to_dict()}): " + "; ".join(mismatches[:5])) from e
+        raise
+
+
+def export_next_to(trained: Trained) -> pathlib.Path:
+    """The jax.export extractor in the folder of a loaded checkpoint (written if missing or damaged).
+
+    Nothing else is written: the checkpoint's CHECKSUMS.json is the training's to write (a checkpoint
+    without one stays unverified until the training resumes from it), so a read-only checkpoint with an
+    intact extractor is never written to.
+    """
+    write_extractor(trained.path, trained.params, trained.config.model)
+    return pathlib.Path(trained.path) / EXTRACTOR_FILE

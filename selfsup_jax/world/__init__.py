@@ -8,7 +8,9 @@
 - `render`: `render_frame`, `render_stereo`, `render_depth`, `exact_disparity`.
 - `trajectory`: one drive along the route (offsets, heading, speed).
 - `generate`: the dataset writer (`generate_world`) and `world_from_metadata`.
-- `report`: evaluation helpers of experiments.world_report (ground truth allowed; imports JAX).
+- `report`: rendering checks of experiments.world_report (ground truth allowed): SGBM against the exact
+  disparity, photometric consistency, the places compared (the feature checks are
+  `selfsup_jax.evaluation.world_inliers`).
 """
 
 from selfsup_jax.world.generate import (

@@ -39,20 +39,23 @@ from typing import Any
 import ml_collections
 
 from selfsup_jax import atomic, locking
-from selfsup_jax.localization.evaluate import EvaluationError, config_differences
+from selfsup_jax.data import load_dataset
+from selfsup_jax.data.pairs import TRAIN_FILE, VAL_FILE, ground_truth_pairs, write_pairs
+from selfsup_jax.evaluation import report as report_lib
+from selfsup_jax.evaluation import runner
+from selfsup_jax.evaluation.errors import EvaluationError
+from selfsup_jax.place_recognition.pipeline import build_pairs
+from selfsup_jax.plain import config_differences, plain_config
+from selfsup_jax.training import checkpoints
 from selfsup_jax.training.checkpoints import CheckpointError
+from selfsup_jax.training.train import train_and_evaluate
+from selfsup_jax.world import generate_world
 
 MARKER = "DONE.json"
 
 
 class StageError(RuntimeError):
     """A stage cannot run or cannot be reused; the message names the folder and the cause."""
-
-
-def _plain(config: Any) -> Any:
-    if hasattr(config, "to_dict"):
-        config = config.to_dict()
-    return json.loads(json.dumps(config, sort_keys=True, default=str))
 
 
 @dataclasses.dataclass
@@ -74,7 +77,7 @@ class Stage:
 
 def _key(config: Any, input_keys: list[str]) -> str:
     h = hashlib.blake2b(digest_size=12)
-    h.update(json.dumps({"config": _plain(config), "inputs": input_keys}, sort_keys=True).encode())
+    h.update(json.dumps({"config": plain_config(config), "inputs": input_keys}, sort_keys=True).encode())
     return h.hexdigest()
 
 
@@ -105,7 +108,7 @@ def run_stages(stages: list[Stage], log: Callable[[str], None] = print) -> dict[
         prefix = f"[{i}/{len(stages)} {stage.name}]"
         if marker is not None:
             if marker.get("key") != key:
-                differences = config_differences(marker.get("config", {}), _plain(stage.config))
+                differences = config_differences(marker.get("config", {}), plain_config(stage.config))
                 why = ("config differs: " + "; ".join(differences[:8])) if differences else \
                     f"its inputs changed ({', '.join(stage.inputs)} were redone or made with another config)"
                 raise StageError(f"{stage.folder}: finished with a different setup ({why}); delete it "
@@ -121,9 +124,9 @@ def run_stages(stages: list[Stage], log: Callable[[str], None] = print) -> dict[
         tick = time.perf_counter()
         summary = stage.run(stage.folder)
         seconds = time.perf_counter() - tick
-        record = {"stage": stage.name, "key": key, "config": _plain(stage.config), "inputs": list(stage.inputs),
+        record = {"stage": stage.name, "key": key, "config": plain_config(stage.config), "inputs": list(stage.inputs),
                   "finished": time.strftime("%Y-%m-%d %H:%M:%S"), "seconds": seconds,
-                  "summary": _plain(summary)}
+                  "summary": plain_config(summary)}
         stage.folder.mkdir(parents=True, exist_ok=True)
         _write_marker(stage.folder, record)
         log(f"{prefix} done in {seconds:.0f} s")
@@ -147,23 +150,17 @@ def _train_config(base: ml_collections.ConfigDict, data: pathlib.Path, pairs: pa
 
 
 def _train(config: ml_collections.ConfigDict, folder: pathlib.Path, stage: str) -> dict:
-    from selfsup_jax.training.checkpoints import CONFIG_FILE, read_config
-    from selfsup_jax.training.train import train_and_evaluate
-
     _require(pathlib.Path(config.pairs_dir) / "pairs_train.csv", "training pairs", stage)
-    if (folder / CONFIG_FILE).is_file():
-        differences = config_differences(read_config(folder).model, config.model, "model.")
+    if (folder / checkpoints.CONFIG_FILE).is_file():
+        differences = config_differences(checkpoints.read_config(folder).model, config.model, "model.")
         if differences:
-            raise StageError(f"{folder / CONFIG_FILE}: the unfinished training used another model config "
+            raise StageError(f"{folder / checkpoints.CONFIG_FILE}: the unfinished training used another model config "
                              f"({'; '.join(differences)}); delete {folder} or use another --workdir")
     return train_and_evaluate(config, folder)
 
 
 def _ground_truth_pairs(config: ml_collections.ConfigDict, data: pathlib.Path, folder: pathlib.Path) -> dict:
     """Manifests sampled with ground truth (the ablation's pairs), written like stage 1's."""
-    from selfsup_jax.data import load_dataset
-    from selfsup_jax.data.pairs import TRAIN_FILE, VAL_FILE, ground_truth_pairs, write_pairs
-
     dataset = load_dataset(data)
     folder.mkdir(parents=True, exist_ok=True)
     c = config.ablation_gt_pairs
@@ -186,11 +183,6 @@ def run_main_job(config: ml_collections.ConfigDict, workdir: str | pathlib.Path)
 
 
 def _run_main_job(config: ml_collections.ConfigDict, workdir: pathlib.Path) -> dict:
-    from selfsup_jax.data import load_dataset
-    from selfsup_jax.localization import evaluate as evaluate_lib
-    from selfsup_jax.place_recognition.pipeline import build_pairs
-    from selfsup_jax.world import generate_world
-
     world, pairs, train, evaluation = (workdir / n for n in ("world", "pairs", "train", "eval"))
     cache = workdir / "cache"
     pairs_config = config.pairs.copy_and_resolve_references()
@@ -237,18 +229,18 @@ def _run_main_job(config: ml_collections.ConfigDict, workdir: pathlib.Path) -> d
         learned = {}
         checkpoints = {}
         for name, run_dir in learned_runs.items():
-            trained = evaluate_lib.load_learned(run_dir, eval_config.checkpoint, main_train.model)
+            trained = checkpoints.load_learned(run_dir, eval_config.checkpoint, main_train.model)
             if eval_config.export:
-                evaluate_lib.export_next_to(trained)
+                checkpoints.export_next_to(trained)
             learned[name] = (trained.params, trained.config.model)
             checkpoints[name] = str(trained.path)
-        report, frames = evaluate_lib.run_evaluation(
+        report, frames = runner.run_evaluation(
             eval_config, dataset, learned, stage1_dir=pairs, train_pairs=eval_config.train_pairs,
             cache_root=cache, checkpoint=checkpoints["learned"], data_label=str(world))
         report["checkpoints"] = checkpoints
-        evaluate_lib.write_outputs(folder, report, frames, int(eval_config.localization.min_inliers),
-                                   bool(eval_config.plots), overwrite=True)
-        return {"report": str(folder / evaluate_lib.REPORT_MD)}
+        report_lib.write_outputs(folder, report, frames, int(eval_config.localization.min_inliers),
+                                 bool(eval_config.plots), overwrite=True)
+        return {"report": str(folder / report_lib.REPORT_MD)}
 
     eval_inputs = ("train",) + (("ablation_supervised", "ablation_gt_pairs") if config.ablations else ())
     stages.append(Stage("eval", evaluation, eval_config, eval_inputs, run_eval))
@@ -256,12 +248,12 @@ def _run_main_job(config: ml_collections.ConfigDict, workdir: pathlib.Path) -> d
         records = run_stages(stages)
     except (EvaluationError, CheckpointError, FileNotFoundError) as e:
         raise StageError(str(e)) from e
-    report = json.loads((evaluation / evaluate_lib.REPORT_JSON).read_text())
+    report = json.loads((evaluation / report_lib.REPORT_JSON).read_text())
     for association in report["associations"]:
         print(f"\nTeach & repeat, association '{association}' (all frames):\n")
-        print(evaluate_lib.format_tables(report, association, "all"))
+        print(report_lib.format_tables(report, association, "all"))
     total = sum(r.get("seconds", 0.0) for r in records.values())
     print("stage times: " + ", ".join(f"{n} {r.get('seconds', 0):.0f} s" for n, r in records.items())
           + f" (sum {total:.0f} s)")
-    print(f"report: {evaluation / evaluate_lib.REPORT_MD}")
+    print(f"report: {evaluation / report_lib.REPORT_MD}")
     return report

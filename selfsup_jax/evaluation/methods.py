@@ -1,0 +1,191 @@
+"""The methods of the table: the identity, the learned features and the classical baselines.
+
+Every method goes through the same stereo + RANSAC pipeline (`localization.localize`); frames are
+batched to one padded shape so that each method compiles once. 'learned' matches densely over the
+map frame's descriptor maps (or sparsely, `learned_sparse`); 'orb', 'sift', 'akaze' (optionally
+'name:budget') match in OpenCV. The identity ("identity (no motion)") is the estimate T_map_live = I on
+every frame: success on every frame, 0 inliers; it needs no features.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from collections.abc import Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from selfsup_jax.evaluation.errors import EvaluationError
+from selfsup_jax.extractor.inference import make_extractor
+from selfsup_jax.localization import classical
+from selfsup_jax.localization.localize import (
+    LocalizationSettings,
+    keypoint_points,
+    localize,
+    localize_dense,
+    pose_from_matches,
+)
+
+# The trivial "no motion" answer, evaluated on every pair and association next to the methods.
+IDENTITY, IDENTITY_LABEL = "identity", "identity (no motion)"
+
+
+def _pad_batch(arrays: Sequence[np.ndarray], size: int) -> np.ndarray:
+    """Stacks up to `size` arrays, repeating the last so every batch has one shape (one compile)."""
+    items = list(arrays) + [arrays[-1]] * (size - len(arrays))
+    return np.stack(items)
+
+
+@functools.partial(jax.jit, static_argnames=("settings",))
+def _localize_batch(map_f, live_f, map_d, live_d, camera, keys, *, settings):
+    """`localize` over a batch of (map, live) frames: every argument but camera has a leading (B,)."""
+    one = lambda m, l, md, ld, k: localize(m, l, md, ld, camera, k, settings)
+    return jax.vmap(one)(map_f, live_f, map_d, live_d, keys)
+
+
+@functools.partial(jax.jit, static_argnames=("settings", "temperature", "eps"))
+def _localize_dense_batch(map_f, live_f, map_d, live_d, camera, keys, *, settings, temperature, eps):
+    """`localize_dense` over a batch of (map, live) frames (leading (B,) on all but camera)."""
+    one = lambda m, l, md, ld, k: localize_dense(m, l, md, ld, camera, k, settings, temperature, eps)
+    return jax.vmap(one)(map_f, live_f, map_d, live_d, keys)
+
+
+@functools.partial(jax.jit, static_argnames=("settings",))
+def _classical_batch(map_kp, live_kp, matches, map_d, live_d, camera, keys, *, settings):
+    """Classical matches through the shared pipeline, batched: (B, K, 2) keypoints, (B, K) matches."""
+
+    def one(map_kp, live_kp, matches, map_d, live_d, key):
+        live_pts, live_valid = keypoint_points(live_kp, live_d, camera, settings)
+        map_pts, map_valid = keypoint_points(map_kp, map_d, camera, settings)
+        weights = jnp.ones(live_kp.shape[:1], jnp.float32)
+        return pose_from_matches(live_pts, live_valid, map_pts, map_valid, matches, weights, camera, key, settings)
+
+    return jax.vmap(one)(map_kp, live_kp, matches, map_d, live_d, keys)
+
+
+LEARNED_SPECS = ("learned", "learned_sparse")
+
+
+class LearnedMethod:
+    """The network's features (`inference.make_extractor`), matched by `settings.matcher`.
+
+    'dense' (`localize.localize_dense`): map frames keep their descriptor block maps
+    (`inference.DenseFeatures`) and every live keypoint is searched over them; 'sparse'
+    (`localize.localize`): mutual nearest neighbours between the two frames' keypoints.
+    """
+
+    name = "learned"
+
+    def __init__(self, params: Any, model_config: Any, settings: LocalizationSettings, batch_size: int):
+        self.dense = settings.matcher == "dense"
+        self.extractor = make_extractor(params, model_config)
+        self.dense_extractor = make_extractor(params, model_config, dense=True) if self.dense else None
+        self.temperature = float(settings.dense_temperature or model_config.get("matching_temperature", 0.01))
+        self.eps = float(model_config.get("descriptor_eps", 1e-6))
+        self.settings, self.batch_size = settings, batch_size
+
+    def features(self, images: Sequence[np.ndarray], keys: Sequence[Any] = ()) -> list:
+        # Map keyframes (keys ('map', k)) keep their block maps for dense matching; live frames too when
+        # the cycle check searches back over them.
+        keep_maps = self.dense and keys and (keys[0][0] == "map" or self.settings.cycle_check_px > 0)
+        extractor = self.dense_extractor if keep_maps else self.extractor
+        out = []
+        for start in range(0, len(images), self.batch_size):
+            chunk = images[start:start + self.batch_size]
+            f = jax.device_get(extractor(_pad_batch(chunk, self.batch_size)))
+            out.extend(jax.tree_util.tree_map(lambda x, i=i: x[i], f) for i in range(len(chunk)))
+        return out
+
+    def localize(self, map_features, live_features, map_disp, live_disp, camera, keys):
+        b = self.batch_size
+        stack = lambda fs: jax.tree_util.tree_map(lambda *xs: _pad_batch(xs, b), *fs)
+        args = (stack(map_features), stack(live_features), _pad_batch(map_disp, b), _pad_batch(live_disp, b),
+                camera, _pad_batch(keys, b))
+        if self.dense:
+            return jax.device_get(_localize_dense_batch(*args, settings=self.settings,
+                                                        temperature=self.temperature, eps=self.eps))
+        return jax.device_get(_localize_batch(*args, settings=self.settings))
+
+
+class ClassicalMethod:
+    """OpenCV keypoints and matching, then `keypoint_points` + `pose_from_matches`.
+
+    Variants of one detector ('sift', 'sift:128') share its detections: the detector runs once per
+    image with the largest budget and a variant keeps the strongest `max_keypoints` of them (OpenCV
+    ranks its own `nfeatures` the same way, by response).
+    """
+
+    def __init__(self, spec: str, settings: LocalizationSettings, max_keypoints: int, ratio: float,
+                 batch_size: int, shared: dict):
+        method, _, budget = spec.partition(":")
+        self.name, self.method = spec, method
+        self.max_keypoints = int(budget) if budget else int(max_keypoints)
+        self.shared = shared  # {'budget': int, 'detector': cv2.Feature2D, 'cache': {key: ClassicalFeatures}}
+        self.settings, self.ratio, self.batch_size = settings, ratio, batch_size
+
+    def features(self, images: Sequence[np.ndarray], keys: Sequence[Any]) -> list:
+        cache, budget = self.shared["cache"], self.shared["budget"]
+        if "detector" not in self.shared:
+            self.shared["detector"] = classical.make_detector(self.method, budget)
+        out = []
+        for image, key in zip(images, keys):
+            if key not in cache:
+                cache[key] = classical.detect(self.method, self.shared["detector"], image, budget)
+            full = cache[key]
+            k = self.max_keypoints
+            out.append(classical.ClassicalFeatures(full.keypoints[:k], full.descriptors[:k], min(full.count, k)))
+        return out
+
+    def localize(self, map_features, live_features, map_disp, live_disp, camera, keys):
+        matches = [classical.match(self.method, live, map_, self.ratio)
+                   for map_, live in zip(map_features, live_features)]
+        b = self.batch_size
+        return jax.device_get(_classical_batch(
+            _pad_batch([f.keypoints for f in map_features], b), _pad_batch([f.keypoints for f in live_features], b),
+            _pad_batch(matches, b), _pad_batch(map_disp, b), _pad_batch(live_disp, b), camera, _pad_batch(keys, b),
+            settings=self.settings))
+
+
+def build_methods(config: Any, settings: LocalizationSettings, learned: dict[str, tuple[Any, Any]]):
+    """Method objects by name, in table order (unavailable ones map to the reason, a str), and the
+    detection caches shared by the variants of each classical detector ({method: {...}}).
+
+    'learned' in `config.methods` stands for every entry of `learned` ({name: (params, model config)}),
+    matched with `settings.matcher`; 'learned_sparse' adds a row '<name>_sparse' per entry with
+    mutual-nearest-neighbour matching of the two frames' own keypoints.
+    """
+    methods: dict[str, Any] = {}
+    budgets: dict[str, int] = {}
+    for spec in config.methods:
+        method, _, budget = spec.partition(":")
+        if spec not in LEARNED_SPECS:
+            if method not in classical.METHODS:
+                raise EvaluationError(f"config field 'methods': unknown method {spec!r} (known: learned, "
+                                      f"{', '.join(classical.METHODS)}, optionally 'name:budget')")
+            budgets[method] = max(budgets.get(method, 0), int(budget) if budget else int(config.classical.max_keypoints))
+    shared = {method: {"budget": b, "cache": {}} for method, b in budgets.items()}
+    for spec in config.methods:
+        if spec in LEARNED_SPECS:
+            if not learned:
+                raise EvaluationError(f"method '{spec}' needs trained parameters (a workdir with a checkpoint)")
+            sparse = spec == "learned_sparse"
+            for name, (params, model_config) in learned.items():
+                methods[f"{name}_sparse" if sparse else name] = LearnedMethod(
+                    params, model_config, dataclasses.replace(settings, matcher="sparse") if sparse else settings,
+                    int(config.batch_size))
+            continue
+        method = spec.partition(":")[0]
+        if not classical.available(method):
+            methods[spec] = f"not available in this OpenCV build (cv2 has no {method.upper()}_create)"
+            continue
+        methods[spec] = ClassicalMethod(spec, settings, int(config.classical.max_keypoints),
+                                        float(config.classical.ratio), int(config.batch_size), shared[method])
+    return methods, shared
+
+
+def identity_estimates(num_frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The "no motion" answer for `num_frames` frames: (T_map_live = I (F, 4, 4), success (F,) True, inliers (F,) 0)."""
+    return (np.tile(np.eye(4), (num_frames, 1, 1)), np.ones(num_frames, bool), np.zeros(num_frames, np.int64))
