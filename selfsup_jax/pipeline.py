@@ -227,17 +227,17 @@ def _run_main_job(config: ml_collections.ConfigDict, workdir: pathlib.Path) -> d
     def run_eval(folder):
         dataset = load_dataset(_require(world / "dataset.json", "dataset", "eval").parent)
         learned = {}
-        checkpoints = {}
+        paths = {}
         for name, run_dir in learned_runs.items():
             trained = checkpoints.load_learned(run_dir, eval_config.checkpoint, main_train.model)
             if eval_config.export:
                 checkpoints.export_next_to(trained)
             learned[name] = (trained.params, trained.config.model)
-            checkpoints[name] = str(trained.path)
+            paths[name] = str(trained.path)
         report, frames = runner.run_evaluation(
             eval_config, dataset, learned, stage1_dir=pairs, train_pairs=eval_config.train_pairs,
-            cache_root=cache, checkpoint=checkpoints["learned"], data_label=str(world))
-        report["checkpoints"] = checkpoints
+            cache_root=cache, checkpoint=paths["learned"], data_label=str(world))
+        report["checkpoints"] = paths
         report_lib.write_outputs(folder, report, frames, int(eval_config.localization.min_inliers),
                                  bool(eval_config.plots), overwrite=True)
         return {"report": str(folder / report_lib.REPORT_MD)}
