@@ -1,4 +1,4 @@
-"""Generates the procedural multi-experience stereo world (SPEC §3) as a folder-format dataset.
+"""Generates the procedural multi-experience stereo world as a folder-format dataset.
 
     python -m experiments.make_world --config=experiments/configs/world.py --out=/tmp/world_default
     python -m experiments.make_world --config=experiments/configs/world.py:tiny --out=/tmp/world_tiny

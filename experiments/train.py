@@ -1,4 +1,4 @@
-"""Trains the feature network with the EM loop (SPEC §6).
+"""Trains the feature network with the EM loop.
 
     python -m experiments.train --config=experiments/configs/cpu.py --workdir=/tmp/train \
         --config.data_dir=/tmp/world_default --config.pairs_dir=/tmp/pairs_default

@@ -1,4 +1,4 @@
-"""Bad input gets a clear error naming the file or field (SPEC §8)."""
+"""Bad input gets a clear error naming the file or field (docs/CONVENTIONS.md §6)."""
 
 import json
 import math

@@ -1,4 +1,4 @@
-"""The procedural world (SPEC §3): exact ray casting, stereo consistency, shadows, lighting, drives,
+"""The procedural world: exact ray casting, stereo consistency, shadows, lighting, drives,
 generation through the real command, determinism."""
 
 import dataclasses

@@ -1,4 +1,4 @@
-"""Data model, readers and writers, cached stereo disparity (SPEC §2)."""
+"""Data model, readers and writers, cached stereo disparity (formats: docs/CONVENTIONS.md §4)."""
 
 from selfsup_jax.data.calibration import CalibrationError, StereoCalibration, default_T_sv
 from selfsup_jax.data.disparity import (DisparityCache, DisparityParams, compute_disparity,

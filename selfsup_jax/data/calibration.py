@@ -1,4 +1,4 @@
-"""Rectified stereo calibration (SPEC §2)."""
+"""Rectified stereo calibration."""
 
 from __future__ import annotations
 

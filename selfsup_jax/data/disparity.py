@@ -1,4 +1,4 @@
-"""Dense stereo disparity with OpenCV StereoSGBM and an on-disk cache (SPEC §2).
+"""Dense stereo disparity with OpenCV StereoSGBM and an on-disk cache.
 
 Convention: left[v, u] shows the same point as right[v, u - d]; d in pixels, NaN where invalid (no match,
 d <= 0, or depth fu b / d outside [min_depth, max_depth] when a calibration is given).

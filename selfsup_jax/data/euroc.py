@@ -1,4 +1,4 @@
-"""EuRoC MAV raw stereo (SPEC §2, format 4), undistorted and rectified with OpenCV.
+"""EuRoC MAV raw stereo (docs/CONVENTIONS.md §4), undistorted and rectified with OpenCV.
 
 Layout of one sequence (ASL format):
   SEQ/mav0/cam0/data.csv       `#timestamp [ns],filename`, one row per image

@@ -1,4 +1,4 @@
-"""In-memory description of stereo traversals: `Experience` and `Dataset` (SPEC §2).
+"""In-memory description of stereo traversals: `Experience` and `Dataset`.
 
 Images are never held in memory: an experience stores file paths and reads a frame when asked.
 Ground-truth poses are reachable only through `Experience.ground_truth()`, which is for evaluation;

@@ -1,4 +1,4 @@
-"""The project's own dataset format (SPEC §2, format 1): reader and atomic writer.
+"""The project's own dataset format (docs/CONVENTIONS.md §4): reader and atomic writer.
 
 Layout:
   ROOT/dataset.json          {"format": "selfsup_jax.folder", "version": 1, "name", "metadata",

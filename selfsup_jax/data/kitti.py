@@ -1,4 +1,4 @@
-"""KITTI odometry benchmark (SPEC §2, format 3): every sequence is one experience.
+"""KITTI odometry benchmark (docs/CONVENTIONS.md §4): every sequence is one experience.
 
 Layout:
   ROOT/sequences/XX/image_2/000000.png, image_3/...   rectified colour pair (left, right)

@@ -1,4 +1,4 @@
-"""`load_dataset`: one entry point for every supported on-disk format (SPEC §2).
+"""`load_dataset`: one entry point for every supported on-disk format (docs/CONVENTIONS.md §4).
 
 Formats, tried in this order by `format='auto'`:
   folder  the project's own format (`dataset.json` at the root), see `folder.py`

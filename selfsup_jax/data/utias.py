@@ -1,4 +1,4 @@
-"""UTIAS multi-experience VT&R datasets, In-the-Dark and Multiseason (SPEC §2, format 2).
+"""UTIAS multi-experience VT&R datasets, In-the-Dark and Multiseason (docs/CONVENTIONS.md §4).
 
 Layout (as distributed at asrl.utias.utoronto.ca/datasets/2020-vtr-dataset):
   ROOT/run_000000/images/left/000000.png, images/right/000000.png, ...   teach run

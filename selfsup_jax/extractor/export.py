@@ -1,4 +1,4 @@
-"""The feature extractor as a `jax.export` artifact that runs without the model code (SPEC §7).
+"""The feature extractor as a `jax.export` artifact that runs without the model code.
 
 File format (one `.npz`, written atomically):
   module:      uint8 bytes of the exported StableHLO module (`Exported.mlir_module_serialized`) of the

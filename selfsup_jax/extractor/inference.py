@@ -1,4 +1,4 @@
-"""Sparse features of one image from trained network parameters (SPEC §7, inference API).
+"""Sparse features of one image from trained network parameters (the inference API).
 
 `extract_features(params, image, config)` is pure: it can be called inside a user's own `jax.jit`, be
 `jax.vmap`-ed over a batch of images and be exported with `jax.export` (`export.py`). The model config

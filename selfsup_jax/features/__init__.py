@@ -1,4 +1,4 @@
-"""Stage 2 features: the U-Net keypoint/score/descriptor network and its matching layer (SPEC §6)."""
+"""Stage 2 features: the U-Net keypoint/score/descriptor network and its matching layer."""
 
 from selfsup_jax.features.descriptors import (
     dense_descriptors,

@@ -1,4 +1,4 @@
-"""Dense descriptors from the encoder's block outputs (SPEC §6).
+"""Dense descriptors from the encoder's block outputs.
 
 The descriptor at a full-resolution point q is defined as
 

@@ -1,4 +1,4 @@
-"""Bilinear sampling and resizing with the project's one pixel convention (SPEC §1).
+"""Bilinear sampling and resizing with the project's one pixel convention (docs/CONVENTIONS.md §2).
 
 Pixel (u, v) = (column, row); the centre of pixel [row, col] is at (u, v) = (col, row), so an image
 of width W covers u in [-0.5, W - 0.5] and its pixel centres run from 0 to W - 1.

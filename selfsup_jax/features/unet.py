@@ -1,4 +1,4 @@
-"""The feature network: VGG16 encoder, keypoint and score decoders, dense descriptor maps (SPEC §6).
+"""The feature network: VGG16 encoder, keypoint and score decoders, dense descriptor maps.
 
 Input: (B, H, W, 3) float in [0, 1], RGB channel order (the order of torchvision's ImageNet VGG16;
 OpenCV reads BGR, so convert with cv2.cvtColor(image, cv2.COLOR_BGR2RGB)), H and W multiples of 16. With `imagenet_normalize` (the default) the network standardises its input

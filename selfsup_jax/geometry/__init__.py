@@ -1,4 +1,4 @@
-"""Pose-estimation core (SPEC §4): stereo camera model, SE(3), weighted Kabsch, RANSAC.
+"""Pose-estimation core: stereo camera model, SE(3), weighted Kabsch, RANSAC.
 
 Everything here is pure, jittable and batched by `jax.vmap` without change.
 """

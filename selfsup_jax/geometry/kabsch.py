@@ -1,4 +1,4 @@
-"""Weighted Kabsch / SVD pose and a closed-form three-point pose (SPEC §4).
+"""Weighted Kabsch / SVD pose and a closed-form three-point pose.
 
 `weighted_kabsch` gives the rotation a custom derivative. With `H = Σ wᵢ q̃ᵢ p̃ᵢᵀ = U S Vᵀ` and the
 reflection fix `D = diag(1, 1, det(U Vᵀ))`, the rotation is the special-orthogonal polar factor

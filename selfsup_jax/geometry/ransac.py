@@ -1,4 +1,4 @@
-"""RANSAC over minimal three-point sets, then a weighted SVD refit on the inliers (SPEC §4)."""
+"""RANSAC over minimal three-point sets, then a weighted SVD refit on the inliers."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""SE(3) helpers on 4×4 homogeneous matrices (SPEC §1, §4).
+"""SE(3) helpers on 4×4 homogeneous matrices (transform names: docs/CONVENTIONS.md §1).
 
 `T_ab` (..., 4, 4) maps frame-b points into frame a: `p_a = C_ab p_b + r_ab`; `T_ac = T_ab @ T_bc`.
 Tangent vectors are 6-vectors `xi = (rho, phi)`: translation part `rho` first, rotation vector `phi`

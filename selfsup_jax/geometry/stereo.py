@@ -1,4 +1,4 @@
-"""Rectified stereo camera model (SPEC §4).
+"""Rectified stereo camera model.
 
 `g(p) = [fu x/z + cu, fv y/z + cv, fu b/z]` maps a left-camera point to (u, v, d): pixel column, pixel
 row (centres at integers) and disparity in pixels; `g⁻¹(u, v, d) = (b/d) [u − cu, (fu/fv)(v − cv), fu]`.

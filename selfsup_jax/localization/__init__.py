@@ -1,4 +1,4 @@
-"""Metric localization of a live stereo frame against a map keyframe (SPEC §7).
+"""Metric localization of a live stereo frame against a map keyframe.
 
 - `localize`: the stereo + RANSAC pipeline shared by every method: `keypoint_points`,
   `pose_from_matches`, `localize` (mutual nearest neighbours) and `localize_dense` (each live keypoint

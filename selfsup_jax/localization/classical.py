@@ -1,4 +1,4 @@
-"""Classical baselines for the localization table: OpenCV ORB, SIFT and AKAZE (SPEC §7).
+"""Classical baselines for the localization table: OpenCV ORB, SIFT and AKAZE.
 
 Detection and descriptor matching run in OpenCV; the 3-D points, RANSAC and refit are the learned
 pipeline's (`localize.keypoint_points`, `localize.pose_from_matches`), so the methods differ only in

@@ -1,4 +1,4 @@
-"""Metric localization of a live stereo frame against a map keyframe (SPEC §7).
+"""Metric localization of a live stereo frame against a map keyframe.
 
 The pipeline shared by the learned features and the classical baselines:
   1. 3-D points of the keypoints of both frames from their disparity maps (`keypoint_points`:

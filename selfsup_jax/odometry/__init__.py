@@ -1,4 +1,4 @@
-"""Stereo visual odometry for experiences without odometry, and its drift evaluation (SPEC §5)."""
+"""Stereo visual odometry for experiences without odometry, and its drift evaluation."""
 
 from selfsup_jax.odometry.direct import DirectParams, DirectResult, align_direct, select_pixels
 from selfsup_jax.odometry.evaluation import odometry_drift, per_frame_errors

@@ -1,4 +1,4 @@
-"""Frame-to-frame stereo visual odometry for experiences recorded without odometry (SPEC §5).
+"""Frame-to-frame stereo visual odometry for experiences recorded without odometry.
 
 Per frame: OpenCV keypoints and descriptors (ORB or SIFT) on the left image where the cached SGBM
 disparity is valid, and their stereo coordinates (u, v, d): d bilinearly sampled from the disparity

@@ -1,4 +1,4 @@
-"""Training state, optimiser and model construction from a config (SPEC §6).
+"""Training state, optimiser and model construction from a config.
 
 `create_state(config, key)` builds all three from a training config; the checkpoint reader uses it
 for the structure it restores into, the loop for step 0.

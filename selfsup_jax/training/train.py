@@ -1,4 +1,4 @@
-"""The training loop: `train_and_evaluate(config, workdir)` (SPEC §6).
+"""The training loop: `train_and_evaluate(config, workdir)`.
 
     python -m experiments.train --config=experiments/configs/cpu.py --workdir=/tmp/train \
         --config.data_dir=/tmp/world_default --config.pairs_dir=/tmp/pairs_default

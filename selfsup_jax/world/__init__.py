@@ -1,4 +1,4 @@
-"""The embedded default data (SPEC §3): a procedural multi-experience stereo world, ray cast exactly.
+"""The embedded default data: a procedural multi-experience stereo world, ray cast exactly.
 
 - `route`: the taught centreline (closed-form heading, arc length).
 - `scene`: ground bands, vertical structures, texture atlas, albedo (`build_world`).
