@@ -11,14 +11,13 @@ experiences at least 3× those between the brightest (noon) and the darkest (nig
 from __future__ import annotations
 
 import json
-import os
 import pathlib
 
 import cv2
 import numpy as np
 from absl import app, flags
 
-from selfsup_jax import plotting
+from selfsup_jax import atomic, plotting
 from selfsup_jax.data import load_dataset
 from selfsup_jax.data.disparity import compute_disparity
 from selfsup_jax.data.folder import staged_folder
@@ -43,12 +42,6 @@ def _colour_disparity(d: np.ndarray, d_max: float) -> np.ndarray:
     image = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[:, :, ::-1].copy()
     image[~(np.nan_to_num(d, nan=0.0) > 0)] = 0
     return image
-
-
-def _write_text(path: pathlib.Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def build_report(data: str, out: pathlib.Path) -> dict:
@@ -180,7 +173,7 @@ def main(argv):
     with staged_folder(out, _OVERWRITE.value) as tmp:
         report = build_report(_DATA.value, tmp)
         (tmp / "report.json").write_text(json.dumps(report, indent=1))
-        _write_text(tmp / "report.md", _markdown(report))
+        atomic.atomic_write_text(tmp / "report.md", _markdown(report))
     orb, dsp, ph = report["orb_inliers"], report["disparity"], report["photometric"]
     print(f"SGBM vs exact (daylight): median |error| {dsp['day_median_abs_error_px']:.3f} px, "
           f"coverage {dsp['day_coverage']:.2f}")

@@ -35,7 +35,7 @@ def json_ready(value: Any) -> Any:
 def plain_config(config: Any) -> Any:
     """A ConfigDict / mapping / sequence tree as plain dicts, lists and scalars (JSON-able).
 
-    Tuples become lists and NumPy scalars Python scalars; any other non-JSON leaf is written as its str.
+    Tuples and arrays become lists, NumPy scalars Python scalars; any other non-JSON leaf is written as its str.
     """
     if hasattr(config, "to_dict"):
         config = config.to_dict()
@@ -43,6 +43,8 @@ def plain_config(config: Any) -> Any:
         return {str(k): plain_config(v) for k, v in config.items()}
     if isinstance(config, (list, tuple)):
         return [plain_config(v) for v in config]
+    if isinstance(config, np.ndarray):
+        return config.tolist()
     if isinstance(config, np.generic):
         return config.item()
     if config is None or isinstance(config, (bool, int, float, str)):

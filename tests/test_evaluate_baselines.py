@@ -151,7 +151,7 @@ def test_validation_pose_metrics_against_identity():
 
 
 def test_val_pose_error_curve_has_a_flat_identity_reference(tmp_path, monkeypatch):
-    from selfsup_jax.training import train
+    from selfsup_jax.training import curves
 
     drawn = {}
     line_plot = plotting.line_plot
@@ -160,12 +160,12 @@ def test_val_pose_error_curve_has_a_flat_identity_reference(tmp_path, monkeypatc
         drawn[title] = series
         return line_plot(series, title, *args, **kwargs)
 
-    monkeypatch.setattr(train.plotting, "line_plot", capture)
+    monkeypatch.setattr(curves.plotting, "line_plot", capture)
     val = lambda step, t, identity: {"step": step, "split": "val", "median_inliers": 10.0, "mean_inliers": 11.0,
                                      "median_translation_error_m": t, "median_rotation_error_deg": 2 * t,
                                      **({} if identity is None else {"median_identity_translation_error_m": identity})}
     # The first line comes from a run logged before the identity figures existed.
-    paths = train.write_curves(tmp_path, [val(0, 3.0, None), val(4, 2.0, 1.5), val(8, 1.0, 1.5)])
+    paths = curves.write_curves(tmp_path, [val(0, 3.0, None), val(4, 2.0, 1.5), val(8, 1.0, 1.5)])
     assert tmp_path / "val_pose_error.png" in paths
     steps, identity = drawn["validation median pose error (all pairs)"]["identity translation (m)"]
     np.testing.assert_array_equal(steps, [0, 4, 8])

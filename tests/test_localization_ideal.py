@@ -18,13 +18,13 @@ import pytest
 
 from experiments.configs.world import get_config
 from selfsup_jax.data import StereoCalibration
+from selfsup_jax.extractor.inference import DenseFeatures, Features
 from selfsup_jax.features import descriptors as descriptors_lib
 from selfsup_jax.features import matching
 from selfsup_jax.geometry import path_errors
-from selfsup_jax.extractor.inference import DenseFeatures, Features
 from selfsup_jax.localization.localize import LocalizationSettings, localize, localize_dense
+from selfsup_jax.plain import plain_config
 from selfsup_jax.world import build_world, calibration, cast, make_drives
-from selfsup_jax.world.generate import as_plain
 
 WIDTH, HEIGHT = 256, 128
 CELL = 8
@@ -92,7 +92,7 @@ class View:
 
 
 def _scene():
-    config = as_plain(get_config("tiny"))
+    config = plain_config(get_config("tiny"))
     world = build_world(config)
     drive = make_drives(world.route, config)[0]
     T_sv = calibration(config).T_sv

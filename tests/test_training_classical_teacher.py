@@ -14,9 +14,9 @@ from experiments.configs.world import get_config
 from selfsup_jax import geometry
 from selfsup_jax.data import StereoCalibration
 from selfsup_jax.localization import classical
+from selfsup_jax.plain import plain_config
 from selfsup_jax.training.classical_teacher import ClassicalTeacher
 from selfsup_jax.world import build_world, calibration, conditions_for_hour, make_drives, render_frame
-from selfsup_jax.world.generate import as_plain
 from selfsup_jax.world.render import exact_disparity
 
 pytestmark = pytest.mark.skipif(not classical.available("sift"), reason="OpenCV without SIFT")
@@ -32,7 +32,7 @@ def _planar(x, y, yaw):
 
 @pytest.fixture(scope="module")
 def scene():
-    config = as_plain(get_config("tiny"))
+    config = plain_config(get_config("tiny"))
     world = build_world(config)
     drive = make_drives(world.route, config)[0]
     T_sv = calibration(config).T_sv

@@ -14,6 +14,7 @@ import pytest
 
 from experiments.configs.world import get_config
 from selfsup_jax.data import StereoCalibration, default_T_sv, load_dataset
+from selfsup_jax.plain import plain_config
 from selfsup_jax.world import (
     build_world,
     calibration,
@@ -25,7 +26,6 @@ from selfsup_jax.world import (
     render_frame,
     render_stereo,
 )
-from selfsup_jax.world.generate import as_plain
 from selfsup_jax.world.lighting import conditions_for_hour, sun_direction
 from selfsup_jax.world.raycast import BOX, CYLINDER, caster_grid, primitive_hit, screen_rectangles
 from selfsup_jax.world.render import T_left_right
@@ -37,7 +37,7 @@ REPO = pathlib.Path(__file__).resolve().parents[1]
 
 @pytest.fixture(scope="module")
 def tiny():
-    config = as_plain(get_config("tiny"))
+    config = plain_config(get_config("tiny"))
     world = build_world(config)
     return config, world, calibration(config)
 
@@ -298,7 +298,7 @@ def test_sun_position_closed_form():
 
 
 def test_conditions_go_from_day_to_dark_and_noisy():
-    config = as_plain(get_config())
+    config = plain_config(get_config())
     conds = experience_conditions(config)
     hours = [c["hour"] for c in conds]
     assert hours == sorted(hours) and len(conds) >= 12
@@ -314,7 +314,7 @@ def test_conditions_go_from_day_to_dark_and_noisy():
 
 
 def test_drives_share_start_and_end_and_stay_near_the_route():
-    config = as_plain(get_config())
+    config = plain_config(get_config())
     from selfsup_jax.world import build_route
 
     route = build_route(config)
@@ -345,7 +345,7 @@ def test_make_world_command_writes_a_readable_dataset(tmp_path):
          f"--out={out}"], cwd=REPO, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "wrote 4 experiences" in proc.stdout and "render world" in proc.stderr
-    config = as_plain(get_config("tiny"))
+    config = plain_config(get_config("tiny"))
     dataset = load_dataset(out)
     assert len(dataset) == len(config["hours"])
     assert dataset.metadata["world_config"]["seed"] == config["seed"]
@@ -436,7 +436,7 @@ def test_snow_whitens_upward_surfaces_only(tiny):
 
 
 def test_seasons_switch_progresses_from_autumn_to_snow():
-    config = as_plain(get_config())
+    config = plain_config(get_config())
     assert all(not c["seasonal"] for c in experience_conditions(config))
     config["seasons"] = True
     seasonal = [c["seasonal"] for c in experience_conditions(config)]

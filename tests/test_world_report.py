@@ -10,8 +10,8 @@ import pytest
 
 from experiments.configs.world import get_config
 from selfsup_jax.evaluation import world_inliers
+from selfsup_jax.plain import plain_config
 from selfsup_jax.world import build_world, calibration, exact_disparity, experience_conditions, make_drives, render_stereo
-from selfsup_jax.world.generate import as_plain
 from selfsup_jax.world import report as wr
 from selfsup_jax.world.render import T_left_right, render_depth
 
@@ -47,7 +47,7 @@ def test_inliers_by_gap_averages_each_diagonal():
 
 
 def test_disparity_and_photometric_metrics_on_an_exact_pair():
-    config = as_plain(get_config("tiny"))
+    config = plain_config(get_config("tiny"))
     world = build_world(config)
     calib = calibration(config)
     T = make_drives(world.route, config)[1].T_world_cam[12]

@@ -19,8 +19,8 @@ import cv2
 import numpy as np
 
 from experiments.configs.world import get_config
+from selfsup_jax.plain import plain_config
 from selfsup_jax.world import build_world, calibration, cast, experience_conditions, make_drives, render_stereo
-from selfsup_jax.world.generate import as_plain
 from selfsup_jax.world.raycast import ground_hit, primitive_hit
 from selfsup_jax.world.render import camera_rays
 
@@ -44,7 +44,7 @@ def main():
     args = parser.parse_args()
     cv2.setNumThreads(1)
 
-    config = as_plain(get_config())
+    config = plain_config(get_config())
     t0 = time.perf_counter()
     world = build_world(config)
     build_s = time.perf_counter() - t0

@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from selfsup_jax import atomic
+from selfsup_jax.plain import plain_config
 
 FORMAT = "selfsup_jax.extractor"
 VERSION = 1
@@ -47,13 +48,6 @@ class ExportedFeatures(NamedTuple):
     keypoints: jax.Array
     descriptors: jax.Array
     scores: jax.Array
-
-
-def _plain(config: Any) -> dict:
-    """A JSON-serialisable copy of a mapping / ConfigDict."""
-    if hasattr(config, "to_dict"):
-        config = config.to_dict()
-    return json.loads(json.dumps(dict(config), default=str))
 
 
 def export_extractor(
@@ -109,7 +103,7 @@ def export_extractor(
         "calling_convention_version": int(exported.calling_convention_version),
         "module_kept_var_idx": [int(i) for i in exported.module_kept_var_idx],
         "uses_global_constants": bool(exported.uses_global_constants),
-        "model_config": _plain(config),
+        "model_config": plain_config(config),
     }
     if exported.ordered_effects or exported.unordered_effects:
         raise ValueError("export_extractor: the extractor has side effects and cannot be exported")

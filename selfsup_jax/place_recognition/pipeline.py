@@ -45,6 +45,7 @@ from selfsup_jax.place_recognition.pairs import sample_pairs
 from selfsup_jax.place_recognition.preprocess import preprocess_experience
 from selfsup_jax.place_recognition.seqslam import seqslam_preprocessed
 from selfsup_jax.place_recognition.validation import DirectCorrespondences, validate_matches
+from selfsup_jax.plain import json_ready
 from selfsup_jax.progress import Progress
 
 CORRESPONDENCES_FILE, REPORT_FILE = "correspondences.npz", "report.json"
@@ -276,20 +277,6 @@ def _vo_errors(vo: np.ndarray, T_world_cam: np.ndarray) -> dict[str, float]:
                                   else float("nan"))}
 
 
-def _json_ready(value):
-    if isinstance(value, dict):
-        return {str(k): _json_ready(v) for k, v in value.items() if not str(k).startswith("_")}
-    if isinstance(value, (list, tuple)):
-        return [_json_ready(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, float) and not np.isfinite(value):
-        return None
-    return value
-
-
 def _write_correspondences(path: pathlib.Path, result: Stage1Result) -> None:
     arrays: dict[str, np.ndarray] = {"names": np.asarray(result.dataset.names),
                                      "edges": np.array(sorted(result.direct), np.int64).reshape(-1, 2)}
@@ -414,6 +401,6 @@ def _build_pairs(config: ml_collections.ConfigDict, data_dir: str | pathlib.Path
         _write_correspondences(tmp / CORRESPONDENCES_FILE, result)
         if config.plots:
             _plots(tmp, result, evaluation, darkest, darkest_seqslam)
-        report = _json_ready(report)
+        report = json_ready(report)
         atomic.write_text(tmp / REPORT_FILE, json.dumps(report, indent=2) + "\n")
     return report

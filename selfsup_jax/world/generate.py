@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from selfsup_jax.data import DatasetWriter, StereoCalibration, default_T_sv
+from selfsup_jax.plain import plain_config
 from selfsup_jax.progress import Progress
 from selfsup_jax.world.lighting import conditions_for_hour
 from selfsup_jax.world.render import render_stereo
@@ -27,19 +28,6 @@ from selfsup_jax.world.scene import World, build_route, build_world
 from selfsup_jax.world.trajectory import Drive, make_drive
 
 GENERATOR = "selfsup_jax.world"
-
-
-def as_plain(config: Any) -> Any:
-    """ConfigDict / mapping / tuple tree → JSON-able plain dicts and lists."""
-    if hasattr(config, "to_dict"):
-        config = config.to_dict()
-    if isinstance(config, Mapping):
-        return {str(k): as_plain(v) for k, v in config.items()}
-    if isinstance(config, (list, tuple)):
-        return [as_plain(v) for v in config]
-    if isinstance(config, np.generic):
-        return config.item()
-    return config
 
 
 _REQUIRED = {
@@ -190,7 +178,7 @@ def generate_world(config: Any, out: str | pathlib.Path, overwrite: bool = False
     Returns:
       {'path', 'experiences', 'frames', 'seconds', 'frames_per_second'}.
     """
-    config = as_plain(config)
+    config = plain_config(config)
     validate_config(config)
     out = pathlib.Path(out)
     if out.exists() and not overwrite:
