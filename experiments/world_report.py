@@ -11,17 +11,17 @@ experiences at least 3× those between the brightest (noon) and the darkest (nig
 from __future__ import annotations
 
 import json
-import os
 import pathlib
 
 import cv2
 import numpy as np
 from absl import app, flags
 
-from selfsup_jax import plotting
+from selfsup_jax import atomic, plotting
 from selfsup_jax.data import load_dataset
 from selfsup_jax.data.disparity import compute_disparity
 from selfsup_jax.data.folder import staged_folder
+from selfsup_jax.evaluation import world_inliers
 from selfsup_jax.progress import track
 from selfsup_jax.world import exact_disparity, render_depth, world_from_metadata
 from selfsup_jax.world import report as wr
@@ -42,12 +42,6 @@ def _colour_disparity(d: np.ndarray, d_max: float) -> np.ndarray:
     image = cv2.applyColorMap((scaled * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[:, :, ::-1].copy()
     image[~(np.nan_to_num(d, nan=0.0) > 0)] = 0
     return image
-
-
-def _write_text(path: pathlib.Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def build_report(data: str, out: pathlib.Path) -> dict:
@@ -102,9 +96,9 @@ def build_report(data: str, out: pathlib.Path) -> dict:
 
     # (d) ORB across experiences at the same places.
     orb_frames = wr.place_frames(poses, wr.reference_places(poses, _ORB_PLACES.value))
-    matrix = wr.orb_inlier_matrix(dataset, orb_frames, calib)
-    per_pair = wr.pair_means(matrix)
-    by_gap = wr.inliers_by_gap(matrix)
+    matrix = world_inliers.orb_inlier_matrix(dataset, orb_frames, calib)
+    per_pair = world_inliers.pair_means(matrix)
+    by_gap = world_inliers.inliers_by_gap(matrix)
     noon_night = float(per_pair[noon, night])
     ratio = by_gap[1] / max(noon_night, 1e-9)
     cell = max(1, 480 // len(per_pair))  # heatmap draws one pixel per entry: enlarge the cells
@@ -113,7 +107,7 @@ def build_report(data: str, out: pathlib.Path) -> dict:
                             xlabel="experience index (0 = first)", ylabel="experience index")
     plotting.save_png(out / "orb_inliers.png", heat)
 
-    counts = [wr.feature_counts([dataset[e].left(int(k)) for k in orb_frames[e][::3]])
+    counts = [world_inliers.feature_counts([dataset[e].left(int(k)) for k in orb_frames[e][::3]])
               for e in range(len(dataset))]
     report = {
         "dataset": str(data),
@@ -179,7 +173,7 @@ def main(argv):
     with staged_folder(out, _OVERWRITE.value) as tmp:
         report = build_report(_DATA.value, tmp)
         (tmp / "report.json").write_text(json.dumps(report, indent=1))
-        _write_text(tmp / "report.md", _markdown(report))
+        atomic.atomic_write_text(tmp / "report.md", _markdown(report))
     orb, dsp, ph = report["orb_inliers"], report["disparity"], report["photometric"]
     print(f"SGBM vs exact (daylight): median |error| {dsp['day_median_abs_error_px']:.3f} px, "
           f"coverage {dsp['day_coverage']:.2f}")

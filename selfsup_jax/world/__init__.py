@@ -1,4 +1,4 @@
-"""The embedded default data (SPEC §3): a procedural multi-experience stereo world, ray cast exactly.
+"""The embedded default data: a procedural multi-experience stereo world, ray cast exactly.
 
 - `route`: the taught centreline (closed-form heading, arc length).
 - `scene`: ground bands, vertical structures, texture atlas, albedo (`build_world`).
@@ -8,7 +8,9 @@
 - `render`: `render_frame`, `render_stereo`, `render_depth`, `exact_disparity`.
 - `trajectory`: one drive along the route (offsets, heading, speed).
 - `generate`: the dataset writer (`generate_world`) and `world_from_metadata`.
-- `report`: evaluation helpers of experiments.world_report (ground truth allowed; imports JAX).
+- `report`: rendering checks of experiments.world_report (ground truth allowed): SGBM against the exact
+  disparity, photometric consistency, the places compared (the feature checks are
+  `selfsup_jax.evaluation.world_inliers`).
 """
 
 from selfsup_jax.world.generate import (

@@ -1,4 +1,4 @@
-"""The feature extractor as a `jax.export` artifact that runs without the model code (SPEC §7).
+"""The feature extractor as a `jax.export` artifact that runs without the model code.
 
 File format (one `.npz`, written atomically):
   module:      uint8 bytes of the exported StableHLO module (`Exported.mlir_module_serialized`) of the
@@ -35,6 +35,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from selfsup_jax import atomic
+from selfsup_jax.plain import plain_config
 
 FORMAT = "selfsup_jax.extractor"
 VERSION = 1
@@ -47,13 +48,6 @@ class ExportedFeatures(NamedTuple):
     keypoints: jax.Array
     descriptors: jax.Array
     scores: jax.Array
-
-
-def _plain(config: Any) -> dict:
-    """A JSON-serialisable copy of a mapping / ConfigDict."""
-    if hasattr(config, "to_dict"):
-        config = config.to_dict()
-    return json.loads(json.dumps(dict(config), default=str))
 
 
 def export_extractor(
@@ -74,7 +68,8 @@ def export_extractor(
     Returns:
       The path written.
     """
-    from selfsup_jax.localization.inference import extract_features, image_shape
+    # Imported here, not at the top: loading an artifact (`load_exported`) must not import the model code.
+    from selfsup_jax.extractor.inference import extract_features, image_shape
 
     path = pathlib.Path(path)
     if path.exists() and not overwrite:
@@ -108,7 +103,7 @@ def export_extractor(
         "calling_convention_version": int(exported.calling_convention_version),
         "module_kept_var_idx": [int(i) for i in exported.module_kept_var_idx],
         "uses_global_constants": bool(exported.uses_global_constants),
-        "model_config": _plain(config),
+        "model_config": plain_config(config),
     }
     if exported.ordered_effects or exported.unordered_effects:
         raise ValueError("export_extractor: the extractor has side effects and cannot be exported")
