@@ -12,7 +12,7 @@ def get_config(arg=None):
     if arg:
         raise ValueError(f"cpu config takes no option, got {arg!r}")
     config = paper.get_config()
-    config.data_dir = "/tmp/selfsup_jax/world"  # synthetic world (SPEC §3) in the folder format
+    config.data_dir = "/tmp/selfsup_jax/world"  # synthetic world in the folder format
     config.pairs_dir = "/tmp/selfsup_jax/pairs"  # pair manifests sampled from that world
 
     config.model.width = 0.25  # 16-32-64-128-128 encoder channels; 240-channel descriptors

@@ -13,7 +13,7 @@ def get_config(arg=None):
     if arg:
         raise ValueError(f"paper config takes no option, got {arg!r}")
     config = ml_collections.ConfigDict()
-    config.data_dir = ""  # dataset root (SPEC §2 formats); no default for real data: pass --config.data_dir
+    config.data_dir = ""  # dataset root (folder format: docs/CONVENTIONS.md); no default for real data: pass --config.data_dir
     config.pairs_dir = ""  # training/validation pair manifests from place recognition (stage 1)
     config.cache_dir = ""  # disparity cache root ('' = $SELFSUP_JAX_CACHE or ~/.cache/selfsup_jax)
     config.num_steps = ml_collections.FieldReference(100_000)  # optimiser steps; train.num_steps is this

@@ -1,4 +1,4 @@
-"""The embedded default world: a procedural route driven from dawn to night (SPEC §3).
+"""The embedded default world: a procedural route driven from dawn to night.
 
 Generate it with
 

@@ -1,6 +1,6 @@
 """Descriptor matching: differentiable soft assignment over all target pixels, and a sparse matcher.
 
-Soft assignment (paper eq. 1, SPEC §6): for each source descriptor d_s,
+Soft assignment (paper eq. 1): for each source descriptor d_s,
 
     q_hat = sum_j softmax_j(zncc(d_s, d_t^j) / tau) q_t^j      over all target pixels j.
 

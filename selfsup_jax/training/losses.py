@@ -1,4 +1,4 @@
-"""The EM objective for one image pair (SPEC §6, paper §III-B): correspondences, E-step, M-step losses.
+"""The EM objective for one image pair (paper §III-B): correspondences, E-step, M-step losses.
 
 Per pair:
   correspondences  source keypoints (one per 16x16 cell), their descriptors and scores; soft

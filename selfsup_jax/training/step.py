@@ -1,4 +1,4 @@
-"""One jitted EM training step and the matching evaluation step (SPEC §6).
+"""One jitted EM training step and the matching evaluation step (docs/CONVENTIONS.md for frames and units).
 
     train_step = make_train_step(model, tx, settings, mesh)
     state, metrics = train_step(state, batch, key)
