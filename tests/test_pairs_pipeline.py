@@ -1,6 +1,7 @@
 """Stage 1 after SeqSLAM: VO validation, experience graph, pair sampling and the build_pairs pipeline."""
 
 import itertools
+import json
 
 import cv2
 import networkx as nx
@@ -351,9 +352,10 @@ def test_k_larger_than_available_uses_all_previous_and_short_experiences_get_vo_
 
 def test_constant_images_give_no_nan(tmp_path):
     # Flat images carry no appearance information: every SeqSLAM score ties (uniqueness ratio 1), the
-    # candidates are dropped (seqslam.max_ratio = 1.0) and VO alone places every frame.
+    # candidates are dropped (seqslam.max_ratio = 1.0) and VO alone places every frame. (With the
+    # data-quality gate on, such experiences are left out: see the quality tests below.)
     experiences = tuple(_textured_experience(tmp_path, f"c{i}", 30, constant=True) for i in range(2))
-    result = match_experiences(Dataset(experiences), _small_config(), tmp_path / "c")
+    result = match_experiences(Dataset(experiences), _small_config(**{"quality.enabled": False}), tmp_path / "c")
     matches, ratios = result.seqslam[(1, 0)]
     assert np.all(ratios[matches >= 0] == 1.0)
     corr = result.direct[(1, 0)]
@@ -401,6 +403,14 @@ def test_build_pairs_on_tiny_world(tiny_world, stage1_cache, tmp_path):
             for q, r in edges])
     assert accepted.size > 20 and np.mean(accepted <= 3.0) >= 0.8
     assert evaluation["vo_validated_status_validated"]["within_3m"] == pytest.approx(np.mean(accepted <= 3.0))
+    # The data-quality gate leaves every experience and frame of the world in, night included, with a
+    # margin: the least textured frame has more than twice the threshold.
+    gate = report["quality"]
+    assert gate["left_out_experiences"] == [] and gate["left_out_frames"] == {}
+    assert set(gate["experiences"]) == set(dataset.names)
+    lowest = min(e["textured_share_min"] for e in gate["experiences"].values())
+    assert lowest > 2 * config.quality.min_textured_share, gate["experiences"]
+    assert all(e["vo_fallback_share"] <= config.quality.max_vo_fallback_share for e in gate["experiences"].values())
     with pytest.raises(FileExistsError):
         build_pairs(config, tiny_world, out)
     build_pairs(config, tiny_world, out, overwrite=True)
@@ -425,3 +435,149 @@ def test_matching_path_never_reads_ground_truth(tiny_world, tmp_path, monkeypatc
     assert report["ground_truth_evaluation"] == "disabled"
     assert all(v["source"] == "stereo_vo" and not v["cached"] for v in report["vo"].values())
     assert read_pairs(tmp_path / "pairs" / TRAIN_FILE).source_frame.size > 0
+
+
+# ---------------------------------------------------------------------------------------------------
+# Data-quality gate
+
+
+def _blacken(root, experience: str, frames=None):
+    """Overwrites the left and right images of `frames` (all when None) of an experience with black."""
+    for side in ("left", "right"):
+        paths = sorted((root / experience / side).glob("*.png"))
+        for k in (range(len(paths)) if frames is None else frames):
+            image = cv2.imread(str(paths[k]), cv2.IMREAD_UNCHANGED)
+            cv2.imwrite(str(paths[k]), np.zeros_like(image))
+
+
+@pytest.fixture(scope="module")
+def damaged_world(tiny_world, stage1_cache, tmp_path_factory):
+    """The tiny world with one experience all black (a capped lens) and frames 10-12 of another black;
+    stage 1 run on it (stderr captured)."""
+    import contextlib
+    import io
+    import shutil
+
+    root = tmp_path_factory.mktemp("damaged") / "world"
+    shutil.copytree(tiny_world, root)
+    names = load_dataset(root).names
+    black, spotted = names[1], names[2]
+    _blacken(root, black)
+    _blacken(root, spotted, frames=(10, 11, 12))
+    config = get_config("tiny")
+    config.progress = False
+    config.plots = False
+    config.cache_dir = str(stage1_cache)  # the untouched experiences' VO is cached by the tiny-world test
+    out = root.parent / "pairs"
+    stderr = io.StringIO()
+    with contextlib.redirect_stderr(stderr):
+        report = build_pairs(config, root, out)
+    return root, out, report, stderr.getvalue(), black, spotted
+
+
+def test_black_experience_is_left_out_warned_and_reported(damaged_world):
+    root, out, report, stderr, black, _ = damaged_world
+    dataset = load_dataset(root)
+    train, val = read_pairs(out / TRAIN_FILE), read_pairs(out / VAL_FILE)
+    assert len(train) > 0 and len(val) > 0
+    for pairs in (train, val):
+        used = set(pairs.source_experience.tolist()) | set(pairs.target_experience.tolist())
+        assert black not in used
+        assert used == set(dataset.names) - {black}
+    gate = report["quality"]
+    assert gate["left_out_experiences"] == [black]
+    entry = gate["experiences"][black]
+    assert entry["left_out"] and entry["usable_frames"] == 0 and entry["textured_share_median"] == 0.0
+    assert "too little texture" in entry["reason"] and entry["vo_fallback_share"] is None  # no VO was run
+    assert f"experience '{black}' is left out of the pairs" in stderr
+    assert black not in report["vo"] and not any(black in edge for edge in report["edges"])
+    with np.load(out / "correspondences.npz") as data:
+        assert black not in data["names"].tolist() and len(data["names"]) == len(dataset) - 1
+    on_disk = json.loads((out / "report.json").read_text())
+    assert on_disk["quality"]["left_out_experiences"] == [black]
+    assert on_disk["experiences"] == dataset.names  # the input is still listed in full
+
+
+def test_black_frames_inside_a_good_drive_are_in_no_pair(damaged_world):
+    _, out, report, stderr, _, spotted = damaged_world
+    gate = report["quality"]
+    assert not gate["experiences"][spotted]["left_out"]
+    assert [f["frame"] for f in gate["left_out_frames"][spotted]] == [10, 11, 12]
+    assert all(f["textured_share"] == 0.0 for f in gate["left_out_frames"][spotted])
+    assert list(gate["left_out_frames"]) == [spotted]
+    assert f"3 of 30 frames of experience '{spotted}'" in stderr and "frames 10-12" in stderr
+    used = set()
+    for pairs in (read_pairs(out / TRAIN_FILE), read_pairs(out / VAL_FILE)):
+        used |= {int(k) for e, k in zip(pairs.source_experience, pairs.source_frame) if e == spotted}
+        used |= {int(k) for e, k in zip(pairs.target_experience, pairs.target_frame) if e == spotted}
+    assert used and not used & {10, 11, 12}
+
+
+def _black_frames(experience, frames):
+    """The same experience with the given frames' images replaced by black ones (new files)."""
+    lefts, rights = list(experience.left_paths), list(experience.right_paths)
+    for k in frames:
+        for paths in (lefts, rights):
+            path = paths[k].with_name("black_" + paths[k].name)
+            write_image(path, np.zeros((experience.calibration.height, experience.calibration.width, 3), np.uint8))
+            paths[k] = path
+    return Experience(experience.name, experience.calibration, lefts, rights, experience.timestamps,
+                      vo=experience.vo)
+
+
+def test_frame_gate_on_synthetic_drives(tmp_path):
+    # Three drives over one textured place (dataset VO); frames 8-9 and 15 of the second are black.
+    experiences = [_textured_experience(tmp_path, f"e{i}", 24) for i in range(3)]
+    experiences[1] = _black_frames(experiences[1], (8, 9, 15))
+    config = _small_config(**{"sampling.num_train": 10_000, "sampling.num_val": 10_000})
+    result = match_experiences(Dataset(tuple(experiences)), config, tmp_path / "c")
+    assert result.dataset.names == ["e0", "e1", "e2"]
+    np.testing.assert_array_equal(np.flatnonzero(~result.usable[1]), [8, 9, 15])
+    assert all(u.all() for u in (result.usable[0], result.usable[2]))
+    rows = [(s, int(a), t, int(b)) for pairs in (result.train, result.val)
+            for s, a, t, b in zip(pairs.source_experience, pairs.source_frame, pairs.target_experience,
+                                  pairs.target_frame)]
+    assert rows
+    bad = {("e1", 8), ("e1", 9), ("e1", 15)}
+    assert not [r for r in rows if (r[0], r[1]) in bad or (r[2], r[3]) in bad]
+    # Without the gate the same sampling does use them (the test above can fail).
+    config.quality.enabled = False
+    open_ = match_experiences(Dataset(tuple(experiences)), config, tmp_path / "c")
+    rows = [(s, int(a)) for s, a in zip(open_.train.source_experience, open_.train.source_frame)]
+    assert bad & set(rows)
+
+
+def test_experience_whose_vo_mostly_falls_back_is_left_out(tmp_path, monkeypatch, capsys):
+    from selfsup_jax.place_recognition import pipeline
+
+    experiences = tuple(_textured_experience(tmp_path, f"e{i}", 24) for i in range(3))
+
+    def fake_odometry(experience, cache, **kwargs):
+        n = len(experience)
+        fallback = np.zeros(n - 1, bool)
+        if experience.name == "e1":
+            fallback[:20] = True  # 20 of 23 steps: 87 %
+        elif experience.name == "e2":
+            fallback[:15] = True  # 15 of 23: 65 %, kept
+        return experience.vo, {"fallback": fallback, "num_inliers": np.full(n - 1, 50), "cached": False}
+
+    monkeypatch.setattr(pipeline, "estimate_odometry", fake_odometry)
+    config = _small_config(**{"vo.recompute": True})
+    result = match_experiences(Dataset(experiences), config, tmp_path / "c")
+    assert result.dataset.names == ["e0", "e2"]
+    entry = result.quality["experiences"]["e1"]
+    assert entry["left_out"] and entry["vo_fallback_share"] == pytest.approx(20 / 23)
+    assert "20 of 23 steps" in entry["reason"]
+    assert result.quality["experiences"]["e2"]["vo_fallback_share"] == pytest.approx(15 / 23)
+    assert "experience 'e1' is left out" in capsys.readouterr().err
+    assert "e1" not in set(result.train.source_experience) | set(result.train.target_experience)
+    # Too few experiences left: a clear error naming the reasons.
+    config.quality.max_vo_fallback_share = 0.6
+    with pytest.raises(DataError, match=r"leaves 1 of 3 experiences.*'e1': VO fell back.*'e2': VO fell back"):
+        match_experiences(Dataset(experiences), config, tmp_path / "c")
+
+
+def test_constant_experiences_are_a_clear_error_with_the_gate(tmp_path):
+    experiences = tuple(_textured_experience(tmp_path, f"c{i}", 12, constant=True) for i in range(2))
+    with pytest.raises(DataError, match=r"leaves 0 of 2 experiences.*'c0': 12 of 12 frames have too little texture"):
+        match_experiences(Dataset(experiences), _small_config(), tmp_path / "c")

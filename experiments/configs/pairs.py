@@ -54,6 +54,25 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # (an extension of the paper's rule; 0 = the paper's rule exactly).
     config.validation.reanchor_window = 20
 
+    # Data-quality gate (selfsup_jax.place_recognition.quality), before the matching. A frame is usable
+    # when both its images have texture: the textured share (pixels whose brightness gradient is at
+    # least min_gradient grey levels, on the luma image reduced to block_size x block_size block means)
+    # is at least min_textured_share. An experience is left out when fewer than min_usable_frame_share
+    # of its frames are usable (a capped lens, a blind or saturated camera) or when its VO fell back on
+    # its constant-velocity guess on more than max_vo_fallback_share of its steps; unusable frames of the
+    # kept experiences are in no pair. Warned about on stderr and recorded in report.json ("quality").
+    # The default world's lowest frame (22:00, dark but headlit) has a textured share of 0.20.
+    config.quality = ml_collections.ConfigDict()
+    config.quality.enabled = True
+    config.quality.block_size = 4  # pixels; block means divide pixel noise by this
+    config.quality.min_gradient = 8.0  # grey levels (0-255) per block, central differences
+    config.quality.min_textured_share = 0.05  # per frame (the smaller of its left and right images)
+    config.quality.min_usable_frame_share = 0.5  # per experience
+    # Per experience (stereo VO only; odometry that comes with the dataset is trusted). The default
+    # world falls back on at most 1.3 % of its steps (22:00); the tiny world's 22:00 drive on 66 %
+    # (its VO is poor, yet its pairs keep the tiny pipeline's night path exercised), hence 0.8.
+    config.quality.max_vo_fallback_share = 0.8
+
     # Pair sampling.
     config.sampling = ml_collections.ConfigDict()
     config.sampling.num_train = 10_000

@@ -9,10 +9,13 @@ Training and validation use disjoint parts of the route: the route is cut into `
 each frame's place, measured as its corresponding frame in experience 0 (from the graph, no ground
 truth), and a few evenly spread blocks are held out for validation. A pair belongs to a split only when
 both its source and its target lie in that split's blocks, so no image is shared between the splits.
-Frames within `skip_frames` of either end of an experience are never used as sources.
+Frames within `skip_frames` of either end of an experience are never used as sources, and frames
+that the data-quality gate marks unusable (`usable`) are neither sources nor targets.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -52,8 +55,11 @@ def _allocate(quota: int, sizes: np.ndarray) -> np.ndarray:
 
 
 def candidate_pairs(graph: ExperienceGraph, skip_frames: int = 5, num_blocks: int = 20,
-                    val_fraction: float = 0.1) -> dict[str, dict[str, np.ndarray]]:
+                    val_fraction: float = 0.1, usable: Sequence[np.ndarray] | None = None
+                    ) -> dict[str, dict[str, np.ndarray]]:
     """All candidate pairs of each split, as columns.
+
+    `usable`: optional per experience (N,) bool; a pair needs both its frames usable (all are when None).
 
     Returns:
       {'train' | 'val': {'source', 'source_frame', 'target', 'target_frame', 'hops': (P,) int64,
@@ -63,6 +69,12 @@ def candidate_pairs(graph: ExperienceGraph, skip_frames: int = 5, num_blocks: in
     if num < 2:
         raise ValueError("pair sampling needs at least two experiences")
     held = _validation_blocks(num_blocks, val_fraction)
+    if usable is None:
+        usable = [np.ones(n, bool) for n in graph.lengths]
+    usable = [np.asarray(u, bool) for u in usable]
+    if [u.shape for u in usable] != [(n,) for n in graph.lengths]:
+        raise ValueError(f"usable masks have shapes {[u.shape for u in usable]}, the experiences "
+                         f"{[(n,) for n in graph.lengths]} frames")
     correspondences: dict[tuple[int, int], Correspondence] = {}
     for a in range(num):
         for b in range(num):
@@ -79,11 +91,12 @@ def candidate_pairs(graph: ExperienceGraph, skip_frames: int = 5, num_blocks: in
     for (a, b), corr in correspondences.items():
         n_a = graph.lengths[a]
         frames = np.arange(skip_frames, n_a - skip_frames)
+        frames = frames[usable[a][frames]]
         if frames.size == 0:
             continue
         targets = corr.frames[frames]
         for split, want in (("train", False), ("val", True)):
-            keep = (in_val[a][frames] == want) & (in_val[b][targets] == want)
+            keep = (in_val[a][frames] == want) & (in_val[b][targets] == want) & usable[b][targets]
             cols = columns[split]
             cols["source"].append(np.full(keep.sum(), a))
             cols["source_frame"].append(frames[keep])
@@ -99,8 +112,8 @@ def candidate_pairs(graph: ExperienceGraph, skip_frames: int = 5, num_blocks: in
 
 
 def sample_pairs(graph: ExperienceGraph, num_train: int = 10_000, num_val: int = 1_000, *, seed: int = 0,
-                 skip_frames: int = 5, num_blocks: int = 20, val_fraction: float = 0.1
-                 ) -> tuple[Pairs, Pairs, dict]:
+                 skip_frames: int = 5, num_blocks: int = 20, val_fraction: float = 0.1,
+                 usable: Sequence[np.ndarray] | None = None) -> tuple[Pairs, Pairs, dict]:
     """Samples training and validation pairs, stratified by experience gap, without repetition.
 
     Args:
@@ -110,12 +123,13 @@ def sample_pairs(graph: ExperienceGraph, num_train: int = 10_000, num_val: int =
       seed: sampling seed.
       skip_frames: frames at each end of an experience never used as sources.
       num_blocks, val_fraction: the route split into blocks, of which about val_fraction are held out.
+      usable: optional per experience (N,) bool frames that may be in a pair (the data-quality gate's).
     Returns:
       (train, val, info): manifests with experience names, and {'train'|'val': {'available', 'sampled',
       'per_gap': {gap: sampled}, 'available_per_gap': {gap: candidates}}}.
     """
     rng = np.random.default_rng(seed)
-    candidates = candidate_pairs(graph, skip_frames, num_blocks, val_fraction)
+    candidates = candidate_pairs(graph, skip_frames, num_blocks, val_fraction, usable)
     names = np.asarray(graph.names)
     manifests, info = [], {}
     for split, wanted in (("train", num_train), ("val", num_val)):

@@ -10,8 +10,8 @@ Outputs of `build_pairs` (written to a temporary folder next to OUT, then rename
                                    reference_q_r, status_q_r, distance_q_r, candidate_q_r, ratio_q_r,
                                    candidate_distance_q_r, reanchored_q_r (Nq,); per experience
                                    vo_i (N−1, 4, 4)
-  report.json                      settings, per-edge statistics, sampling, VO and (optionally)
-                                   ground-truth accuracy
+  report.json                      settings, per-edge statistics, sampling, VO, the data-quality
+                                   gate ("quality") and (optionally) ground-truth accuracy
   difference_*.png, graph.png, pair_distances.png (with ground truth)
 
 Inputs the matching handles: experiences of different image sizes are an error (`check_dataset`);
@@ -19,6 +19,12 @@ an experience shorter than the SeqSLAM window gets no SeqSLAM candidates, so all
 from VO alone (status NO_CANDIDATE); featureless (constant) images make every SeqSLAM score tie
 (uniqueness ratio 1), those candidates are dropped and VO places the frames, without NaN; k larger
 than the number of earlier experiences matches an experience with all earlier ones.
+
+The data-quality gate (`quality`, `config.quality`) runs first: experiences without usable texture
+(a capped lens, a blind or saturated camera) are left out before their VO, experiences whose VO falls
+back on most steps after it, and unusable frames of the kept experiences are never part of a pair.
+Each exclusion is warned about on stderr and recorded in report.json with the measured figures; the
+matching, the graph, correspondences.npz and the manifests cover the kept experiences only.
 """
 
 from __future__ import annotations
@@ -42,6 +48,7 @@ from selfsup_jax.odometry.evaluation import odometry_drift, per_frame_errors
 from selfsup_jax.odometry.stereo_vo import estimate_odometry
 from selfsup_jax.place_recognition.graph import ExperienceGraph
 from selfsup_jax.place_recognition.pairs import sample_pairs
+from selfsup_jax.place_recognition import quality
 from selfsup_jax.place_recognition.preprocess import preprocess_experience
 from selfsup_jax.place_recognition.seqslam import seqslam_preprocessed
 from selfsup_jax.place_recognition.validation import DirectCorrespondences, validate_matches
@@ -55,7 +62,7 @@ class Stage1Result:
     """Everything the matching produced (no ground truth involved).
 
     Attributes:
-      dataset: the experiences, in temporal order.
+      dataset: the experiences the data-quality gate kept, in temporal order (the input may have more).
       vo: per experience (N−1, 4, 4) odometry used for validation.
       vo_info: per experience the VO diagnostics, None where the dataset's odometry was used.
       seqslam: {(query, reference): (matches (Nq,) int64 with −1, ratios (Nq,) float32)} raw SeqSLAM.
@@ -66,6 +73,9 @@ class Stage1Result:
       differences: {(query, reference): (Nr, Nq) difference matrix} of the pairs kept for plots.
       images: per experience the (N, h, w) SeqSLAM-preprocessed images.
       timings: seconds per step.
+      quality: the data-quality gate's record (`_quality_record`): thresholds, per input experience its
+        texture figures, VO fallback share and whether and why it was left out, and the left-out frames.
+      usable: per kept experience (N,) bool, the frames pairs may use.
     """
 
     dataset: Dataset
@@ -80,6 +90,8 @@ class Stage1Result:
     differences: dict[tuple[int, int], np.ndarray]
     images: list[np.ndarray]
     timings: dict[str, float]
+    quality: dict[str, Any] = dataclasses.field(default_factory=dict)
+    usable: list[np.ndarray] | None = None
 
 
 def check_dataset(dataset: Dataset) -> None:
@@ -114,16 +126,40 @@ def direct_pairs(num_experiences: int, k: int) -> list[tuple[int, int]]:
 
 def match_experiences(dataset: Dataset, config: ml_collections.ConfigDict,
                       cache_root: str | pathlib.Path | None = None) -> Stage1Result:
-    """VO, SeqSLAM, VO validation, graph and pair sampling; never reads ground truth."""
+    """Data-quality gate, VO, SeqSLAM, VO validation, graph and pair sampling; never reads ground truth."""
     check_dataset(dataset)
     show = bool(config.progress)
     timings: dict[str, float] = {}
     root = pathlib.Path(cache_root) if cache_root else default_cache_dir().parent
     cache = DisparityCache(root / "disparity")
+    gate = quality.QualitySettings.from_config(config.get("quality"))
+
+    # Texture of every frame; experiences without enough usable frames get no VO.
+    start = time.perf_counter()
+    shares, usable, reasons = [], [], []
+    progress = Progress("texture", total=len(dataset), unit="experiences") if show and gate.enabled else None
+    for e in dataset:
+        if gate.enabled:
+            share = quality.frame_texture(e, gate)
+            ok, reason = quality.texture_verdict(share, gate)
+        else:
+            share, ok, reason = None, np.ones(len(e), bool), None
+        shares.append(share)
+        usable.append(ok)
+        reasons.append(reason)
+        if progress:
+            progress.update()
+    if progress:
+        progress.close()
+    timings["quality"] = time.perf_counter() - start
 
     start = time.perf_counter()
     vo, vo_info = [], []
-    for e in dataset:
+    for i, e in enumerate(dataset):
+        if reasons[i] is not None:
+            vo.append(None)
+            vo_info.append(None)
+            continue
         if e.vo is not None and not config.vo.recompute:
             vo.append(e.vo)
             vo_info.append(None)
@@ -133,7 +169,20 @@ def match_experiences(dataset: Dataset, config: ml_collections.ConfigDict,
                                            progress=show, **options)
         vo.append(estimate)
         vo_info.append(info)
+        if gate.enabled:
+            reasons[i] = quality.fallback_verdict(info["fallback"], gate)[1]
     timings["vo"] = time.perf_counter() - start
+
+    record = _quality_record(dataset, gate, shares, usable, reasons, vo_info)
+    kept = [i for i in range(len(dataset)) if reasons[i] is None]
+    if len(kept) < 2:
+        left_out = "; ".join(f"'{dataset[i].name}': {reasons[i]}" for i in range(len(dataset)) if reasons[i])
+        raise DataError(f"dataset '{dataset.name}': the data-quality gate leaves {len(kept)} of {len(dataset)} "
+                        f"experiences, stage 1 needs at least two ({left_out}; thresholds: config.quality)")
+    if len(kept) < len(dataset):
+        dataset = Dataset(tuple(dataset[i] for i in kept), name=dataset.name, root=dataset.root,
+                          metadata=dataset.metadata)
+    vo, vo_info, usable = [vo[i] for i in kept], [vo_info[i] for i in kept], [usable[i] for i in kept]
 
     start = time.perf_counter()
     s = config.seqslam
@@ -172,10 +221,41 @@ def match_experiences(dataset: Dataset, config: ml_collections.ConfigDict,
     c = config.sampling
     train, val, sampling_info = sample_pairs(graph, c.num_train, c.num_val, seed=config.seed,
                                              skip_frames=c.skip_frames, num_blocks=c.num_blocks,
-                                             val_fraction=c.val_fraction)
+                                             val_fraction=c.val_fraction, usable=usable)
     timings["graph_sampling"] = time.perf_counter() - start
     return Stage1Result(dataset, vo, vo_info, raw, direct, graph, train, val, sampling_info, differences, images,
-                        timings)
+                        timings, record, usable)
+
+
+def _quality_record(dataset: Dataset, gate: quality.QualitySettings, shares: list[np.ndarray | None],
+                    usable: list[np.ndarray], reasons: list[str | None],
+                    vo_info: list[dict[str, Any] | None]) -> dict[str, Any]:
+    """report.json's "quality": what the gate measured and left out; warns on stderr about each exclusion.
+
+    {"settings": thresholds, "experiences": {name: {"frames", "usable_frames", textured_share_min / _p5 /
+    _median, "vo_fallback_share" (None: VO from the dataset or not run), "left_out", "reason"}},
+    "left_out_experiences": [names], "left_out_frames": {name: [{"frame", "textured_share"}]}} (the
+    unusable frames of kept experiences).
+    """
+    record: dict[str, Any] = {"settings": dataclasses.asdict(gate), "experiences": {},
+                              "left_out_experiences": [], "left_out_frames": {}}
+    for e, share, ok, reason, info in zip(dataset, shares, usable, reasons, vo_info):
+        fallback_share = quality.fallback_verdict(None if info is None else info["fallback"], gate)[0]
+        entry: dict[str, Any] = {"frames": len(e), "usable_frames": int(ok.sum()),
+                                 **(quality.summary(share) if share is not None else {}),
+                                 "vo_fallback_share": fallback_share, "left_out": reason is not None,
+                                 "reason": reason}
+        record["experiences"][e.name] = entry
+        if reason is not None:
+            record["left_out_experiences"].append(e.name)
+            quality.warn(f"experience '{e.name}' is left out of the pairs: {reason}")
+        elif not ok.all():
+            bad = np.flatnonzero(~ok)
+            record["left_out_frames"][e.name] = [{"frame": int(k), "textured_share": float(share[k])} for k in bad]
+            quality.warn(f"{bad.size} of {len(e)} frames of experience '{e.name}' are left out of the pairs, "
+                         f"too little texture (textured share at most {share[bad].max():.3f} < "
+                         f"{gate.min_textured_share:g}): frames {quality.frame_ranges(bad)}")
+    return record
 
 
 def run_seqslam(query: np.ndarray, reference: np.ndarray, settings: ml_collections.ConfigDict):
@@ -377,14 +457,15 @@ def _build_pairs(config: ml_collections.ConfigDict, data_dir: str | pathlib.Path
     refuse_existing(out_dir, overwrite)  # before the long computation, not only at the end
     dataset = load_dataset(data_dir)
     result = match_experiences(dataset, config, config.cache_dir or None)
+    kept = result.dataset  # what the data-quality gate kept
 
     # The darkest experience (by image brightness, no ground truth) is the hardest partner of the first.
-    darkest = darkest_experience(dataset)
+    darkest = darkest_experience(kept)
     # Raw SeqSLAM between the two: the baseline that the graph's indirect correspondences replace.
     darkest_seqslam = (run_seqslam(result.images[darkest], result.images[0], config.seqslam)
                        if darkest != 0 else None)
     evaluation = None
-    with_gt = all(e.has_ground_truth for e in dataset)
+    with_gt = all(e.has_ground_truth for e in kept)
     if config.evaluate_with_ground_truth and with_gt:
         start = time.perf_counter()
         evaluation = evaluate(result, tuple(config.eval_thresholds), darkest,
@@ -393,11 +474,12 @@ def _build_pairs(config: ml_collections.ConfigDict, data_dir: str | pathlib.Path
 
     report: dict[str, Any] = {
         "data": str(data_dir), "experiences": dataset.names, "frames": [len(e) for e in dataset],
-        "darkest_experience": dataset[darkest].name,
+        "darkest_experience": kept[darkest].name,
         "config": config.to_dict(),
-        "edges": {f"{dataset[q].name}->{dataset[r].name}": {"cost": corr.cost, **corr.counts()}
+        "quality": result.quality,
+        "edges": {f"{kept[q].name}->{kept[r].name}": {"cost": corr.cost, **corr.counts()}
                   for (q, r), corr in result.direct.items()},
-        "vo": {dataset[i].name: ({"source": "dataset"} if info is None else
+        "vo": {kept[i].name: ({"source": "dataset"} if info is None else
                                   {"source": "stereo_vo", "fallbacks": int(info["fallback"].sum()),
                                    "median_inliers": float(np.median(info["num_inliers"])),
                                    "cached": bool(info["cached"])})
