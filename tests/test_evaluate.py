@@ -164,6 +164,7 @@ def test_checkpoint_from_another_config_names_the_field(tmp_path):
     from selfsup_jax.training.train import create_state
 
     config = tiny.get_config()
+    config.model.image_height, config.model.image_width = 32, 64  # tiny.py takes them from the data
     state = create_state(config, jax.random.key(0))[0]
     manager = checkpoints.checkpoint_manager(tmp_path)
     checkpoints.save(manager, 1, state, {checkpoints.BEST_METRIC: 1.0})

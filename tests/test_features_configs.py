@@ -12,10 +12,22 @@ from selfsup_jax import features
 CONFIGS = ["paper", "cpu", "tiny"]
 
 
+def _model(name):
+    """A config's model section; a size left to the data (0) is that of the world it is meant for."""
+    from experiments.configs import world
+
+    model = importlib.import_module(f"experiments.configs.{name}").get_config().model
+    if not model.image_height or not model.image_width:
+        assert name == "tiny"
+        camera = world.get_config("tiny").camera
+        model.image_height, model.image_width = camera.height, camera.width
+    return model
+
+
 @pytest.mark.parametrize("name", CONFIGS)
 def test_config_is_consistent(name):
     config = importlib.import_module(f"experiments.configs.{name}").get_config()
-    model = config.model
+    model = _model(name)
     assert model.image_height % 16 == 0 and model.image_width % 16 == 0
     assert model.image_height % model.cell_size == 0 and model.image_width % model.cell_size == 0
     assert model.image_height % model.match_stride == 0 and model.image_width % model.match_stride == 0
@@ -34,8 +46,7 @@ def test_config_is_consistent(name):
 
 
 def test_tiny_config_runs_keypoints_and_matching():
-    config = importlib.import_module("experiments.configs.tiny").get_config()
-    model = config.model
+    model = _model("tiny")
     net = features.feature_net_from_config(model)
     images = jax.random.uniform(jax.random.key(0), (2, model.image_height, model.image_width, 3))
 

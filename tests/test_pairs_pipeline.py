@@ -417,6 +417,34 @@ def test_build_pairs_on_tiny_world(tiny_world, stage1_cache, tmp_path):
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]
 
 
+def test_tiny_configs_fit_each_other(tiny_world, stage1_cache, tmp_path):
+    # world.py:tiny -> pairs.py:tiny -> train with tiny.py as it is: the network takes the image size
+    # of the data (128x64), and config.json records it.
+    from experiments.configs import tiny
+    from selfsup_jax.training import checkpoints
+    from selfsup_jax.training.train import train_and_evaluate
+
+    config = get_config("tiny")
+    config.progress = False
+    config.plots = False
+    config.cache_dir = str(stage1_cache)
+    build_pairs(config, tiny_world, tmp_path / "pairs")
+    train_config = tiny.get_config()
+    assert train_config.model.image_height == 0 and train_config.model.image_width == 0
+    train_config.data_dir, train_config.pairs_dir = str(tiny_world), str(tmp_path / "pairs")
+    train_config.cache_dir = str(stage1_cache)
+    final = train_and_evaluate(train_config, tmp_path / "train")
+    assert final["step"] == train_config.train.num_steps == 2 and np.isfinite(final["train_loss"])
+    saved = checkpoints.read_config(tmp_path / "train").model
+    camera = get_world_config("tiny").camera
+    assert (saved.image_height, saved.image_width) == (camera.height, camera.width) == (64, 128)
+    assert train_config.model.image_height == 0  # the caller's config is left as it is
+    # A size that is set must be the data's: the error names the manifest.
+    train_config.model.image_height, train_config.model.image_width = 32, 64
+    with pytest.raises(ValueError, match=r"pairs_train.csv: images are 128x64 .* are 64x32"):
+        train_and_evaluate(train_config, tmp_path / "train_fixed")
+
+
 def _true_distances(dataset, q, r, reference):
     gt_q, gt_r = dataset[q].ground_truth(), dataset[r].ground_truth()
     return np.linalg.norm(gt_q[:, :3, 3] - gt_r[reference, :3, 3], axis=1)

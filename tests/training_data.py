@@ -100,10 +100,12 @@ def write_plane_dataset(root: pathlib.Path, num_experiences: int = 2, num_frames
 
 
 def tiny_config(**train_overrides):
-    """experiments/configs/tiny.py with a learning rate that moves the tiny net within a few steps."""
+    """experiments/configs/tiny.py with a learning rate that moves the tiny net within a few steps, at
+    the 32x64 size of most plane datasets here (tiny.py itself takes the size from the data)."""
     from experiments.configs import tiny
 
     config = tiny.get_config()
+    config.model.image_height, config.model.image_width = 32, 64
     config.train.lr = 3e-3
     for key, value in train_overrides.items():
         config.train[key] = value

@@ -39,6 +39,18 @@ from selfsup_jax.training.data import make_batch
 from selfsup_jax.training.train import create_state
 
 
+# Benchmark size (height, width) of a config that takes its image size from the data (tiny.py): the
+# 32x64 at which the figures in BUILD_NOTES were measured.
+FROM_DATA_SIZE = (32, 64)
+
+
+def _config(name: str):
+    config = importlib.import_module(f"experiments.configs.{name}").get_config()
+    if not config.model.image_height or not config.model.image_width:
+        config.model.image_height, config.model.image_width = FROM_DATA_SIZE
+    return config
+
+
 def _time(fn, repeats):
     """Median wall and CPU seconds of fn() (already warm)."""
     walls, cpus = [], []
@@ -98,7 +110,7 @@ def soft_assign_forward_flops(config) -> float:
 
 
 def bench(name: str, repeats: int, batch_size: int | None, peak_gflops: float) -> dict:
-    config = importlib.import_module(f"experiments.configs.{name}").get_config()
+    config = _config(name)
     if batch_size:
         config.train.batch_size = batch_size
     batch_size = int(config.train.batch_size)

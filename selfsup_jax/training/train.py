@@ -114,6 +114,10 @@ class MetricsLog:
 
 def _init_params(config: ml_collections.ConfigDict, key: jax.Array) -> Any:
     model = feature_net_from_config(config.model)
+    if not config.model.image_height or not config.model.image_width:
+        raise ValueError("config fields model.image_height / model.image_width are unset (0: from the data); "
+                         "train_and_evaluate takes them from the training images (`with_image_size`), "
+                         "elsewhere set them")
     height, width = int(config.model.image_height), int(config.model.image_width)
     params = model.init(key, jnp.zeros((1, height, width, 3), jnp.float32))["params"]
     if config.model.pretrained_weights:
@@ -138,6 +142,33 @@ def _check_resumable(workdir: pathlib.Path, config: ml_collections.ConfigDict) -
         if old[section].to_dict() != config[section].to_dict():
             raise ValueError(f"{path}: the work directory was trained with a different '{section}' config "
                              f"({old[section].to_dict()} vs {config[section].to_dict()}); use a new workdir")
+
+
+def with_image_size(config: ml_collections.ConfigDict, image_shape: tuple[int, int],
+                    where: str) -> ml_collections.ConfigDict:
+    """The config with model.image_height / image_width that are unset (0 or None) taken from the data.
+
+    Returns a copy (the caller's config is left as it is); a size that is set is kept and checked by
+    `_check_image_size`. A size from the data must suit the network (a multiple of 16, of cell_size and
+    of match_stride), or the error names the file and the fields to set.
+    """
+    height, width = (int(v) for v in image_shape)
+    m = config.model
+    if m.image_height and m.image_width:
+        return config
+    config = config.copy_and_resolve_references()
+    with config.unlocked():
+        if not config.model.image_height:
+            config.model.image_height = height
+        if not config.model.image_width:
+            config.model.image_width = width
+    m = config.model
+    step = int(np.lcm.reduce([16, int(m.cell_size), int(m.get("match_stride", 1))]))
+    if m.image_height % step or m.image_width % step:
+        raise ValueError(f"{where}: images are {width}x{height} (WxH); taken from the data as the network's "
+                         f"input size, both sides must be multiples of {step} (16, model.cell_size, "
+                         f"model.match_stride); resize the data or set model.image_width / model.image_height")
+    return config
 
 
 def _check_image_size(config: ml_collections.ConfigDict, image_shape: tuple[int, int], where: str) -> None:
@@ -304,7 +335,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     (`locking.WorkdirInUse`); the lock of a killed run blocks nothing.
 
     Config fields read: data_dir, pairs_dir, cache_dir, num_steps, model.*, train.* (see
-    experiments/configs/cpu.py).
+    experiments/configs/cpu.py). model.image_height / image_width set to 0 take the size of the
+    training images (`with_image_size`); set, they must equal it.
 
     Returns:
       Final metrics: step, the last training metrics (train_*), the last validation metrics (val_*),
@@ -355,6 +387,8 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
     val_pairs = read_pairs(pairs_dir / VAL_FILE)
     val_loader = data_lib.PairLoader(dataset, val_pairs, cache, with_ground_truth=supervised,
                                      source=str(pairs_dir / VAL_FILE))
+    # An unset model.image_height / image_width (0) is the training images' size; config.json records it.
+    config = with_image_size(config, train_loader.image_shape, str(pairs_dir / TRAIN_FILE))
     _check_image_size(config, train_loader.image_shape, str(pairs_dir / TRAIN_FILE))
     _check_image_size(config, val_loader.image_shape, str(pairs_dir / VAL_FILE))
 
