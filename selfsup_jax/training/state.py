@@ -66,6 +66,10 @@ def create_train_state(params: Any, tx: optax.GradientTransformation) -> TrainSt
 def init_params(config: ml_collections.ConfigDict, key: jax.Array) -> Any:
     """The network's 'params' collection at initialisation (VGG16 weights loaded when configured)."""
     model = feature_net_from_config(config.model)
+    if not config.model.image_height or not config.model.image_width:
+        raise ValueError("config fields model.image_height / model.image_width are unset (0: from the data); "
+                         "train_and_evaluate takes them from the training images (`train.with_image_size`), "
+                         "elsewhere set them")
     height, width = int(config.model.image_height), int(config.model.image_width)
     params = model.init(key, jnp.zeros((1, height, width, 3), jnp.float32))["params"]
     if config.model.pretrained_weights:

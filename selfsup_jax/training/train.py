@@ -124,6 +124,33 @@ def _check_resumable(workdir: pathlib.Path, config: ml_collections.ConfigDict) -
                              f"({old[section].to_dict()} vs {config[section].to_dict()}); use a new workdir")
 
 
+def with_image_size(config: ml_collections.ConfigDict, image_shape: tuple[int, int],
+                    where: str) -> ml_collections.ConfigDict:
+    """The config with model.image_height / image_width that are unset (0 or None) taken from the data.
+
+    Returns a copy (the caller's config is left as it is); a size that is set is kept and checked by
+    `_check_image_size`. A size from the data must suit the network (a multiple of 16, of cell_size and
+    of match_stride), or the error names the file and the fields to set.
+    """
+    height, width = (int(v) for v in image_shape)
+    m = config.model
+    if m.image_height and m.image_width:
+        return config
+    config = config.copy_and_resolve_references()
+    with config.unlocked():
+        if not config.model.image_height:
+            config.model.image_height = height
+        if not config.model.image_width:
+            config.model.image_width = width
+    m = config.model
+    step = int(np.lcm.reduce([16, int(m.cell_size), int(m.get("match_stride", 1))]))
+    if m.image_height % step or m.image_width % step:
+        raise ValueError(f"{where}: images are {width}x{height} (WxH); taken from the data as the network's "
+                         f"input size, both sides must be multiples of {step} (16, model.cell_size, "
+                         f"model.match_stride); resize the data or set model.image_width / model.image_height")
+    return config
+
+
 def _check_image_size(config: ml_collections.ConfigDict, image_shape: tuple[int, int], where: str) -> None:
     expected = (int(config.model.image_height), int(config.model.image_width))
     if tuple(image_shape) != expected:
@@ -233,7 +260,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     (`locking.WorkdirInUse`); the lock of a killed run blocks nothing.
 
     Config fields read: data_dir, pairs_dir, cache_dir, num_steps, model.*, train.* (see
-    experiments/configs/cpu.py).
+    experiments/configs/cpu.py). model.image_height / image_width set to 0 take the size of the
+    training images (`with_image_size`); set, they must equal it.
 
     Returns:
       Final metrics: step, the last training metrics (train_*), the last validation metrics (val_*),
@@ -284,6 +312,8 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
     val_pairs = read_pairs(pairs_dir / VAL_FILE)
     val_loader = data_lib.PairLoader(dataset, val_pairs, cache, with_ground_truth=supervised,
                                      source=str(pairs_dir / VAL_FILE))
+    # An unset model.image_height / image_width (0) is the training images' size; config.json records it.
+    config = with_image_size(config, train_loader.image_shape, str(pairs_dir / TRAIN_FILE))
     _check_image_size(config, train_loader.image_shape, str(pairs_dir / TRAIN_FILE))
     _check_image_size(config, val_loader.image_shape, str(pairs_dir / VAL_FILE))
 
