@@ -126,14 +126,15 @@ def plan_geometry(input_size: tuple[int, int], scale: float = 1.0,
     if rw < 1 or rh < 1:
         raise DataError(f"{where}: field 'scale' {scale} shrinks the {width}x{height} images to nothing")
     cw, ch = rw - left - right, rh - top - bottom
+    scaled = f"the {rw}x{rh} image" + (f" (the {width}x{height} images after scale {scale})" if scale != 1 else "")
     if cw < 1 or ch < 1:
         raise DataError(f"{where}: field 'crop' (top, bottom, left, right) = {(top, bottom, left, right)} "
-                        f"is larger than the {rw}x{rh} image (the {width}x{height} images after scale {scale})")
+                        f"is larger than {scaled}")
     if out_w == 0:
         out_w, out_h = cw, ch
     elif out_w > cw or out_h > ch:
-        raise DataError(f"{where}: field 'size' {out_w}x{out_h} is larger than the {cw}x{ch} image left after "
-                        f"scale {scale} and crop {(top, bottom, left, right)} (from {width}x{height})")
+        raise DataError(f"{where}: field 'size' {out_w}x{out_h} is larger than the {cw}x{ch} image that crop "
+                        f"{(top, bottom, left, right)} leaves of {scaled}")
     if out_w % multiple or out_h % multiple:
         hint = f"{cw // multiple * multiple}x{ch // multiple * multiple}"
         raise DataError(f"{where}: the output images would be {out_w}x{out_h}, not a multiple of {multiple} "
