@@ -233,13 +233,17 @@ def test_converted_euroc_sample_builds_pairs_and_trains(tmp_path, shared_data, m
     from selfsup_jax.place_recognition.pipeline import build_pairs
     from selfsup_jax.training.train import train_and_evaluate
 
+    # The 20 frames as two drives of 10. The camera is static over them (shared data README), so each
+    # drive carries identity odometry: stage 1 uses it (vo.txt) instead of running stereo VO.
     e = load_dataset(shared_data / "euroc_v101_micro", format="euroc")[0]
     halves = [dataclasses.replace(e, name=f"drive_{i}", left_paths=e.left_paths[s], right_paths=e.right_paths[s],
-                                  timestamps=e.timestamps[s], ground_truth_loader=None)
+                                  timestamps=e.timestamps[s], ground_truth_loader=None, vo=np.tile(np.eye(4), (9, 1, 1)))
               for i, s in enumerate((slice(0, 10), slice(10, 20)))]
     data = tmp_path / "data"
     convert_dataset(Dataset(tuple(halves), name="euroc_two_drives"), data, scale=0.25, size=(128, 64))
-    assert load_dataset(data).names == ["drive_0", "drive_1"]
+    converted = load_dataset(data)
+    assert converted.names == ["drive_0", "drive_1"] and converted[1].vo.shape == (9, 4, 4)
+    assert converted[0].calibration.image_shape == (64, 128)
     # Ground truth must not be needed on the way.
     monkeypatch.setattr(Experience, "ground_truth", lambda self: pytest.fail("ground truth read"))
 
@@ -252,12 +256,13 @@ def test_converted_euroc_sample_builds_pairs_and_trains(tmp_path, shared_data, m
     pairs.sampling.num_blocks, pairs.sampling.skip_frames = 4, 1
     pairs.sampling.val_fraction = 0.25
     report = build_pairs(pairs, data, tmp_path / "pairs")
-    assert report["sampling"]["num_train"] > 0 and report["sampling"]["num_val"] > 0, report["sampling"]
+    assert report["sampling"]["train"]["sampled"] > 0 and report["sampling"]["val"]["sampled"] > 0, report["sampling"]
 
     config = tiny_config.get_config()
     config.data_dir, config.pairs_dir, config.cache_dir = str(data), str(tmp_path / "pairs"), str(tmp_path / "cache")
     config.model.image_height, config.model.image_width = 64, 128  # the converted size
     config.train.num_target_pairs = 0
+    config.train.checkpoint_every = 2  # one checkpoint and one exported extractor, at the end
     final = train_and_evaluate(config, tmp_path / "train")
     assert final["step"] == 2
     assert (tmp_path / "train" / "checkpoints" / "2" / "extractor.npz").is_file()
