@@ -266,3 +266,28 @@ def test_converted_euroc_sample_builds_pairs_and_trains(tmp_path, shared_data, m
     final = train_and_evaluate(config, tmp_path / "train")
     assert final["step"] == 2
     assert (tmp_path / "train" / "checkpoints" / "2" / "extractor.npz").is_file()
+
+
+# ---------------------------------------------------------------------------------------------------
+# The example calibration of the README
+
+
+def test_example_calibration_loads_and_is_the_converted_kitti_camera():
+    import pathlib
+
+    from selfsup_jax.data import default_T_sv
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "examples" / "calib.json"
+    c = StereoCalibration.load(path)
+    # The KITTI grey camera (README of the shared data) at scale 0.5 (621x188), centre-cropped to 608x176.
+    sx = 621 / 1241
+    np.testing.assert_allclose([c.fu, c.fv, c.cu, c.cv, c.baseline],
+                               [KITTI_F * sx, KITTI_F / 2, sx * (KITTI_CU + 0.5) - 0.5 - 6,
+                                (KITTI_CV + 0.5) / 2 - 0.5 - 6, KITTI_B], atol=1e-4)
+    assert (c.width, c.height) == (608, 176) and c.width % 16 == 0 and c.height % 16 == 0
+    np.testing.assert_allclose(c.T_sv, default_T_sv(height=1.65), atol=1e-6)
+    # T_sv maps vehicle points into the camera: the vehicle's forward axis is the camera's optical axis,
+    # and the camera centre sits 1.65 m above the vehicle origin.
+    np.testing.assert_allclose(c.T_sv[:3, :3] @ [1, 0, 0], [0, 0, 1], atol=1e-9)
+    centre_in_vehicle = -c.T_sv[:3, :3].T @ c.T_sv[:3, 3]
+    np.testing.assert_allclose(centre_in_vehicle, [0, 0, 1.65], atol=1e-9)
