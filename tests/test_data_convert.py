@@ -222,6 +222,34 @@ def test_frame_step_composes_the_odometry(tmp_path):
     np.testing.assert_array_equal(e.left(1), load_dataset(tmp_path / "src")[0].left(2))
 
 
+def test_utias_runs_with_an_explicit_calibration_key(tmp_path):
+    from test_data_utias import GRIZZLY, _write_utias
+
+    teach, repeat, _ = _write_utias(tmp_path / "data", np.random.default_rng(0), GRIZZLY)
+    # The folder name says nothing about the camera: the key does.
+    convert(_config(source="utias", input=str(tmp_path / "data"), size=(112, 80),
+                    **{"utias.calibration": "inthedark", "utias.runs": (0, 1)}), tmp_path / "out")
+    ds = load_dataset(tmp_path / "out")
+    assert ds.names == ["run_000000", "run_000001"] and ds[0].metadata["camera"] == "inthedark"
+    c = ds[1].calibration
+    # In-the-Dark at 512x384 (f 387.777, cu 257.446, cv 197.718), a quarter of it on disk (128x96), then
+    # centre-cropped to 112x80: 8 pixels off the left and the top.
+    np.testing.assert_allclose([c.fu, c.fv, c.cu, c.cv, c.baseline],
+                               [387.777 / 4, 387.777 / 4, (257.446 + 0.5) / 4 - 0.5 - 8,
+                                (197.718 + 0.5) / 4 - 0.5 - 8, 0.239965], rtol=1e-9)
+    np.testing.assert_allclose(ds[0].vo, [np.linalg.inv(teach[k + 1]) @ teach[k] for k in range(3)], atol=1e-5)
+    gt = ds[1].ground_truth()
+    np.testing.assert_allclose(gt[:2], repeat[:2], atol=1e-5)
+    assert np.all(np.isnan(gt[2]))  # a pose the source does not know stays unknown
+    assert ds[1].left(0).shape == (80, 112, 3)
+    # Without the key, the old folder-name rule is the fallback.
+    (tmp_path / "data").rename(tmp_path / "inthedark_copy")
+    summary = convert(_config(source="utias", input=str(tmp_path / "inthedark_copy"), **{"utias.runs": (0,)}),
+                      tmp_path / "out2")
+    assert summary["experiences"] == 1
+    assert load_dataset(tmp_path / "out2").metadata["camera"] == "inthedark"
+
+
 # ---------------------------------------------------------------------------------------------------
 # A converted sample through stage 1 and training
 
