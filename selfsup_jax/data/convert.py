@@ -264,7 +264,7 @@ def convert_dataset(dataset: Dataset, out: str | pathlib.Path, *, scale: float =
 def convert(config: Any, out: str | pathlib.Path, overwrite: bool = False) -> dict[str, Any]:
     """`read_source` + `convert_dataset` with the keys of experiments/configs/convert.py."""
     source = str(config.source)
-    options = dict(config[source]) if source in config and source != "folder" else {}
+    options = dict(config[source]) if source in SOURCES and source in config else {}
     dataset = read_source(source, str(config.input), options)
     metadata = {"converted_from": {"source": source, "input": str(pathlib.Path(str(config.input)).resolve()),
                                    "scale": float(config.scale), "crop": list(config.crop),
