@@ -35,7 +35,7 @@ def get_config(arg=None):
     # Soft-assignment gradients spike (they scale as 1 / tau); clipping keeps Adam steady.
     config.train.grad_clip_norm = 1.0
     config.train.batch_size = 2  # image pairs per step
-    # Optimiser steps: ~1.3 s each at batch 2 on 2 idle cores with every lever on, 18 min with validation.
+    # Optimiser steps: ~1.5 s each at batch 2 on 2 idle cores with every lever on, 22 min with validation.
     config.train.num_steps = 800
     config.train.log_every = 10  # steps between metric log lines
     config.train.eval_every = 200  # steps between validation runs
