@@ -88,7 +88,9 @@ def test_seqslam_is_traced_once_per_shape_and_setting(monkeypatch):
 def _tiny_model_config():
     from experiments.configs import tiny
 
-    return tiny.get_config().model
+    config = tiny.get_config().model
+    config.image_height, config.image_width = 32, 64  # tiny.py takes them from the data
+    return config
 
 
 def test_extract_features_is_traced_once_per_shape(monkeypatch):
