@@ -22,7 +22,8 @@ than the number of earlier experiences matches an experience with all earlier on
 
 The data-quality gate (`quality`, `config.quality`) runs first: experiences without usable texture
 (a capped lens, a blind or saturated camera) are left out before their VO, experiences whose VO falls
-back on most steps after it, and unusable frames of the kept experiences are never part of a pair.
+back on more than `max_vo_fallback_share` of its steps after it, and unusable frames of the kept
+experiences are never part of a pair.
 Each exclusion is warned about on stderr and recorded in report.json with the measured figures; the
 matching, the graph, correspondences.npz and the manifests cover the kept experiences only.
 """
@@ -46,9 +47,9 @@ from selfsup_jax.data.loading import load_dataset
 from selfsup_jax.data.pairs import TRAIN_FILE, VAL_FILE, Pairs, write_pairs
 from selfsup_jax.odometry.evaluation import odometry_drift, per_frame_errors
 from selfsup_jax.odometry.stereo_vo import estimate_odometry
+from selfsup_jax.place_recognition import quality
 from selfsup_jax.place_recognition.graph import ExperienceGraph
 from selfsup_jax.place_recognition.pairs import sample_pairs
-from selfsup_jax.place_recognition import quality
 from selfsup_jax.place_recognition.preprocess import preprocess_experience
 from selfsup_jax.place_recognition.seqslam import seqslam_preprocessed
 from selfsup_jax.place_recognition.validation import DirectCorrespondences, validate_matches
