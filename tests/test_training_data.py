@@ -39,6 +39,33 @@ def test_training_rows_mix_in_temporal_pairs_deterministically(tmp_path):
     assert all(1 <= abs(r[1] - r[3]) <= 2 and 0 <= min(r[1], r[3]) and max(r[1], r[3]) < 5 for r in temporal)
 
 
+def test_temporal_pairs_never_touch_what_stage_1_left_out(tmp_path):
+    from selfsup_jax.data import DataError
+    from selfsup_jax.training.data import read_exclusions
+
+    root = tmp_path / "plane"
+    write_plane_dataset(root, num_experiences=3, num_frames=6, height=32, width=64, disparity=6)
+    dataset, pairs = load_dataset(root), read_pairs(root / "pairs_train.csv")
+    report = tmp_path / "report.json"
+    report.write_text(json.dumps({"quality": {"left_out_experiences": ["exp_02"],
+                                              "left_out_frames": {"exp_00": [{"frame": 2, "textured_share": 0.0},
+                                                                             {"frame": 3, "textured_share": 0.01}]}}}))
+    excluded = read_exclusions(report)
+    assert excluded == {"exp_02": None, "exp_00": {2, 3}}
+    rows = [r for s in range(40) for r in training_rows(s, 6, pairs, dataset, seed=2, temporal_fraction=1.0,
+                                                        temporal_max_gap=2, excluded=excluded)]
+    assert {r[0] for r in rows} == {"exp_00", "exp_01"}  # every slot temporal; exp_02 never drawn
+    assert not [r for r in rows if r[0] == "exp_00" and {r[1], r[3]} & {2, 3}]
+    assert [r for r in rows if r[0] == "exp_00"]  # the rest of exp_00 still is
+    # No record (no file, or a report without the gate's part): the same pairs as without exclusions.
+    assert read_exclusions(tmp_path / "missing.json") == {}
+    plain = [training_rows(s, 6, pairs, dataset, seed=2, temporal_fraction=0.5) for s in range(5)]
+    assert plain == [training_rows(s, 6, pairs, dataset, seed=2, temporal_fraction=0.5, excluded={}) for s in range(5)]
+    report.write_text('{"quality": {"left_out_frames": {"exp_00": [{"frame": "x"}]}}}')
+    with pytest.raises(DataError, match="report.json"):
+        read_exclusions(report)
+
+
 def test_make_batch_replaces_nan_by_zero_and_a_mask():
     disparity = np.array([[[1.5, np.nan], [np.inf, 3.0]]], np.float32)
     image = np.full((1, 2, 2, 3), 255, np.uint8)

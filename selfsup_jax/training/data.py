@@ -10,6 +10,7 @@ is replaced by 0 plus a validity mask here, before anything reaches the device.
 
 from __future__ import annotations
 
+import json
 import pathlib
 import queue
 import threading
@@ -50,35 +51,72 @@ def manifest_rows(pairs: Pairs, index: Sequence[int]) -> list[Row]:
              str(pairs.target_experience[i]), int(pairs.target_frame[i])) for i in index]
 
 
-def temporal_rows(rng: np.random.Generator, dataset: Dataset, count: int, max_gap: int) -> list[Row]:
+# Draws per temporal pair before giving up on finding one without a left-out frame.
+_MAX_TEMPORAL_DRAWS = 1000
+
+
+def temporal_rows(rng: np.random.Generator, dataset: Dataset, count: int, max_gap: int,
+                  excluded: dict[str, set[int] | None] | None = None) -> list[Row]:
     """Pairs of frames of one drive at most `max_gap` frames apart, either order.
 
     Neighbouring frames of a traversal see the same place by construction, so these pairs need no
     pose at all (the self-supervised analogue of the temporal edges of the experience graph).
+
+    Args:
+      excluded: optional {experience: frames left out (a set), or None for the whole experience}, what
+        stage 1's data-quality gate left out (`read_exclusions`); a pair never touches them. A draw that
+        hits a left-out frame is drawn again, so without exclusions the pairs are those of the first draws.
     """
+    excluded = excluded or {}
     rows = []
     lengths = np.array([len(e) for e in dataset])
-    usable = np.flatnonzero(lengths > 1)
+    usable = np.flatnonzero((lengths > 1) & np.array([excluded.get(e.name, set()) is not None for e in dataset]))
     if count and not usable.size:
         raise DataError(f"dataset '{dataset.name}': temporal pairs need an experience with two frames")
     for _ in range(count):
-        e = int(usable[rng.integers(usable.size)])
-        gap = int(rng.integers(1, min(max_gap, lengths[e] - 1) + 1))
-        k = int(rng.integers(lengths[e] - gap))
-        a, b = (k, k + gap) if rng.random() < 0.5 else (k + gap, k)
+        for _ in range(_MAX_TEMPORAL_DRAWS):
+            e = int(usable[rng.integers(usable.size)])
+            gap = int(rng.integers(1, min(max_gap, lengths[e] - 1) + 1))
+            k = int(rng.integers(lengths[e] - gap))
+            a, b = (k, k + gap) if rng.random() < 0.5 else (k + gap, k)
+            left_out = excluded.get(dataset[e].name) or set()
+            if a not in left_out and b not in left_out:
+                break
+        else:
+            raise DataError(f"dataset '{dataset.name}': no temporal pair without a frame that stage 1 left out "
+                            f"in {_MAX_TEMPORAL_DRAWS} draws")
         rows.append((dataset[e].name, a, dataset[e].name, b))
     return rows
 
 
+def read_exclusions(path: str | pathlib.Path) -> dict[str, set[int] | None]:
+    """What stage 1's data-quality gate left out, from its report.json ('quality'): {experience: set of
+    frames, or None for a whole experience}. A missing file or a report without the gate's record is
+    no exclusion (manifests made by other means)."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        return {}
+    try:
+        quality = json.loads(path.read_text()).get("quality") or {}
+        out: dict[str, set[int] | None] = {
+            str(name): {int(r["frame"]) for r in frames} for name, frames in quality.get("left_out_frames", {}).items()}
+        out.update({str(name): None for name in quality.get("left_out_experiences", [])})
+    except (ValueError, AttributeError, KeyError, TypeError) as e:
+        raise DataError(f"{path}: cannot read the data-quality record 'quality' ({type(e).__name__}: {e})") from None
+    return out
+
+
 def training_rows(step: int, batch_size: int, pairs: Pairs, dataset: Dataset, seed: int,
-                  temporal_fraction: float = 0.0, temporal_max_gap: int = 3) -> list[Row]:
+                  temporal_fraction: float = 0.0, temporal_max_gap: int = 3,
+                  excluded: dict[str, set[int] | None] | None = None) -> list[Row]:
     """The B pairs of the batch taken at `step`: manifest rows in `train_indices` order, each slot
-    replaced with probability `temporal_fraction` by a `temporal_rows` pair; a function of the step."""
+    replaced with probability `temporal_fraction` by a `temporal_rows` pair (never touching what
+    `excluded` names); a function of the step."""
     rows = manifest_rows(pairs, train_indices(step, batch_size, len(pairs), seed))
     if temporal_fraction > 0:
         rng = np.random.default_rng([seed, step, 1])
         slots = np.flatnonzero(rng.random(batch_size) < temporal_fraction)
-        for j, row in zip(slots, temporal_rows(rng, dataset, len(slots), temporal_max_gap)):
+        for j, row in zip(slots, temporal_rows(rng, dataset, len(slots), temporal_max_gap, excluded)):
             rows[j] = row
     return rows
 
