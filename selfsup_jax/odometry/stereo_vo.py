@@ -36,7 +36,7 @@ import functools
 import hashlib
 import json
 import pathlib
-from typing import Any
+from typing import Any, NamedTuple
 
 import cv2
 import jax
@@ -521,6 +521,208 @@ def _save_cached(path: pathlib.Path, vo: np.ndarray, info: dict[str, Any]) -> No
     store_entry(path, "VO result", vo=vo, **{k: v for k, v in info.items() if isinstance(v, np.ndarray)})
 
 
+def _result_path(experience: Experience, cache: DisparityCache, params: VOParams,
+                 result_dir: str | pathlib.Path | None) -> pathlib.Path | None:
+    """Where the VO of `experience` under `params` is cached (default `<cache directory>/vo`), None for nowhere."""
+    if result_dir is None and getattr(cache, "directory", None) is not None:
+        result_dir = pathlib.Path(cache.directory) / "vo"
+    if result_dir is None:
+        return None
+    return pathlib.Path(result_dir) / f"{_cache_key(experience, params)}.npz"
+
+
+class _PairPose(NamedTuple):
+    """A pose of frame pair k → k+1 and its support.
+
+    kind: how the correspondences were found, 'guided', 'unguided' (descriptor matches) or 'klt'
+    (Lucas–Kanade tracks); 'fallback' for the constant-velocity guess.
+    T_ts: (4, 4) float64 T_{k+1,k}.
+    num_valid: correspondences with a valid depth in both frames; num_matches: matches whose sub-pixel
+    refinement held, or tracks that passed the forward–backward check (both 0 for the fallback).
+    """
+
+    kind: str
+    T_ts: np.ndarray
+    num_inliers: int
+    success: bool
+    num_valid: int
+    num_matches: int
+
+
+class _Poser:
+    """The frame and frame-pair steps of one experience's VO, sharing its camera and parameters.
+
+    Every pose of frame pair k → k+1 uses the RANSAC key fold_in(seed, k), so a candidate's pose does
+    not depend on which candidates were tried before it.
+    """
+
+    def __init__(self, experience: Experience, cache: DisparityCache, params: VOParams):
+        self.experience, self.cache, self.params = experience, cache, params
+        self.camera = StereoCamera.from_calibration(experience.calibration)
+        self.base_key = jax.random.key(params.seed)
+        self.width = params.max_features
+
+    def stereo_coordinates(self, frame: _Frame, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(width, 3) padded (u, v, d) of keypoints at (K, 2) uv and their (width,) validity."""
+        params, width = self.params, self.width
+        padded = np.zeros((width, 2), np.float32)
+        padded[:len(uv)] = uv
+        uvd, ok = _sample_uvd(frame.disparity, jnp.asarray(padded))
+        uvd, ok = np.array(uvd), np.asarray(ok) & (np.arange(width) < len(uv))
+        if params.subpixel:
+            uvd, ok = refine_disparity(frame.grey, frame.grey_right, uvd, ok, params.subpixel_window)
+        return uvd, ok
+
+    def load(self, k: int) -> _Frame:
+        """Frame k: images, disparity, keypoints and their stereo coordinates."""
+        params = self.params
+        left, right = self.experience.stereo(k)
+        disparity = self.cache.get(left, right, calibration=self.experience.calibration)
+        grey, grey_right = (cv2.cvtColor(np.ascontiguousarray(x), cv2.COLOR_RGB2GRAY) for x in (left, right))
+        uv, desc = detect(grey, params, np.isfinite(disparity) if params.depth_mask else None)
+        track, track_right = ((normalise_illumination(x, params.illumination_sigma) if params.illumination_sigma > 0
+                               else x) for x in (grey, grey_right))
+        frame = _Frame(grey, grey_right, track, track_right, jnp.asarray(disparity), uv, desc, None, None)
+        frame.uvd, frame.valid = self.stereo_coordinates(frame, uv)
+        return frame
+
+    def plausible(self, T_ts: np.ndarray, prior: np.ndarray | None) -> bool:
+        """Vehicle-like motion: close to the previous motion (constant velocity) when there is one."""
+        params = self.params
+        if prior is None or params.max_rotation_change_deg <= 0:
+            return True
+        change = T_ts @ np.linalg.inv(prior)
+        angle = np.degrees(np.arccos(np.clip((np.trace(change[:3, :3]) - 1) / 2, -1, 1)))
+        return bool(angle <= params.max_rotation_change_deg
+                    and np.linalg.norm(T_ts[:3, 3] - prior[:3, 3]) <= params.max_translation_change)
+
+    def acceptable(self, candidate: _PairPose, prior: np.ndarray | None) -> bool:
+        """RANSAC succeeded and the pose is plausible."""
+        return candidate.success and self.plausible(candidate.T_ts, prior)
+
+    def pose(self, src: _Frame, trg: _Frame, k: int, kind: str, allowed: np.ndarray | None = None,
+             T_pred: np.ndarray | None = None) -> _PairPose:
+        """Pose of frame pair k (src → trg) from descriptor matches, among the (Ns, Nt) `allowed` pairs
+        when given, or for kind 'klt' from Lucas–Kanade tracks started where the (4, 4) T_pred puts
+        the keypoints."""
+        params, width, camera = self.params, self.width, self.camera
+        if kind == "klt":
+            rows = np.flatnonzero(src.valid[:len(src.uv)])[:width]
+            init = None if T_pred is None else predict_positions(src.uvd[rows], src.valid[rows], T_pred, camera)[0]
+            uv_trg, tracked = track_klt(src.track, trg.track, src.uv[rows], params.klt_window, params.klt_levels,
+                                        init)
+            matches = np.stack([rows, np.zeros_like(rows)], 1)
+        else:
+            matches = match_ratio(src.descriptors, trg.descriptors, params.ratio, allowed)[:width]
+            uv_trg = trg.uv[matches[:, 1]]
+            tracked = np.ones(len(matches), bool)
+            if params.subpixel and len(matches):
+                uv_trg, tracked = refine_matches(src.track, trg.track, src.uv[matches[:, 0]], uv_trg,
+                                                 params.subpixel_window)
+        uvd_src = np.zeros((width, 3), np.float32)
+        valid = np.zeros(width, bool)
+        uvd_src[:len(matches)] = src.uvd[matches[:, 0]]
+        valid[:len(matches)] = src.valid[matches[:, 0]] & tracked
+        uvd_trg, valid_trg = self.stereo_coordinates(trg, uv_trg)
+        T_ts, inliers, success, usable = _frame_pose(jnp.asarray(uvd_src), jnp.asarray(uvd_trg),
+                                                     jnp.asarray(valid & valid_trg),
+                                                     jax.random.fold_in(self.base_key, k), camera, params)
+        return _PairPose(kind, np.asarray(T_ts, np.float64), int(inliers), bool(success), int(usable),
+                         int(tracked.sum()))
+
+    def refine_direct(self, T_ts: np.ndarray, previous: _Frame, current: _Frame,
+                      prior: np.ndarray | None) -> np.ndarray | None:
+        """Direct photometric refinement of the (4, 4) T_ts (previous → current); None when it is not kept."""
+        params, camera = self.params, self.camera
+        uvd = select_pixels(previous.track, np.asarray(previous.disparity), camera)
+        if params.subpixel:
+            uvd, _ = refine_disparity(previous.grey, previous.grey_right, uvd, np.ones(len(uvd), bool),
+                                      params.subpixel_window)
+        result = align_direct(T_ts, (previous.track, previous.track_right), (current.track, current.track_right),
+                              uvd, camera)
+        if not (result.improved and self.plausible(result.T_ts, prior)):
+            return None
+        return result.T_ts
+
+
+def _candidate_poses(poser: _Poser, previous: _Frame, current: _Frame, k: int,
+                     prior: np.ndarray | None) -> list[_PairPose]:
+    """The candidate poses of frame pair k (previous → current), in the order they are tried.
+
+    Guided descriptor matches (prediction = `prior`, the previous motion, which after a fallback
+    repeats the last estimate), unguided matches when no guided pose is acceptable, then Lucas–Kanade
+    tracks when the matches leave few inliers, each round started from the pose of the one before.
+    """
+    params = poser.params
+    candidates = []
+    if params.guided_radius > 0 and prior is not None:
+        allowed = guided_candidates(previous.uvd[:len(previous.uv)], previous.valid[:len(previous.uv)],
+                                    current.uv, prior, poser.camera, params.guided_radius)
+        candidates.append(poser.pose(previous, current, k, "guided", allowed))
+    if not any(poser.acceptable(c, prior) for c in candidates):
+        candidates.append(poser.pose(previous, current, k, "unguided"))
+    best = max((c.num_inliers for c in candidates if poser.acceptable(c, prior)), default=0)
+    if params.klt_below > 0 and best < params.klt_below:
+        T_pred = prior
+        for _ in range(params.klt_rounds):
+            tracked = poser.pose(previous, current, k, "klt", T_pred=T_pred)
+            if not tracked.success:
+                break
+            candidates.append(tracked)
+            T_pred = tracked.T_ts
+    return candidates
+
+
+def _select_pose(poser: _Poser, candidates: list[_PairPose], prior: np.ndarray | None) -> _PairPose:
+    """The acceptable candidate with most inliers (the first one on ties); with none, the constant-velocity
+    fallback: `prior` repeated (the identity without one), with the most inliers any candidate had."""
+    usable = [c for c in candidates if poser.acceptable(c, prior)]
+    if usable:
+        return max(usable, key=lambda c: c.num_inliers)
+    return _PairPose("fallback", prior if prior is not None else np.eye(4),
+                     max(c.num_inliers for c in candidates), False, 0, 0)
+
+
+def _compute_odometry(experience: Experience, cache: DisparityCache, params: VOParams,
+                      progress: bool) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """`estimate_odometry` without its result cache: vo (N−1, 4, 4) and info without 'cached'."""
+    poser = _Poser(experience, cache, params)
+    n = len(experience)
+    num_keypoints = np.zeros(n, np.int64)
+    num_matches, num_valid, num_inliers = (np.zeros(n - 1, np.int64) for _ in range(3))
+    fallback, guided, klt, direct = (np.zeros(n - 1, bool) for _ in range(4))
+    vo = np.tile(np.eye(4), (n - 1, 1, 1))
+    report = Progress(f"VO {experience.name}", total=n, unit="frames") if progress else None
+
+    previous = poser.load(0)
+    num_keypoints[0] = len(previous.uv)
+    if report:
+        report.update()
+    for k in range(n - 1):
+        current = poser.load(k + 1)
+        num_keypoints[k + 1] = len(current.uv)
+        prior = vo[k - 1] if k > 0 else None
+        if k >= params.reset_after and fallback[k - params.reset_after:k].all():
+            prior = None  # a run of rejections: the prediction itself is suspect, start afresh
+        chosen = _select_pose(poser, _candidate_poses(poser, previous, current, k, prior), prior)
+        vo[k] = chosen.T_ts
+        num_inliers[k], num_valid[k], num_matches[k] = chosen.num_inliers, chosen.num_valid, chosen.num_matches
+        fallback[k], guided[k], klt[k] = (chosen.kind == kind for kind in ("fallback", "guided", "klt"))
+        if params.direct:
+            refined = poser.refine_direct(vo[k], previous, current, prior)
+            direct[k] = refined is not None
+            if refined is not None:
+                vo[k] = refined
+        previous = current
+        if report:
+            report.update(extra=f"inliers {num_inliers[k]}")
+    if report:
+        report.close(extra=f"fallbacks {int(fallback.sum())}")
+    info = {"num_keypoints": num_keypoints, "num_matches": num_matches, "num_valid": num_valid,
+            "num_inliers": num_inliers, "fallback": fallback, "guided": guided, "klt": klt, "direct": direct}
+    return vo, info
+
+
 def estimate_odometry(experience: Experience, cache: DisparityCache, *, detector: str = "orb",
                       result_dir: str | pathlib.Path | None = None, progress: bool = True,
                       **options) -> tuple[np.ndarray, dict[str, Any]]:
@@ -545,141 +747,12 @@ def estimate_odometry(experience: Experience, cache: DisparityCache, *, detector
     n = len(experience)
     if n < 2:
         raise ValueError(f"experience '{experience.name}': VO needs at least 2 frames, got {n}")
-    if result_dir is None and getattr(cache, "directory", None) is not None:
-        result_dir = pathlib.Path(cache.directory) / "vo"
-    cache_path = None
-    if result_dir is not None:
-        cache_path = pathlib.Path(result_dir) / f"{_cache_key(experience, params)}.npz"
+    cache_path = _result_path(experience, cache, params, result_dir)
+    if cache_path is not None:
         cached = _load_cached(cache_path, n)
         if cached is not None:
             return cached
-
-    calibration = experience.calibration
-    camera = StereoCamera.from_calibration(calibration)
-    base_key = jax.random.key(params.seed)
-    width = params.max_features
-    num_keypoints = np.zeros(n, np.int64)
-    num_matches, num_valid, num_inliers = (np.zeros(n - 1, np.int64) for _ in range(3))
-    fallback, guided, klt, direct = (np.zeros(n - 1, bool) for _ in range(4))
-    vo = np.tile(np.eye(4), (n - 1, 1, 1))
-    report = Progress(f"VO {experience.name}", total=n, unit="frames") if progress else None
-
-    def stereo_coordinates(frame: _Frame, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(width, 3) padded (u, v, d) of keypoints at uv and their (width,) validity."""
-        padded = np.zeros((width, 2), np.float32)
-        padded[:len(uv)] = uv
-        uvd, ok = _sample_uvd(frame.disparity, jnp.asarray(padded))
-        uvd, ok = np.array(uvd), np.asarray(ok) & (np.arange(width) < len(uv))
-        if params.subpixel:
-            uvd, ok = refine_disparity(frame.grey, frame.grey_right, uvd, ok, params.subpixel_window)
-        return uvd, ok
-
-    def load(k: int) -> _Frame:
-        left, right = experience.stereo(k)
-        disparity = cache.get(left, right, calibration=calibration)
-        grey, grey_right = (cv2.cvtColor(np.ascontiguousarray(x), cv2.COLOR_RGB2GRAY) for x in (left, right))
-        uv, desc = detect(grey, params, np.isfinite(disparity) if params.depth_mask else None)
-        track, track_right = ((normalise_illumination(x, params.illumination_sigma) if params.illumination_sigma > 0
-                               else x) for x in (grey, grey_right))
-        frame = _Frame(grey, grey_right, track, track_right, jnp.asarray(disparity), uv, desc, None, None)
-        frame.uvd, frame.valid = stereo_coordinates(frame, uv)
-        return frame
-
-    def plausible(T_ts: np.ndarray, prior: np.ndarray | None) -> bool:
-        """Vehicle-like motion: close to the previous motion (constant velocity) when there is one."""
-        if prior is None or params.max_rotation_change_deg <= 0:
-            return True
-        change = T_ts @ np.linalg.inv(prior)
-        angle = np.degrees(np.arccos(np.clip((np.trace(change[:3, :3]) - 1) / 2, -1, 1)))
-        return bool(angle <= params.max_rotation_change_deg
-                    and np.linalg.norm(T_ts[:3, 3] - prior[:3, 3]) <= params.max_translation_change)
-
-    def pose(src: _Frame, trg: _Frame, k: int, allowed: np.ndarray | None = None, track: bool = False,
-             T_pred: np.ndarray | None = None):
-        """(T_ts, num_inliers, success, num_valid, num_matches) from descriptor matches or tracks."""
-        if track:
-            rows = np.flatnonzero(src.valid[:len(src.uv)])[:width]
-            init = None if T_pred is None else predict_positions(src.uvd[rows], src.valid[rows], T_pred, camera)[0]
-            uv_trg, tracked = track_klt(src.track, trg.track, src.uv[rows], params.klt_window, params.klt_levels,
-                                        init)
-            matches = np.stack([rows, np.zeros_like(rows)], 1)
-        else:
-            matches = match_ratio(src.descriptors, trg.descriptors, params.ratio, allowed)[:width]
-            uv_trg = trg.uv[matches[:, 1]]
-            tracked = np.ones(len(matches), bool)
-            if params.subpixel and len(matches):
-                uv_trg, tracked = refine_matches(src.track, trg.track, src.uv[matches[:, 0]], uv_trg,
-                                                 params.subpixel_window)
-        uvd_src = np.zeros((width, 3), np.float32)
-        valid = np.zeros(width, bool)
-        uvd_src[:len(matches)] = src.uvd[matches[:, 0]]
-        valid[:len(matches)] = src.valid[matches[:, 0]] & tracked
-        uvd_trg, valid_trg = stereo_coordinates(trg, uv_trg)
-        T_ts, inliers, success, usable = _frame_pose(jnp.asarray(uvd_src), jnp.asarray(uvd_trg),
-                                                     jnp.asarray(valid & valid_trg),
-                                                     jax.random.fold_in(base_key, k), camera, params)
-        return np.asarray(T_ts, np.float64), int(inliers), bool(success), int(usable), int(tracked.sum())
-
-    def refine_direct(k: int) -> bool:
-        """Direct photometric refinement of vo[k] (previous → current); True when it is kept."""
-        uvd = select_pixels(previous.track, np.asarray(previous.disparity), camera)
-        if params.subpixel:
-            uvd, _ = refine_disparity(previous.grey, previous.grey_right, uvd, np.ones(len(uvd), bool),
-                                      params.subpixel_window)
-        result = align_direct(vo[k], (previous.track, previous.track_right), (current.track, current.track_right),
-                              uvd, camera)
-        if not (result.improved and plausible(result.T_ts, prior)):
-            return False
-        vo[k] = result.T_ts
-        return True
-
-    previous = load(0)
-    num_keypoints[0] = len(previous.uv)
-    if report:
-        report.update()
-    for k in range(n - 1):
-        current = load(k + 1)
-        num_keypoints[k + 1] = len(current.uv)
-        # Candidate poses: guided descriptor matches (prediction = previous motion, which after a
-        # fallback repeats the last estimate), unguided matches, then Lucas–Kanade tracks when the
-        # matches leave few inliers. The most-supported plausible one wins.
-        prior = vo[k - 1] if k > 0 else None
-        if k >= params.reset_after and fallback[k - params.reset_after:k].all():
-            prior = None  # a run of rejections: the prediction itself is suspect, start afresh
-        candidates = []
-        if params.guided_radius > 0 and prior is not None:
-            allowed = guided_candidates(previous.uvd[:len(previous.uv)], previous.valid[:len(previous.uv)],
-                                        current.uv, prior, camera, params.guided_radius)
-            candidates.append(("guided", pose(previous, current, k, allowed)))
-        if not any(c[1][2] and plausible(c[1][0], prior) for c in candidates):
-            candidates.append(("unguided", pose(previous, current, k)))
-        best = max((c[1][1] for c in candidates if c[1][2] and plausible(c[1][0], prior)), default=0)
-        if params.klt_below > 0 and best < params.klt_below:
-            T_pred = prior
-            for _ in range(params.klt_rounds):
-                tracked = pose(previous, current, k, track=True, T_pred=T_pred)
-                if not tracked[2]:
-                    break
-                candidates.append(("klt", tracked))
-                T_pred = tracked[0]
-        usable = [c for c in candidates if c[1][2] and plausible(c[1][0], prior)]
-        if usable:
-            kind, (T_ts, num_inliers[k], _, num_valid[k], num_matches[k]) = max(usable, key=lambda c: c[1][1])
-            vo[k] = T_ts
-            guided[k], klt[k] = kind == "guided", kind == "klt"
-        else:
-            num_inliers[k] = max(c[1][1] for c in candidates)
-            fallback[k] = True
-            vo[k] = prior if prior is not None else np.eye(4)
-        if params.direct:
-            direct[k] = refine_direct(k)
-        previous = current
-        if report:
-            report.update(extra=f"inliers {num_inliers[k]}")
-    if report:
-        report.close(extra=f"fallbacks {int(fallback.sum())}")
-    info = {"num_keypoints": num_keypoints, "num_matches": num_matches, "num_valid": num_valid,
-            "num_inliers": num_inliers, "fallback": fallback, "guided": guided, "klt": klt, "direct": direct}
+    vo, info = _compute_odometry(experience, cache, params, progress)
     if cache_path is not None:
         _save_cached(cache_path, vo, info)
     info["cached"] = False
