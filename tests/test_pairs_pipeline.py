@@ -527,13 +527,21 @@ def test_black_experience_is_left_out_warned_and_reported(damaged_world):
 
 
 def test_black_frames_inside_a_good_drive_are_in_no_pair(damaged_world):
-    _, out, report, stderr, _, spotted = damaged_world
+    root, out, report, stderr, black, spotted = damaged_world
     gate = report["quality"]
     assert not gate["experiences"][spotted]["left_out"]
     assert [f["frame"] for f in gate["left_out_frames"][spotted]] == [10, 11, 12]
     assert all(f["textured_share"] == 0.0 for f in gate["left_out_frames"][spotted])
     assert list(gate["left_out_frames"]) == [spotted]
     assert f"3 of 30 frames of experience '{spotted}'" in stderr and "frames 10-12" in stderr
+    # Training's temporal pairs read the same record and leave the same frames out.
+    from selfsup_jax.training.data import read_exclusions, temporal_rows
+
+    excluded = read_exclusions(out / "report.json")
+    assert excluded[spotted] == {10, 11, 12} and excluded[black] is None
+    rows = temporal_rows(np.random.default_rng(0), load_dataset(root), 400, 3, excluded)
+    assert black not in {r[0] for r in rows}
+    assert not [r for r in rows if r[0] == spotted and {r[1], r[3]} & {10, 11, 12}]
     used = set()
     for pairs in (read_pairs(out / TRAIN_FILE), read_pairs(out / VAL_FILE)):
         used |= {int(k) for e, k in zip(pairs.source_experience, pairs.source_frame) if e == spotted}

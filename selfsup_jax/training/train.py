@@ -40,6 +40,7 @@ from selfsup_jax import atomic, geometry, locking
 from selfsup_jax.data import load_dataset
 from selfsup_jax.data.disparity import DisparityCache
 from selfsup_jax.data.pairs import TRAIN_FILE, VAL_FILE, read_pairs
+from selfsup_jax.place_recognition.pipeline import REPORT_FILE
 from selfsup_jax.localization import metrics
 from selfsup_jax.progress import Progress
 from selfsup_jax.training import checkpoints, classical_teacher, losses, parallel, relight
@@ -286,6 +287,8 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
 
     dataset = load_dataset(config.data_dir)
     pairs_dir = pathlib.Path(config.pairs_dir)
+    # Temporal pairs leave out what stage 1's data-quality gate left out of the manifests.
+    excluded = data_lib.read_exclusions(pairs_dir / REPORT_FILE)
     cache = DisparityCache(pathlib.Path(config.cache_dir) / "disparity" if config.cache_dir else None)
     supervised = settings.loss == "supervised"
     temporal_target = str(train_cfg.get("temporal_target", "estep"))
@@ -358,7 +361,8 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
     temporal = float(train_cfg.temporal_fraction), int(train_cfg.temporal_max_gap)
     num_target = int(train_cfg.get("num_target_pairs", 0)) if not supervised else 0
     target_rows = [r for s in range(1, -(-num_target // batch_size) + 1)
-                   for r in data_lib.training_rows(s, batch_size, train_loader.pairs, dataset, seed, *temporal)]
+                   for r in data_lib.training_rows(s, batch_size, train_loader.pairs, dataset, seed, *temporal,
+                                                   excluded)]
     target_names = {n for r in target_rows for n in (r[0], r[2])}
     with_target_gt = bool(target_rows) and all(dataset[n].has_ground_truth for n in target_names)
     target_gt = data_lib.relative_ground_truth(dataset, target_rows) if with_target_gt else None
@@ -393,7 +397,7 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
     ckpt_every = int(train_cfg.checkpoint_every)
     prefetch = data_lib.Prefetcher(
         lambda s: train_loader.load_rows(data_lib.training_rows(s, batch_size, train_loader.pairs, dataset, seed,
-                                                                *temporal)),
+                                                                *temporal, excluded)),
         start, num_steps)
     progress = Progress("train", total=num_steps - start, unit="steps", interval=10.0)
     last_train: dict = {}
