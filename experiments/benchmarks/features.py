@@ -16,7 +16,6 @@
 """
 
 import argparse
-import importlib
 import json
 import statistics
 import time
@@ -25,20 +24,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.benchmarks.common import benchmark_config
 from selfsup_jax import features
 from selfsup_jax.features import unet
-
-
-# Benchmark size (height, width) of a config that takes its image size from the data (tiny.py): the
-# 32x64 at which the figures in BUILD_NOTES were measured.
-FROM_DATA_SIZE = (32, 64)
-
-
-def _config(name: str):
-    config = importlib.import_module(f"experiments.configs.{name}").get_config()
-    if not config.model.image_height or not config.model.image_width:
-        config.model.image_height, config.model.image_width = FROM_DATA_SIZE
-    return config
 
 
 def _time(fn, args, repeats):
@@ -58,7 +46,7 @@ def _count(tree) -> int:
 
 
 def forward(name: str, repeats: int) -> dict:
-    model = _config(name).model
+    model = benchmark_config(name).model
     net = features.feature_net_from_config(model)
     image = jax.random.uniform(jax.random.key(0), (1, model.image_height, model.image_width, 3))
     params = jax.jit(net.init)(jax.random.key(1), image)
@@ -86,7 +74,7 @@ def forward(name: str, repeats: int) -> dict:
 
 
 def matching(name: str, repeats: int, time_baseline: bool) -> dict:
-    model = _config(name).model
+    model = benchmark_config(name).model
     height, width = model.image_height, model.image_width
     channels = unet.block_channels(model.width)[: unet.NUM_DESCRIPTOR_BLOCKS]
     keys = jax.random.split(jax.random.key(2), len(channels) + 1)

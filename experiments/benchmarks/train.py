@@ -23,7 +23,6 @@ On a shared machine the figures move with the load; process CPU time is printed 
 """
 
 import argparse
-import importlib
 import json
 import statistics
 import time
@@ -32,23 +31,12 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from experiments.benchmarks.common import benchmark_config
 from selfsup_jax.extractor.inference import extract_features
 from selfsup_jax.training import losses, parallel
 from selfsup_jax.training import step as step_lib
 from selfsup_jax.training.data import make_batch
 from selfsup_jax.training.state import create_state
-
-
-# Benchmark size (height, width) of a config that takes its image size from the data (tiny.py): the
-# 32x64 at which the figures in BUILD_NOTES were measured.
-FROM_DATA_SIZE = (32, 64)
-
-
-def _config(name: str):
-    config = importlib.import_module(f"experiments.configs.{name}").get_config()
-    if not config.model.image_height or not config.model.image_width:
-        config.model.image_height, config.model.image_width = FROM_DATA_SIZE
-    return config
 
 
 def _time(fn, repeats):
@@ -110,7 +98,7 @@ def soft_assign_forward_flops(config) -> float:
 
 
 def bench(name: str, repeats: int, batch_size: int | None, peak_gflops: float) -> dict:
-    config = _config(name)
+    config = benchmark_config(name)
     if batch_size:
         config.train.batch_size = batch_size
     batch_size = int(config.train.batch_size)
