@@ -7,6 +7,7 @@ import pytest
 from selfsup_jax.data import load_dataset, write_image
 from selfsup_jax.data.euroc import read_camera, read_simple_yaml
 from selfsup_jax.data.experience import DataError
+from training_data import assert_damaged_text_names_the_file
 
 W, H = 64, 48
 SENSOR = """# General sensor definitions.
@@ -191,14 +192,7 @@ def test_damaged_text_files_are_data_errors_naming_the_file(tmp_path):
     _write_euroc(tmp_path / "SEQ", rng, [t0 + 5_000_000, t0 + 10_000_000], gt=gt)
     mav = tmp_path / "SEQ" / "mav0"
     for path in (mav / "cam0" / "sensor.yaml", mav / "cam1" / "data.csv"):
-        good = path.read_bytes()
-        for damaged, why in ((good[:5] + b"\xff" + good[5:], "not UTF-8 text"),
-                             (good[:5] + b"\x00" + good[5:], "contains NUL bytes"),
-                             (good + "é".encode()[:1], "not UTF-8 text")):  # cut inside a character
-            path.write_bytes(damaged)
-            with pytest.raises(DataError, match=rf"{path}: {why}"):
-                load_dataset(tmp_path / "SEQ")
-        path.write_bytes(good)
+        assert_damaged_text_names_the_file(path, lambda: load_dataset(tmp_path / "SEQ"))
     truth = mav / "state_groundtruth_estimate0" / "data.csv"
     experience = load_dataset(tmp_path / "SEQ")[0]
     good = truth.read_bytes()

@@ -7,6 +7,7 @@ import pytest
 from selfsup_jax.data import experience as experience_module
 from selfsup_jax.data import load_dataset, write_image
 from selfsup_jax.data.experience import DataError
+from training_data import assert_damaged_text_names_the_file
 
 # Predecessor's Grizzly vehicle -> camera transform, as printed in its code.
 GRIZZLY = np.array([[0.000796327, -1.0, 0.0, 0.119873],
@@ -157,14 +158,8 @@ def test_damaged_text_files_are_data_errors_naming_the_file(tmp_path):
     _write_utias(root, rng, GRIZZLY)
     for path in (root / "run_000000" / "transforms_temporal.txt", root / "run_000001" / "transforms_spatial.txt",
                  root / "run_000001" / "timestamps_images.txt"):
-        good = path.read_bytes()
-        for damaged, why in ((good[:5] + b"\xff" + good[5:], "not UTF-8 text"),
-                             (good[:5] + b"\x00" + good[5:], "contains NUL bytes"),
-                             (good + "é".encode()[:1], "not UTF-8 text")):  # cut inside a character
-            path.write_bytes(damaged)
-            with pytest.raises(DataError, match=rf"{path}: {why}"):
-                load_dataset(root, calibration="inthedark").experiences[1].ground_truth()
-        path.write_bytes(good)
+        assert_damaged_text_names_the_file(
+            path, lambda: load_dataset(root, calibration="inthedark").experiences[1].ground_truth())
     stamps = root / "run_000001" / "timestamps_images.txt"
     stamps.write_text("inf,1500000000000000000\n")
     with pytest.raises(DataError, match=rf"{stamps}: line 1 is not `pose_id, timestamp_ns`"):

@@ -14,8 +14,9 @@ import pathlib
 
 import cv2
 import numpy as np
+import pytest
 
-from selfsup_jax.data import DatasetWriter, StereoCalibration
+from selfsup_jax.data import DataError, DatasetWriter, StereoCalibration
 from selfsup_jax.data.pairs import Pairs, write_pairs
 from selfsup_jax.training.data import intrinsics_of, make_batch
 from selfsup_jax.training.step import Batch
@@ -125,3 +126,16 @@ def compiled_step(num_devices: int):
     mesh = parallel.make_mesh(num_devices)
     fn = step.make_train_step(model, tx, losses.settings_from_config(config), mesh)
     return fn, mesh, jax.device_get(state)
+
+
+def assert_damaged_text_names_the_file(path: pathlib.Path, load) -> None:
+    """Each way a text file can be damaged (a byte that is not UTF-8, a NUL byte, a cut inside a character)
+    makes `load()` raise a DataError that names `path` and the damage; the file is restored after."""
+    good = path.read_bytes()
+    for damaged, why in ((good[:5] + b"\xff" + good[5:], "not UTF-8 text"),
+                         (good[:5] + b"\x00" + good[5:], "contains NUL bytes"),
+                         (good + "é".encode()[:1], "not UTF-8 text")):  # cut inside a character
+        path.write_bytes(damaged)
+        with pytest.raises(DataError, match=rf"{path}: {why}"):
+            load()
+    path.write_bytes(good)
