@@ -79,6 +79,9 @@ def get_config(arg=None):
     # Share of pairs within one drive (VO pose) that have one image re-lit towards night from its own
     # stereo depth (training/relight.py): cross-lighting pairs with a known pose (0 = none).
     config.train.relight_fraction = 0.0
+    # Ablation (reads ground truth): every pair trains against its ground-truth pose through the
+    # self-supervised loss, in place of the VO / classical / E-step teachers: the ceiling of any bootstrap.
+    config.train.ground_truth_teacher = False
     config.train.min_inlier_ratio = 0.0  # an E-step pair counts only with inliers >= this share of valid matches
     config.train.spread_weight = 0.0  # weight of E_p[min(|q - t|^2, spread_cap^2)], the assignment's spread
     config.train.spread_cap = 10.0  # pixels

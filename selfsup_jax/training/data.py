@@ -221,12 +221,15 @@ class PairLoader:
         within one drive that has its VO prior is re-lit towards night with probability
         `relight_fraction` (the draw and the night are functions of (seed, pair): a pair drawn again gets
         the same night; temporal pairs are drawn at random, so each night is seen about once).
+      ground_truth_teacher: every pair carries its ground-truth pose as T_ts_prior (prior_valid), in
+        place of the VO / classical / E-step teachers: the ablation that shows what the self-supervised
+        loss reaches with perfect targets (reads ground truth; never the default).
     """
 
     def __init__(self, dataset: Dataset, pairs: Pairs, cache: DisparityCache,
                  with_ground_truth: bool = False, source: str = "pairs",
                  odometry: dict[str, np.ndarray] | None = None, teacher=None, relight=None,
-                 relight_fraction: float = 0.0, seed: int = 0):
+                 relight_fraction: float = 0.0, seed: int = 0, ground_truth_teacher: bool = False):
         pairs.validate(dataset, source)
         self.dataset, self.pairs, self.cache = dataset, pairs, cache
         # T_{k,0} of every frame of each drive, chained once from the VO.
@@ -238,6 +241,7 @@ class PairLoader:
                     raise DataError(f"{source}: the stage-1 VO of experience '{e.name}' has {len(vo)} steps, "
                                     f"the experience {len(e)} frames")
         self.with_ground_truth = with_ground_truth
+        self.ground_truth_teacher = bool(ground_truth_teacher)
         self.source = source
         self.teacher = teacher
         self.relight, self.relight_fraction, self.seed = relight, float(relight_fraction), int(seed)
@@ -292,7 +296,7 @@ class PairLoader:
                 fields[f"{side}_image"].append(image)
                 fields[f"{side}_disparity"].append(disparity)
         prior = valid = None
-        if self.drive_poses is not None or self.teacher is not None:
+        if self.drive_poses is not None or self.teacher is not None or self.ground_truth_teacher:
             prior, valid = np.tile(np.eye(4), (len(rows), 1, 1)), np.zeros(len(rows), bool)
         if self.drive_poses is not None:
             for j, (s, ks, t, kt) in enumerate(rows):
@@ -311,6 +315,8 @@ class PairLoader:
                                                geometry.StereoCamera(*np.asarray(camera, np.float32)))
                     if answer.accepted:
                         prior[j], valid[j] = answer.T_ts, True
+        if self.ground_truth_teacher:
+            prior, valid = relative_ground_truth(self.dataset, rows), np.ones(len(rows), bool)
         return make_batch(
             **{k: np.stack(v) for k, v in fields.items()}, intrinsics=np.asarray(cameras),
             T_ts_gt=relative_ground_truth(self.dataset, rows) if self.with_ground_truth else None,

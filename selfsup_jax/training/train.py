@@ -299,7 +299,12 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
     odometry = data_lib.read_odometry(pairs_dir / "correspondences.npz") \
         if (temporal_target == "vo" and not supervised and float(train_cfg.temporal_fraction) > 0) else None
     # Cross-drive pairs may train against a classical stereo pose where it is well supported.
-    teacher = None if supervised else classical_teacher.from_config(train_cfg, seed=int(train_cfg.seed))
+    # Ablation only: every pair's teacher is its ground-truth pose (the ceiling of any bootstrap).
+    ground_truth_teacher = bool(train_cfg.get("ground_truth_teacher", False))
+    if ground_truth_teacher and supervised:
+        raise ValueError("config fields 'train.ground_truth_teacher' and train.loss='supervised' exclude each other")
+    teacher = None if (supervised or ground_truth_teacher) \
+        else classical_teacher.from_config(train_cfg, seed=int(train_cfg.seed))
     # Pairs within one drive with a VO pose may have one image re-lit towards night.
     relight_fraction = float(train_cfg.get("relight_fraction", 0.0)) if odometry is not None else 0.0
     if float(train_cfg.get("relight_fraction", 0.0)) > 0 and odometry is None:
@@ -311,7 +316,8 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
                                        with_ground_truth=supervised, source=str(pairs_dir / TRAIN_FILE),
                                        odometry=odometry, teacher=teacher,
                                        relight=relight.NightRelight() if relight_fraction > 0 else None,
-                                       relight_fraction=relight_fraction, seed=int(train_cfg.seed))
+                                       relight_fraction=relight_fraction, seed=int(train_cfg.seed),
+                                       ground_truth_teacher=ground_truth_teacher)
     val_pairs = read_pairs(pairs_dir / VAL_FILE)
     val_loader = data_lib.PairLoader(dataset, val_pairs, cache, with_ground_truth=supervised,
                                      source=str(pairs_dir / VAL_FILE))
