@@ -90,6 +90,15 @@ def test_loader_attaches_the_vo_prior_to_temporal_pairs_only(tmp_path):
                                    atol=1e-6)
         np.testing.assert_allclose(t.T_ts_prior[0], batch.T_ts_prior[0], atol=1e-6)
 
+    # The ground-truth-teacher ablation: every pair, within a drive or across, carries its true pose.
+    oracle = data_lib.PairLoader(dataset, read_pairs(tmp_path / "world" / "pairs_train.csv"),
+                                 DisparityCache(tmp_path / "cache"), odometry=read, ground_truth_teacher=True)
+    o = oracle.load_rows(rows)
+    assert o.prior_valid.tolist() == [True, True, True] and o.T_ts_gt is None
+    for j, (s, ks, t, kt) in enumerate(rows):
+        T_world_s, T_world_t = dataset[s].ground_truth()[ks], dataset[t].ground_truth()[kt]
+        np.testing.assert_allclose(o.T_ts_prior[j], np.linalg.solve(T_world_t, T_world_s), atol=1e-5)
+
 
 def _camera():
     return geometry.StereoCamera(*(jnp.float32(x) for x in (100.0, 100.0, 31.5, 15.5, 0.5)))
