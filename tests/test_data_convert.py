@@ -293,7 +293,7 @@ def test_converted_euroc_sample_builds_pairs_and_trains(tmp_path, shared_data, m
     config.train.checkpoint_every = 2  # one checkpoint and one exported extractor, at the end
     final = train_and_evaluate(config, tmp_path / "train")
     assert final["step"] == 2
-    assert (tmp_path / "train" / "checkpoints" / "2" / "extractor.npz").is_file()
+    assert (tmp_path / "train" / "checkpoints" / "2" / "extractor.json").is_file()
 
 
 # ---------------------------------------------------------------------------------------------------

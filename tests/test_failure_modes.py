@@ -26,6 +26,7 @@ from selfsup_jax.data import experience as experience_module
 from selfsup_jax.data.experience import Experience, write_image
 from selfsup_jax.data.pairs import Pairs, read_pairs, write_pairs
 from selfsup_jax.evaluation import report as report_lib
+from selfsup_jax.extractor import export
 from selfsup_jax.odometry.stereo_vo import estimate_odometry
 from selfsup_jax.training import checkpoints
 from selfsup_jax.training.train import MetricsLog
@@ -363,21 +364,23 @@ def test_missing_or_damaged_extractor_is_written_again_from_the_checkpoint(tmp_p
     extractor = step_dir / checkpoints.EXTRACTOR_FILE
     checkpoints.finish(step_dir, params, config)  # as after a save
     assert (step_dir / checkpoints.CHECKSUM_FILE).is_file() and checkpoints.extractor_intact(step_dir)
+    files = export.artifact_paths(extractor)
 
     def contents():
-        with np.load(extractor) as artifact:
-            return {k: artifact[k] for k in artifact.files}
+        with np.load(files.weights) as artifact:
+            return {k: artifact[k] for k in artifact.files}, json.loads(extractor.read_text())["model_config"]
 
     written = contents()
-    assert all(np.all(written[k] == 0.5) for k in written if k.startswith("param_"))
-    for damage in (lambda: extractor.write_bytes(extractor.read_bytes()[:1000]), extractor.unlink):
+    assert written[0] and all(np.all(v == 0.5) for v in written[0].values())
+    damages = [lambda f=f: f.write_bytes(f.read_bytes()[:1000]) for f in files] + [f.unlink for f in files]
+    for damage in damages:
         damage()
         assert not checkpoints.extractor_intact(step_dir)
         checkpoints.finish(step_dir, params, config)
         assert checkpoints.extractor_intact(step_dir) and checkpoints.verify(step_dir) is None
-        again = contents()  # the same parameters and metadata (the module's bytes carry source locations)
-        assert again.keys() == written.keys()
-        assert [k for k in written if k != "module" and not np.array_equal(again[k], written[k])] == []
+        again = contents()  # the same parameters and model config
+        assert again[0].keys() == written[0].keys() and again[1] == written[1]
+        assert [k for k in written[0] if not np.array_equal(again[0][k], written[0][k])] == []
 
 
 def test_evaluation_writes_a_missing_extractor_but_never_checksums(tmp_path):
@@ -402,10 +405,13 @@ def test_evaluation_writes_a_missing_extractor_but_never_checksums(tmp_path):
     # With the training's record: a damaged extractor is written again, the record is left as it is.
     checkpoints.finish(step_dir, params, config)
     record = (step_dir / checkpoints.CHECKSUM_FILE).read_bytes()
-    extractor.write_bytes(extractor.read_bytes()[:1000])
+    weights = export.artifact_paths(extractor).weights
+    weights.write_bytes(weights.read_bytes()[:1000])
+    assert not checkpoints.extractor_intact(step_dir)
     checkpoints.export_next_to(trained)
-    with np.load(extractor) as artifact:
-        assert all(np.all(artifact[k] == 0.25) for k in artifact.files if k.startswith("param_"))
+    assert export.check_files(extractor) is None
+    with np.load(weights) as artifact:
+        assert artifact.files and all(np.all(artifact[k] == 0.25) for k in artifact.files)
     assert (step_dir / checkpoints.CHECKSUM_FILE).read_bytes() == record
 
 
@@ -626,11 +632,11 @@ def test_full_disk_keeps_the_earlier_extractor_and_dataset(tmp_path):
     import jax
 
     from selfsup_jax.data import DatasetWriter, load_dataset
-    from selfsup_jax.extractor import export
 
     config, shapes = _tiny_extractor_inputs()
-    path = tmp_path / "extractor.npz"
+    path = tmp_path / "extractor.json"
     export.export_extractor(jax.tree.map(lambda x: np.zeros(x.shape, x.dtype), shapes), config, path)
+    files = export.artifact_paths(path)
     ones = jax.tree.map(lambda x: np.ones(x.shape, x.dtype), shapes)
 
     calib = StereoCalibration(fu=30.0, fv=30.0, cu=9.5, cv=5.5, baseline=0.2, width=20, height=12)
@@ -643,15 +649,16 @@ def test_full_disk_keeps_the_earlier_extractor_and_dataset(tmp_path):
     write_dataset(1)
     before = _snapshot(tmp_path)
     with _DiskFull(tmp_path, 1000):
-        with pytest.raises(atomic.WriteError, match=rf"{path}: could not be written \(No space left"):
+        with pytest.raises(atomic.WriteError, match=rf"{tmp_path / 'extractor'}.*: could not be written \(No space left"):
             export.export_extractor(ones, config, path, overwrite=True)
         # Images go through OpenCV (not this simulation); the disk fills at the text files after them.
         with pytest.raises(atomic.WriteError, match=rf"{tmp_path / 'world'}: could not be written .*while writing "
                                                     rf"exp/"):
             write_dataset(2, overwrite=True)
     assert _snapshot(tmp_path) == before
-    with np.load(path) as artifact:
-        assert not artifact["param_00000"].any()  # still the earlier (zero) parameters
+    assert export.check_files(path) is None  # still the earlier, complete artifact
+    with np.load(files.weights) as artifact:
+        assert not any(artifact[k].any() for k in artifact.files)  # the earlier (zero) parameters
     assert load_dataset(tmp_path / "world")[0].left(0)[0, 0, 0] == 1
 
 

@@ -39,7 +39,7 @@ def test_main_job_smoke(smoke, capsys):
         assert (workdir / "pairs" / name).is_file()
     checkpoint = report["checkpoints"]["learned"]
     assert checkpoint.startswith(str(workdir / "train" / "checkpoints"))
-    assert list((workdir / "train" / "checkpoints").glob("*/extractor.npz"))
+    assert list((workdir / "train" / "checkpoints").glob("*/extractor.json"))
     # Each validation also logs which target the monitored training pairs trained against (the world has
     # ground truth): every pair of the sample has one kind.
     records = [json.loads(line) for line in (workdir / "train" / "metrics.jsonl").read_text().splitlines()]
@@ -213,5 +213,5 @@ def test_main_job_smoke_with_ablations(tmp_path):
     report = pipeline.run_main_job(config, tmp_path / "run")
     assert report["methods"][:3] == ["learned", "learned_supervised_gt_pose", "learned_gt_pairs"]
     for name in ("supervised", "gt_pairs"):
-        assert list((tmp_path / "run" / "ablations" / name / "checkpoints").glob("*/extractor.npz"))
+        assert list((tmp_path / "run" / "ablations" / name / "checkpoints").glob("*/extractor.json"))
     assert (tmp_path / "run" / "ablations" / "gt_pairs_manifest" / "pairs_train.csv").is_file()

@@ -128,8 +128,10 @@ def test_damaged_latest_checkpoint_resumes_from_the_previous_one(setup):
     for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params)):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=1e-7)
     # The exported extractor next to the checkpoint holds that checkpoint's parameters.
-    with np.load(b.path / "extractor.npz") as artifact:
-        stored = [artifact[k] for k in sorted(artifact.files) if k.startswith("param_")]
-    for x, y in zip(stored, jax.tree.leaves(b.params), strict=True):
-        np.testing.assert_array_equal(x, np.asarray(y))
+    with np.load(b.path / "extractor_weights.npz") as artifact:
+        stored = {k: artifact[k] for k in artifact.files}
+    expected = jax.tree_util.tree_flatten_with_path(b.params)[0]
+    assert len(stored) == len(expected)
+    for key_path, leaf in expected:
+        np.testing.assert_array_equal(stored["/".join(k.key for k in key_path)], np.asarray(leaf))
     assert checkpoints.verify(b.path) is None

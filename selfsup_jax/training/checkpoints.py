@@ -4,7 +4,7 @@ Layout of WORKDIR:
   config.json          the training config (ConfigDict JSON): rebuilds the model
   checkpoints/<step>/  Orbax checkpoints of the whole `TrainState` (item 'state'); the two latest and
                        the best one by validation median inlier count are kept. Each also holds the
-                       exported extractor of its parameters (extractor.npz) and CHECKSUMS.json, the
+                       exported extractor of its parameters (extractor.json + .jaxexport + _weights.npz) and CHECKSUMS.json, the
                        size and BLAKE2 digest of every file, written once the checkpoint is complete
   checkpoints_corrupt/<step>/  checkpoints found damaged on resume, set aside (never deleted)
   metrics.jsonl        one JSON object per logged step (see `train.py`)
@@ -49,7 +49,8 @@ CONFIG_FILE = "config.json"
 CHECKPOINT_DIR = "checkpoints"
 CORRUPT_DIR = "checkpoints_corrupt"
 CHECKSUM_FILE = "CHECKSUMS.json"
-EXTRACTOR_FILE = export.FILENAME
+EXTRACTOR_FILE = export.FILENAME  # the artifact's JSON, which holds the digests of its other two files
+EXTRACTOR_FILES = tuple(p.name for p in export.artifact_paths(EXTRACTOR_FILE))
 BEST_METRIC = "val_median_inliers"
 KEEP_LATEST = 2  # so that a damaged latest checkpoint leaves an intact one to resume from
 
@@ -118,7 +119,7 @@ def _checkpoint_files(step_dir: pathlib.Path) -> list[pathlib.Path]:
     found = []
     for path in step_dir.rglob("*"):
         relative = path.relative_to(step_dir).as_posix()
-        if not _hidden(relative) and relative not in (CHECKSUM_FILE, EXTRACTOR_FILE) and path.is_file():
+        if not _hidden(relative) and relative not in (CHECKSUM_FILE, *EXTRACTOR_FILES) and path.is_file():
             found.append(path)
     return sorted(found)
 
@@ -223,7 +224,8 @@ def verify(step_dir: str | pathlib.Path) -> str | None:
 
 
 def extractor_intact(step_dir: str | pathlib.Path) -> bool:
-    """Whether STEP_DIR/extractor.npz exists and matches its checksum (or, without one, loads)."""
+    """Whether the exported extractor in STEP_DIR is complete: its JSON matches the checksum record
+    (or, without one, reads), and the module and weights files match the JSON's digests."""
     step_dir = pathlib.Path(step_dir)
     path = step_dir / EXTRACTOR_FILE
     if not path.is_file():
@@ -232,22 +234,16 @@ def extractor_intact(step_dir: str | pathlib.Path) -> bool:
         record = _read_checksums(step_dir)
     except CheckpointError:
         record = None
-    if record is not None and "extractor" in record:
-        try:
-            return _compare(path, record["extractor"], EXTRACTOR_FILE) is None
-        except OSError:
-            return False
     try:
-        with np.load(path, allow_pickle=False) as data:
-            for name in data.files:
-                data[name]
-        return True
-    except Exception:  # noqa: BLE001 (any failure to read means the artifact must be written again)
+        if record is not None and "extractor" in record and _compare(path, record["extractor"], EXTRACTOR_FILE):
+            return False
+        return export.check_files(path) is None
+    except (OSError, ValueError):  # unreadable, or not an artifact of this version: write it again
         return False
 
 
 def write_extractor(step_dir: str | pathlib.Path, params: Any, model_config: Any) -> bool:
-    """Writes STEP_DIR/extractor.npz again from `params` when it is missing or damaged (so that it always
+    """Writes the exported extractor of STEP_DIR again from `params` when it is missing or damaged (so that it always
     holds this step's parameters); True when it did. Writes no checksums: evaluation calls this, and
     only the training, which knows a checkpoint is intact, records checksums (`finish`)."""
     step_dir = pathlib.Path(step_dir)
