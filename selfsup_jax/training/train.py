@@ -31,6 +31,7 @@ import os
 import pathlib
 import sys
 import time
+from typing import Any, NamedTuple
 
 import jax
 import ml_collections
@@ -274,17 +275,22 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
         return _train_and_evaluate(config, workdir)
 
 
-def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path) -> dict:
-    """`train_and_evaluate` in a locked work directory."""
-    if not config.data_dir or not config.pairs_dir:
-        raise ValueError("config fields 'data_dir' and 'pairs_dir' must name the dataset and the folder with "
-                         f"{TRAIN_FILE} / {VAL_FILE} (e.g. --config.data_dir=... --config.pairs_dir=...)")
-    num_steps = int(config.num_steps)
-    train_cfg = config.train
-    settings = losses.settings_from_config(config)
-    mesh = parallel.make_mesh(int(train_cfg.num_devices))
-    parallel.check_batch_size(int(train_cfg.batch_size), mesh)
+class _Data(NamedTuple):
+    """What the training reads: the dataset, the two pair loaders and what shapes their batches."""
 
+    dataset: Any
+    train_loader: data_lib.PairLoader
+    val_loader: data_lib.PairLoader
+    excluded: dict
+    teacher: Any
+    night: set[str]
+    config: ml_collections.ConfigDict  # with the image size taken from the data where it was unset
+
+
+def _open_data(config: ml_collections.ConfigDict, settings: losses.LossSettings) -> _Data:
+    """The dataset, its disparity cache, the stage-1 outputs the config's levers need (VO, exclusions),
+    the classical teacher and the training / validation loaders, with every config check on the way."""
+    train_cfg = config.train
     dataset = load_dataset(config.data_dir)
     pairs_dir = pathlib.Path(config.pairs_dir)
     # Temporal pairs leave out what stage 1's data-quality gate left out of the manifests.
@@ -318,13 +324,106 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
                                        relight=relight.NightRelight() if relight_fraction > 0 else None,
                                        relight_fraction=relight_fraction, seed=int(train_cfg.seed),
                                        ground_truth_teacher=ground_truth_teacher)
-    val_pairs = read_pairs(pairs_dir / VAL_FILE)
-    val_loader = data_lib.PairLoader(dataset, val_pairs, cache, with_ground_truth=supervised,
+    val_loader = data_lib.PairLoader(dataset, read_pairs(pairs_dir / VAL_FILE), cache, with_ground_truth=supervised,
                                      source=str(pairs_dir / VAL_FILE))
     # An unset model.image_height / image_width (0) is the training images' size; config.json records it.
     config = with_image_size(config, train_loader.image_shape, str(pairs_dir / TRAIN_FILE))
     _check_image_size(config, train_loader.image_shape, str(pairs_dir / TRAIN_FILE))
     _check_image_size(config, val_loader.image_shape, str(pairs_dir / VAL_FILE))
+    # "Day" pairs (monitoring): neither experience is labelled night in its metadata.
+    night = {e.name for e in dataset if str(e.metadata.get("label", "")).lower() == "night"}
+    return _Data(dataset, train_loader, val_loader, excluded, teacher, night, config)
+
+
+class _Monitor:
+    """Everything measured at a validation, none of which feeds the training: the E-step on the
+    validation pairs (`Validator`), once the classical teacher's record on them, and which target a
+    fixed sample of training pairs trains against (`targets.target_report`). Ground truth is read here
+    only, when every experience involved has it."""
+
+    def __init__(self, data: _Data, settings: losses.LossSettings, eval_step, mesh, root_key: jax.Array,
+                 log: MetricsLog, batch_size: int, seed: int, temporal: tuple[float, int]):
+        train_cfg = data.config.train
+        dataset, val_pairs = data.dataset, data.val_loader.pairs
+        self.data, self.settings, self.eval_step, self.mesh, self.log = data, settings, eval_step, mesh, log
+        self.batch_size = batch_size
+        val_rows = np.arange(len(val_pairs))[: int(train_cfg.num_val_pairs) or None]
+        names = set(val_pairs.source_experience[val_rows].tolist()) | set(val_pairs.target_experience[val_rows].tolist())
+        with_gt = all(dataset[n].has_ground_truth for n in names)
+        val_manifest_rows = data_lib.manifest_rows(val_pairs, val_rows)
+        self.val_rows = val_rows
+        self.day = np.array([s not in data.night and t not in data.night for s, _, t, _ in val_manifest_rows])
+        self.validator = Validator(data.val_loader, val_rows, batch_size, eval_step, mesh,
+                                   jax.random.fold_in(root_key, _VAL_KEY_FOLD),
+                                   data_lib.relative_ground_truth(dataset, val_manifest_rows) if with_gt else None,
+                                   self.day if with_gt else None)
+        self.with_gt = with_gt
+        # Which target a fixed sample of training pairs (the first steps' batches) trains against, and
+        # how often each kind is right.
+        num_target = int(train_cfg.get("num_target_pairs", 0)) if settings.loss != "supervised" else 0
+        self.target_rows = [r for s in range(1, -(-num_target // batch_size) + 1)
+                            for r in data_lib.training_rows(s, batch_size, data.train_loader.pairs, dataset, seed,
+                                                            *temporal, data.excluded)]
+        target_names = {n for r in self.target_rows for n in (r[0], r[2])}
+        self.with_target_gt = bool(self.target_rows) and all(dataset[n].has_ground_truth for n in target_names)
+        self.target_gt = data_lib.relative_ground_truth(dataset, self.target_rows) if self.with_target_gt else None
+        self.target_night = np.array([r[0] in data.night or r[2] in data.night for r in self.target_rows], bool)
+        self.target_key = jax.random.fold_in(root_key, _TARGET_KEY_FOLD)
+
+    def teacher_record(self) -> None:
+        """How often the classical teacher is right on the validation pairs (logged once, at step 0)."""
+        if self.data.teacher is None or not self.with_gt:
+            return
+        report = teacher_report(self.data.teacher, self.data.val_loader, self.val_rows, self.validator.ground_truth,
+                                self.day)
+        self.log.write({"step": 0, "split": "teacher", **report})
+        print(f"classical teacher on the validation pairs: {report}", flush=True)
+
+    def __call__(self, step: int, params) -> dict:
+        """Validates `params` at `step`, logs it (and the training targets' record); the validation metrics."""
+        t = time.perf_counter()
+        result = self.validator(params)
+        self.log.write({"step": step, "split": "val", **result,
+                        TIME_KEY: {"wall": time.time(), "seconds": time.perf_counter() - t}})
+        if self.with_target_gt:
+            t = time.perf_counter()
+            mesh = self.mesh
+            # The validation step (no priors in its batch: one compiled shape for both).
+            estimate = lambda batch: jax.device_get(self.eval_step(
+                params, parallel.shard_batch(batch.replace(T_ts_prior=None, prior_valid=None), mesh),
+                self.target_key))
+            report = targets_lib.target_report(self.data.train_loader, self.target_rows, estimate, self.target_gt,
+                                               self.target_night, self.batch_size, self.settings.min_inlier_ratio)
+            self.log.write({"step": step, "split": "targets", **report,
+                            TIME_KEY: {"wall": time.time(), "seconds": time.perf_counter() - t}})
+        return result
+
+
+def _final_metrics(workdir: pathlib.Path, log: MetricsLog, state, manager, loss_space: str) -> dict:
+    """The run's summary, from the metrics log (so that a run resumed at its last step reports the
+    same), with the curves written next to it."""
+    records = log.read()
+    curves = curves_lib.write_curves(workdir, records, loss_space)
+    final = {"step": int(state.step), "skipped_steps": int(state.skipped_steps),
+             "best_step": manager.best_step(), "workdir": str(workdir),
+             "curves": [str(p) for p in curves]}
+    for split in ("train", "val"):
+        last = next((r for r in reversed(records) if r.get("split") == split), {})
+        final.update({f"{split}_{k}": v for k, v in last.items() if k not in ("step", "split", TIME_KEY)})
+    return final
+
+
+def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path) -> dict:
+    """`train_and_evaluate` in a locked work directory: data, state (resumed), monitor, the step loop."""
+    if not config.data_dir or not config.pairs_dir:
+        raise ValueError("config fields 'data_dir' and 'pairs_dir' must name the dataset and the folder with "
+                         f"{TRAIN_FILE} / {VAL_FILE} (e.g. --config.data_dir=... --config.pairs_dir=...)")
+    num_steps = int(config.num_steps)
+    settings = losses.settings_from_config(config)
+    mesh = parallel.make_mesh(int(config.train.num_devices))
+    parallel.check_batch_size(int(config.train.batch_size), mesh)
+    data = _open_data(config, settings)
+    config, train_cfg, dataset, train_loader = data.config, data.config.train, data.dataset, data.train_loader
 
     _check_resumable(workdir, config)
     checkpoints.write_config(workdir, config)
@@ -343,67 +442,22 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
     start = start or 0
 
     batch_size = int(train_cfg.batch_size)
-    train_step = step_lib.make_train_step(model, tx, settings, mesh)
-    eval_step = step_lib.make_eval_step(model, settings, mesh)
-    val_rows = np.arange(len(val_pairs))[: int(train_cfg.num_val_pairs) or None]
-    names = set(val_pairs.source_experience[val_rows].tolist()) | set(val_pairs.target_experience[val_rows].tolist())
-    with_gt = all(dataset[n].has_ground_truth for n in names)
-    # "Day" pairs (monitoring): neither experience is labelled night in its metadata.
-    night = {e.name for e in dataset if str(e.metadata.get("label", "")).lower() == "night"}
-    day = np.array([s not in night and t not in night for s, _, t, _ in data_lib.manifest_rows(val_pairs, val_rows)])
-    validator = Validator(val_loader, val_rows, batch_size, eval_step, mesh,
-                          jax.random.fold_in(root_key, _VAL_KEY_FOLD),
-                          data_lib.relative_ground_truth(dataset, data_lib.manifest_rows(val_pairs, val_rows))
-                          if with_gt else None, day if with_gt else None)
-
-    if teacher is not None and with_gt and start == 0:
-        # How often the classical teacher is right, on the validation pairs (monitoring only).
-        report = teacher_report(teacher, val_loader, val_rows, validator.ground_truth, day)
-        log.write({"step": 0, "split": "teacher", **report})
-        print(f"classical teacher on the validation pairs: {report}", flush=True)
-
-    # Which target a fixed sample of training pairs (the first steps' batches) trains against, and how
-    # often each kind is right (monitoring only).
     temporal = float(train_cfg.temporal_fraction), int(train_cfg.temporal_max_gap)
-    num_target = int(train_cfg.get("num_target_pairs", 0)) if not supervised else 0
-    target_rows = [r for s in range(1, -(-num_target // batch_size) + 1)
-                   for r in data_lib.training_rows(s, batch_size, train_loader.pairs, dataset, seed, *temporal,
-                                                   excluded)]
-    target_names = {n for r in target_rows for n in (r[0], r[2])}
-    with_target_gt = bool(target_rows) and all(dataset[n].has_ground_truth for n in target_names)
-    target_gt = data_lib.relative_ground_truth(dataset, target_rows) if with_target_gt else None
-    target_night = np.array([r[0] in night or r[2] in night for r in target_rows], bool)
-    target_key = jax.random.fold_in(root_key, _TARGET_KEY_FOLD)
-
-    t0 = time.time()
+    train_step = step_lib.make_train_step(model, tx, settings, mesh)
+    monitor = _Monitor(data, settings, step_lib.make_eval_step(model, settings, mesh), mesh, root_key, log,
+                       batch_size, seed, temporal)
     last_val: dict = {}
-
-    def run_validation(step: int) -> dict:
-        t = time.perf_counter()
-        result = validator(state.params)
-        log.write({"step": step, "split": "val", **result,
-                   TIME_KEY: {"wall": time.time(), "seconds": time.perf_counter() - t}})
-        if with_target_gt:
-            t = time.perf_counter()
-            # The validation step (no priors in its batch: one compiled shape for both).
-            estimate = lambda batch: jax.device_get(eval_step(
-                state.params, parallel.shard_batch(batch.replace(T_ts_prior=None, prior_valid=None), mesh),
-                target_key))
-            report = targets_lib.target_report(train_loader, target_rows, estimate, target_gt, target_night,
-                                               batch_size, settings.min_inlier_ratio)
-            log.write({"step": step, "split": "targets", **report,
-                       TIME_KEY: {"wall": time.time(), "seconds": time.perf_counter() - t}})
-        return result
-
     if start == 0:
-        last_val = run_validation(0)
+        monitor.teacher_record()
+        last_val = monitor(0, state.params)
         print(f"step 0 validation (untrained): {last_val}", flush=True)
 
+    t0 = time.time()
     eval_every, log_every = int(train_cfg.eval_every), int(train_cfg.log_every)
     ckpt_every = int(train_cfg.checkpoint_every)
     prefetch = data_lib.Prefetcher(
         lambda s: train_loader.load_rows(data_lib.training_rows(s, batch_size, train_loader.pairs, dataset, seed,
-                                                                *temporal, excluded)),
+                                                                *temporal, data.excluded)),
         start, num_steps)
     progress = Progress("train", total=num_steps - start, unit="steps", interval=10.0)
     last_train: dict = {}
@@ -417,7 +471,7 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
                            TIME_KEY: {"wall": time.time(), "elapsed": time.time() - t0}})
             validated = step % eval_every == 0 or step == num_steps
             if validated:
-                last_val = run_validation(step)
+                last_val = monitor(step, state.params)
             if validated or step % ckpt_every == 0:
                 checkpoints.save(manager, step, state,
                                  {checkpoints.BEST_METRIC: last_val["median_inliers"]} if validated else None)
@@ -431,14 +485,6 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
         prefetch.close()
         manager.wait_until_finished()
     progress.close()
-    records = log.read()
-    curves = curves_lib.write_curves(workdir, records, settings.loss_space)
-    final = {"step": int(state.step), "skipped_steps": int(state.skipped_steps),
-             "best_step": manager.best_step(), "workdir": str(workdir),
-             "curves": [str(p) for p in curves]}
+    final = _final_metrics(workdir, log, state, manager, settings.loss_space)
     manager.close()
-    # The log, not this process's memory, so that a run resumed at its last step reports the same.
-    for split in ("train", "val"):
-        last = next((r for r in reversed(records) if r.get("split") == split), {})
-        final.update({f"{split}_{k}": v for k, v in last.items() if k not in ("step", "split", TIME_KEY)})
     return final
