@@ -1,9 +1,13 @@
 """The end-to-end main job: world → stage-1 pairs → training → teach & repeat evaluation.
 
     python -m experiments.run --workdir=DIR [--config=experiments/configs/run.py[:smoke]]
+    python -m experiments.run --workdir=DIR --config.data_dir=DATA     # a dataset in the folder format
 
 Stages and their outputs (each in its own folder of WORKDIR):
-  world   WORKDIR/world   the procedural multi-experience dataset (`world.generate_world`)
+  world   WORKDIR/world   the procedural multi-experience dataset (`world.generate_world`); with
+                          `data_dir` set, that dataset instead (no world stage; the network's input is
+                          its image size; without ground truth the evaluation reports success, inliers
+                          and the stage-1 association only)
   pairs   WORKDIR/pairs   SeqSLAM + VO validation + experience graph → training pairs (`build_pairs`)
   train   WORKDIR/train   EM training of the network (`train_and_evaluate`), checkpoints + exports
   eval    WORKDIR/eval    Table I: learned vs classical features, both keyframe associations
@@ -182,12 +186,32 @@ def run_main_job(config: ml_collections.ConfigDict, workdir: str | pathlib.Path)
         return _run_main_job(config, workdir)
 
 
+def _user_data(config: ml_collections.ConfigDict) -> pathlib.Path | None:
+    """The user's dataset folder (`data_dir`), checked, or None for the generated world."""
+    data_dir = str(config.get("data_dir", "") or "")
+    if not data_dir:
+        return None
+    folder = pathlib.Path(data_dir).absolute()
+    if not (folder / "dataset.json").is_file():
+        raise StageError(f"{folder / 'dataset.json'}: not found; config field 'data_dir' must name a dataset in "
+                         "the folder format (README, 'Your own data'; experiments.convert writes one)")
+    return folder
+
+
 def _run_main_job(config: ml_collections.ConfigDict, workdir: pathlib.Path) -> dict:
-    world, pairs, train, evaluation = (workdir / n for n in ("world", "pairs", "train", "eval"))
+    pairs, train, evaluation = (workdir / n for n in ("pairs", "train", "eval"))
     cache = workdir / "cache"
+    user_data = _user_data(config)
+    world = user_data or workdir / "world"
     pairs_config = config.pairs.copy_and_resolve_references()
     pairs_config.cache_dir = str(cache)
-    main_train = _train_config(config.train, world, pairs, cache)
+    train_base = config.train
+    if user_data is not None:
+        # The network's input is the data's image size (as it is the world camera's for the world).
+        height, width = load_dataset(user_data)[0].calibration.image_shape
+        train_base = config.train.copy_and_resolve_references()
+        train_base.model.image_height, train_base.model.image_width = int(height), int(width)
+    main_train = _train_config(train_base, world, pairs, cache)
 
     def make_world(folder):
         return generate_world(config.world, folder)
@@ -197,22 +221,27 @@ def _run_main_job(config: ml_collections.ConfigDict, workdir: pathlib.Path) -> d
         report = build_pairs(pairs_config, world, folder)
         return {"sampling": report.get("sampling")}
 
-    stages = [
-        Stage("world", world, config.world, (), make_world),
-        Stage("pairs", pairs, pairs_config, ("world",), make_pairs),
+    # A user's dataset replaces the world stage; its folder is part of the pairs stage's key, so the
+    # pairs of another dataset are never reused.
+    data_stage = () if user_data is not None else ("world",)
+    pairs_stage_config = pairs_config if user_data is None else \
+        ml_collections.ConfigDict({"pairs": pairs_config.to_dict(), "data_dir": str(user_data)})
+    stages = [] if user_data is not None else [Stage("world", world, config.world, (), make_world)]
+    stages += [
+        Stage("pairs", pairs, pairs_stage_config, data_stage, make_pairs),
         Stage("train", train, main_train, ("pairs",), lambda f: _train(main_train, f, "train"), resumable=True),
     ]
     learned_runs = {"learned": train}
     if config.ablations:
-        supervised = _train_config(config.train, world, pairs, cache, loss="supervised")
+        supervised = _train_config(train_base, world, pairs, cache, loss="supervised")
         supervised_dir = workdir / "ablations" / "supervised"
         gt_pairs_dir = workdir / "ablations" / "gt_pairs_manifest"
-        gt_train = _train_config(config.train, world, gt_pairs_dir, cache)
+        gt_train = _train_config(train_base, world, gt_pairs_dir, cache)
         gt_train_dir = workdir / "ablations" / "gt_pairs"
         stages += [
             Stage("ablation_supervised", supervised_dir, supervised, ("pairs",),
                   lambda f: _train(supervised, f, "ablation_supervised"), resumable=True),
-            Stage("ablation_gt_pairs_manifest", gt_pairs_dir, config.ablation_gt_pairs, ("world",),
+            Stage("ablation_gt_pairs_manifest", gt_pairs_dir, config.ablation_gt_pairs, data_stage,
                   lambda f: _ground_truth_pairs(config, world, f)),
             Stage("ablation_gt_pairs", gt_train_dir, gt_train, ("ablation_gt_pairs_manifest",),
                   lambda f: _train(gt_train, f, "ablation_gt_pairs"), resumable=True),

@@ -76,6 +76,35 @@ def test_main_job_smoke(smoke, capsys):
         pipeline.run_main_job(config, workdir)
 
 
+def test_main_job_on_a_users_dataset_without_ground_truth(smoke, tmp_path):
+    """`data_dir` in place of the world: no world stage, and an evaluation that reports what needs no
+    ground truth (success, inliers, the stage-1 association) instead of raising."""
+    import shutil
+
+    workdir, _ = smoke
+    data = tmp_path / "my_drives"
+    shutil.copytree(workdir / "world", data, ignore=shutil.ignore_patterns(pipeline.MARKER, "poses_gt.txt"))
+    config = run_config.get_config("smoke")
+    config.data_dir = str(data)
+    report = pipeline.run_main_job(config, tmp_path / "run")
+    assert not (tmp_path / "run" / "world").exists()
+    assert json.loads((tmp_path / "run" / "train" / checkpoints.CONFIG_FILE).read_text())["data_dir"] == str(data)
+    assert report["ground_truth"] is False and report["associations"] == ["stage1"]
+    assert any("no ground truth" in note for note in report["notes"])
+    for per_method in report["results"]["stage1"]["all"].values():
+        learned = per_method["learned"]
+        assert learned["frames"] > 0 and learned["median_inliers"] is not None and learned["success_rate"] is not None
+        assert learned["lateral_rmse_m"] is None and learned["share_lateral_below_identity"] is None
+    text = (tmp_path / "run" / "eval" / "report.md").read_text()
+    assert "Without ground truth" in text and "Association: ground_truth" not in text
+    assert list((tmp_path / "run" / "eval").glob("inliers_stage1_*.png"))
+    assert not list((tmp_path / "run" / "eval").glob("offsets_*.png"))
+    # A folder that is not a dataset is named.
+    config.data_dir = str(tmp_path / "nothing")
+    with pytest.raises(pipeline.StageError, match=r"nothing/dataset.json: not found"):
+        pipeline.run_main_job(config, tmp_path / "run2")
+
+
 def test_stage_with_missing_input_is_a_clear_error(tmp_path):
     config = run_config.get_config("smoke")
     workdir = tmp_path / "run"

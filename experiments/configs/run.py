@@ -22,6 +22,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         raise ValueError(f"unknown run config variant {arg!r} (known: smoke)")
     smoke = arg == "smoke"
     c = ml_collections.ConfigDict()
+    # A dataset in the folder format (README, "Your own data") in place of the generated world: no world
+    # stage; stage 1, training and evaluation on it ('' = the generated world below).
+    c.data_dir = ""
     c.world = world_config.get_config("tiny" if smoke else None)
     c.pairs = pairs_config.get_config("tiny" if smoke else None)
     c.pairs.plots = not smoke

@@ -47,13 +47,16 @@ def write_plots(out: pathlib.Path, frames: dict, report: dict, min_inliers: int)
                     continue
                 ok = frames[f"{key}/success"]
                 label = report["reference_methods"][m] if m in references else m
-                lateral.setdefault(label, []).append(np.abs(frames[f"{key}/lateral"][ok]))
-                heading.setdefault(label, []).append(np.abs(np.degrees(frames[f"{key}/heading"][ok])))
+                with_gt = f"{key}/lateral" in frames  # errors and offsets need ground truth
+                if with_gt:
+                    lateral.setdefault(label, []).append(np.abs(frames[f"{key}/lateral"][ok]))
+                    heading.setdefault(label, []).append(np.abs(np.degrees(frames[f"{key}/heading"][ok])))
                 if m in references:
                     continue  # no inliers and its offsets are 0
                 x = frames[f"{association}/{p['key']}/frames"]
                 series[m] = (x, frames[f"{key}/num_inliers"])
-                _offset_plot(out, frames, report, association, p, m)
+                if with_gt:
+                    _offset_plot(out, frames, report, association, p, m)
             if series:
                 x = frames[f"{association}/{p['key']}/frames"]
                 series["min inliers"] = (x, np.full(len(x), float(min_inliers)))

@@ -57,21 +57,32 @@ def true_offsets(T_world_map: np.ndarray, T_world_live: np.ndarray,
 
 
 def record_method(frames_out: dict, results: dict, held_out_mask: np.ndarray | None, prefix: str,
-                   name: str, T_est: np.ndarray, success: np.ndarray, num_inliers: np.ndarray,
-                   T_world_map: np.ndarray, T_world_live: np.ndarray, T_sv: np.ndarray) -> None:
+                  name: str, T_est: np.ndarray, success: np.ndarray, num_inliers: np.ndarray,
+                  T_world_map: np.ndarray | None, T_world_live: np.ndarray | None, T_sv: np.ndarray) -> None:
     """Errors, offsets and summaries of one method's estimates on one pair and association.
 
     Writes '<prefix>/<name>/<field>' into `frames_out` (T_map_live, success, num_inliers, longitudinal,
     lateral, heading, estimated_lateral, estimated_heading) and the summaries into
     `results[subset][pair][name]`. Needs '<prefix>/true_lateral' and '<prefix>/true_heading' in
     `frames_out`, and the identity's lateral errors there unless `name` is the identity itself.
+    Without ground truth (T_world_map / T_world_live None) only what needs none is recorded: the
+    estimates, success, inliers and the estimated offsets; the error metrics are None.
     """
     pair = prefix.split("/", 1)[1]
-    longitudinal, lateral, heading = frame_errors(T_est, T_world_map, T_world_live, T_sv)
     _, estimated_lateral, estimated_heading = metrics.vehicle_offsets(T_est, T_sv)
-    for field, value in (("T_map_live", T_est), ("success", success), ("num_inliers", num_inliers),
-                         ("longitudinal", longitudinal), ("lateral", lateral), ("heading", heading),
-                         ("estimated_lateral", estimated_lateral), ("estimated_heading", estimated_heading)):
+    fields = [("T_map_live", T_est), ("success", success), ("num_inliers", num_inliers),
+              ("estimated_lateral", estimated_lateral), ("estimated_heading", estimated_heading)]
+    if T_world_map is None or T_world_live is None:
+        for field, value in fields:
+            frames_out[f"{prefix}/{name}/{field}"] = value
+        results["all"].setdefault(pair, {})[name] = summarize(success, num_inliers, None, None)
+        if held_out_mask is not None:
+            m = held_out_mask
+            results["held_out"].setdefault(pair, {})[name] = summarize(success[m], num_inliers[m], None, None)
+        return
+    longitudinal, lateral, heading = frame_errors(T_est, T_world_map, T_world_live, T_sv)
+    fields += [("longitudinal", longitudinal), ("lateral", lateral), ("heading", heading)]
+    for field, value in fields:
         frames_out[f"{prefix}/{name}/{field}"] = value
     true = (frames_out[f"{prefix}/true_lateral"], frames_out[f"{prefix}/true_heading"])
     estimated = (estimated_lateral, estimated_heading)
@@ -86,7 +97,8 @@ def record_method(frames_out: dict, results: dict, held_out_mask: np.ndarray | N
             estimated_offset=(estimated[0][m], estimated[1][m]), identity_lateral=identity_lateral[m])
 
 
-def summarize(success: np.ndarray, num_inliers: np.ndarray, lateral: np.ndarray, heading: np.ndarray, *,
+def summarize(success: np.ndarray, num_inliers: np.ndarray, lateral: np.ndarray | None,
+              heading: np.ndarray | None, *,
               true_offset: tuple[np.ndarray, np.ndarray] | None = None,
               estimated_offset: tuple[np.ndarray, np.ndarray] | None = None,
               identity_lateral: np.ndarray | None = None) -> dict:
@@ -94,7 +106,8 @@ def summarize(success: np.ndarray, num_inliers: np.ndarray, lateral: np.ndarray,
 
     Args:
       success, num_inliers: (F,) per-frame RANSAC success and inlier count.
-      lateral, heading: (F,) path errors (`frame_errors`), metres and radians.
+      lateral, heading: (F,) path errors (`frame_errors`), metres and radians; None without ground
+        truth (every error metric is then None).
       true_offset: optional ((F,) lateral m, (F,) yaw rad) of the true relative poses in the vehicle
         frame (`metrics.vehicle_offsets`); with `estimated_offset`, gives the slopes.
       estimated_offset: optional, the same of the estimates.
@@ -111,13 +124,16 @@ def summarize(success: np.ndarray, num_inliers: np.ndarray, lateral: np.ndarray,
     """
     n = int(success.size)
     ok = success.astype(bool)
+    if lateral is None or heading is None:
+        lateral = heading = np.full(n, np.nan)
+        true_offset = estimated_offset = identity_lateral = None
     lat, head = lateral[ok], np.degrees(heading[ok])
 
     def rmse(x):
-        return float(np.sqrt(np.mean(x * x))) if x.size else None
+        return float(np.sqrt(np.mean(x * x))) if x.size and not np.isnan(x).any() else None
 
     def median_abs(x):
-        return float(np.median(np.abs(x))) if x.size else None
+        return float(np.median(np.abs(x))) if x.size and not np.isnan(x).any() else None
 
     lateral_slope = heading_slope = share = ratio = None
     if true_offset is not None and estimated_offset is not None:
@@ -204,6 +220,8 @@ def format_report(report: dict) -> str:
            "successful frames (1 = right, 0 = the identity's answer); share Δy below identity: frames, out of "
            "all (failures count as not below), whose |Δy| is below the identity's on the same frame; Δy RMSE ÷ "
            "identity's: both over the method's successful frames.", ""]
+    if report.get("ground_truth") is False:
+        out += ["Without ground truth: success, inliers and the stage-1 association only; every error is '–'.", ""]
     for note in report.get("notes", []):
         out.append(f"- {note}")
     if report.get("notes"):

@@ -75,19 +75,30 @@ class _Setup:
     base_key: jax.Array
 
 
-def _check_inputs(config: Any, dataset: Dataset) -> tuple[tuple[str, ...], list[tuple[int, int]]]:
-    """(associations, pairs) of the config, after checking that the pairs' experiences can be evaluated."""
+def _check_inputs(config: Any, dataset: Dataset) -> tuple[tuple[str, ...], list[tuple[int, int]], list[str]]:
+    """(associations, pairs, notes) of the config, after checking that the pairs' experiences can be
+    evaluated. Where an evaluated experience has no ground truth, the errors are left out and so is the
+    ground-truth association (a note says so); the stage-1 association, success and inliers remain."""
     names = tuple(config.associations)
     if not names or set(names) - set(associations.ASSOCIATIONS):
         raise EvaluationError(f"config field 'associations': {list(names)} must be a non-empty subset of "
                               f"{list(associations.ASSOCIATIONS)}")
     pairs = associations.select_pairs(dataset, tuple(config.pairs), int(config.num_pairs))
-    for e in {dataset[i].name: dataset[i] for pair in pairs for i in pair}.values():
-        if not e.has_ground_truth:
-            raise EvaluationError(f"experience '{e.name}': has no ground-truth poses, which the errors need")
+    evaluated = {dataset[i].name: dataset[i] for pair in pairs for i in pair}.values()
+    for e in evaluated:
         if e.calibration.image_shape != dataset[pairs[0][0]].calibration.image_shape:
             raise EvaluationError(f"experience '{e.name}': image size differs from '{dataset[pairs[0][0]].name}'")
-    return names, pairs
+    notes = []
+    without = [e.name for e in evaluated if not e.has_ground_truth]
+    if without:
+        if "ground_truth" in names:
+            names = tuple(n for n in names if n != "ground_truth")
+            if not names:
+                raise EvaluationError(f"experiences {without} have no ground-truth poses: the 'ground_truth' "
+                                      "association needs them; use associations=('stage1',)")
+            notes.append(f"no ground truth for {', '.join(without)}: the ground-truth association is left out")
+        notes.append("no errors: without ground truth the table holds success and inliers only")
+    return names, pairs, notes
 
 
 def _pair_info(dataset: Dataset, t: int, r: int) -> dict:
@@ -121,25 +132,32 @@ def _evaluate_pair(setup: _Setup, t: int, r: int, methods: dict, frames_out: dic
     progress.close()
     timings[f"{key}/load"] = time.perf_counter() - tick
 
-    # Ground truth from here on: the errors of the estimates, never their inputs.
-    T_world_map, T_world_live = teach.ground_truth(), repeat.ground_truth()
+    # Ground truth from here on: the errors of the estimates, never their inputs (none without it).
+    with_gt = teach.has_ground_truth and repeat.has_ground_truth
+    T_world_map, T_world_live = (teach.ground_truth(), repeat.ground_truth()) if with_gt else (None, None)
+
+    def truth(poses, frames):
+        return None if poses is None else poses[frames]
+
     keys = np.asarray(jax.vmap(lambda k: jax.random.fold_in(setup.base_key, k))(jnp.asarray(live_frames)))
     for association, assoc in keyframes.items():
         frames_out[f"{association}/{key}/frames"] = live_frames
         frames_out[f"{association}/{key}/teach_frames"] = assoc
-        frames_out[f"{association}/{key}/distance"] = np.linalg.norm(
-            T_world_map[assoc, :3, 3] - T_world_live[live_frames, :3, 3], axis=-1)
+        if with_gt:
+            frames_out[f"{association}/{key}/distance"] = np.linalg.norm(
+                T_world_map[assoc, :3, 3] - T_world_live[live_frames, :3, 3], axis=-1)
     held_out_masks = {a: setup.held_out[repeat.name][live_frames] & setup.held_out[teach.name][assoc]
                       for a, assoc in keyframes.items()} if setup.held_out is not None else {}
     # The trivial reference first: every method's share of frames better than it needs its errors.
     tick = time.perf_counter()
     for association, assoc in keyframes.items():
         prefix = f"{association}/{key}"
-        frames_out[f"{prefix}/true_lateral"], frames_out[f"{prefix}/true_heading"] = report_lib.true_offsets(
-            T_world_map[assoc], T_world_live[live_frames], setup.T_sv)
+        if with_gt:
+            frames_out[f"{prefix}/true_lateral"], frames_out[f"{prefix}/true_heading"] = report_lib.true_offsets(
+                T_world_map[assoc], T_world_live[live_frames], setup.T_sv)
         report_lib.record_method(frames_out, results[association], held_out_masks.get(association), prefix,
                                  methods_lib.IDENTITY, *methods_lib.identity_estimates(len(live_frames)),
-                                 T_world_map[assoc], T_world_live[live_frames], setup.T_sv)
+                                 truth(T_world_map, assoc), truth(T_world_live, live_frames), setup.T_sv)
     timings[f"{key}/{methods_lib.IDENTITY}"] = time.perf_counter() - tick
     for name, method in methods.items():
         if isinstance(method, str):
@@ -154,8 +172,8 @@ def _evaluate_pair(setup: _Setup, t: int, r: int, methods: dict, frames_out: dic
                 method, map_features, live_features, map_disparity, live_disparity, assoc, live_frames,
                 setup.camera, keys, int(config.batch_size), f"localize {key} {name} ({association})")
             report_lib.record_method(frames_out, results[association], held_out_masks.get(association),
-                                     f"{association}/{key}", name, T_est, success, num_inliers, T_world_map[assoc],
-                                     T_world_live[live_frames], setup.T_sv)
+                                     f"{association}/{key}", name, T_est, success, num_inliers,
+                                     truth(T_world_map, assoc), truth(T_world_live, live_frames), setup.T_sv)
         timings[f"{key}/{name}"] = time.perf_counter() - tick
     return timings
 
@@ -168,7 +186,7 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
 
     Args:
       config: evaluation config (experiments/configs/evaluate.py).
-      dataset: experiences with ground truth (for the errors).
+      dataset: the experiences; those with ground truth get errors, the others success and inliers only.
       learned: {table name: (params, model config)} of the networks that 'learned' in config.methods
         stands for (e.g. the main model and ablations).
       stage1_dir: build_pairs output with correspondences.npz; None runs SeqSLAM + VO validation per pair.
@@ -185,7 +203,7 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
     """
     start_time = time.perf_counter()
     settings = LocalizationSettings.from_config(config.localization)
-    names, pairs = _check_inputs(config, dataset)
+    names, pairs, notes = _check_inputs(config, dataset)
     cache_root = pathlib.Path(cache_root) if cache_root else default_cache_dir().parent
     graph = associations.load_stage1_graph(pathlib.Path(stage1_dir) / "correspondences.npz", dataset) \
         if ("stage1" in names and stage1_dir) else None
@@ -220,7 +238,8 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
         "settings": dataclasses.asdict(settings),
         "config": plain_config(config),
         "results": results,
-        "notes": [f"{name}: {reason}" for name, reason in methods.items() if isinstance(reason, str)],
+        "ground_truth": all(dataset[i].has_ground_truth for pair in pairs for i in pair),
+        "notes": notes + [f"{name}: {reason}" for name, reason in methods.items() if isinstance(reason, str)],
         "timings_s": timings | {"total": time.perf_counter() - start_time},
     }
     return json_ready(report), frames_out
