@@ -15,7 +15,7 @@ from selfsup_jax.geometry import (
     se3,
     stereo_to_points,
 )
-from selfsup_jax.geometry.ransac import _sample_triples
+from selfsup_jax.geometry.ransac import _sample_triples, _sample_weighted_triples
 
 N = 100  # correspondences per problem; the first half are inliers
 
@@ -241,3 +241,33 @@ def test_minimal_sets_are_distinct_and_uniform():
     assert len(counts[7]) == 35  # every one of the C(7, 3) triples occurs
     expected = 4000 / 35
     assert np.all(np.abs(counts[7] - expected) < 5 * np.sqrt(expected))
+
+
+def test_weighted_minimal_sets_follow_the_weights():
+    weights = jnp.array([0.0, 1.0, 3.0, 0.0, 6.0])
+    idx = np.asarray(jax.jit(_sample_weighted_triples, static_argnums=2)(jax.random.key(3), weights, 20000)).ravel()
+    share = np.bincount(idx, minlength=5) / idx.size
+    np.testing.assert_allclose(share, np.asarray(weights) / 10.0, atol=0.01)  # binomial std ≈ 0.002
+
+
+def test_guided_sampling_finds_the_pose_where_uniform_sets_rarely_hold_three_inliers():
+    """4 % inliers, 64 hypotheses: uniform sets hold three inliers with probability 64 · 0.04³ ≈ 0.4 %;
+    the inliers carrying the larger weights, sets drawn ∝ weight find them."""
+    rng = np.random.default_rng(5)
+    n, n_in = 100, 4
+    T = np.asarray(se3.exp(jnp.array([0.3, -0.1, 0.5, 0.02, 0.05, -0.03])))
+    p_src = rng.uniform([-8, -2, 2], [8, 2, 25], (n, 3))
+    p_trg = rng.uniform([-8, -2, 2], [8, 2, 25], (n, 3))
+    p_trg[:n_in] = _apply(T, p_src[:n_in])
+    weights = np.full(n, 0.02)  # an inlier is drawn with probability 4 / (4 + 96 · 0.02) = 0.68
+    weights[:n_in] = 1.0
+    valid = np.ones(n, bool)
+    args = [jnp.asarray(x, jnp.float32) for x in (p_src, p_trg, weights)] + [jnp.asarray(valid)]
+    found = {}
+    for guided in (0.0, 1.0):
+        runs = [ransac_pose(*args, jax.random.key(s), num_hypotheses=64, threshold=0.05, min_inliers=4,
+                            guided=guided) for s in range(20)]
+        found[guided] = sum(bool(r.success) and np.allclose(np.asarray(r.T_ts), T, atol=1e-3) for r in runs)
+    assert found[0.0] <= 2 and found[1.0] >= 18, found
+    with pytest.raises(ValueError, match="guided"):
+        ransac_pose(*args, jax.random.key(0), guided=1.5)

@@ -86,6 +86,7 @@ def test_main_job_on_a_users_dataset_without_ground_truth(smoke, tmp_path):
     shutil.copytree(workdir / "world", data, ignore=shutil.ignore_patterns(pipeline.MARKER, "poses_gt.txt"))
     config = run_config.get_config("smoke")
     config.data_dir = str(data)
+    config.evaluate.methods, config.evaluate.num_pairs = ("learned",), 1  # the smoke job covers the others
     report = pipeline.run_main_job(config, tmp_path / "run")
     assert not (tmp_path / "run" / "world").exists()
     assert json.loads((tmp_path / "run" / "train" / checkpoints.CONFIG_FILE).read_text())["data_dir"] == str(data)

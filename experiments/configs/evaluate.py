@@ -42,6 +42,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.localization.min_inliers = 10       # success = at least this many RANSAC inliers
     c.localization.refit = True
     c.localization.rescore = False        # refit again on the refit pose's inliers
+    c.localization.guided_sampling = 0.0  # share of minimal sets drawn ∝ match weight (0 = uniform)
     c.localization.min_depth = 0.1
     c.localization.max_depth = 400.0
     c.localization.depth_weighting = True  # weights ÷ (z_live z_map): far points no longer dominate the refit

@@ -50,6 +50,18 @@ def _sample_triples(key: jax.Array, num_valid: jax.Array, num: int) -> jax.Array
     return jnp.stack([i0, i1, i2], axis=-1)
 
 
+def _sample_weighted_triples(key: jax.Array, weights: jax.Array, num: int) -> jax.Array:
+    """(num, 3) int32 indices, each drawn independently with probability ∝ `weights` (N,).
+
+    Inverse-CDF draws (a cumulative sum and a sorted search, no (num, N) array). A triple that repeats
+    an index is degenerate and rejected by `kabsch_three_points` like any collinear set; with weights
+    spread over tens of points that wastes a few per cent of the draws. All-zero weights draw index 0.
+    """
+    cdf = jnp.cumsum(jnp.maximum(weights, 0).astype(jnp.float32))
+    u = jax.random.uniform(key, (num, 3), dtype=jnp.float32) * cdf[-1]
+    return jnp.minimum(jnp.searchsorted(cdf, u, side="right"), weights.shape[0] - 1).astype(jnp.int32)
+
+
 def _inlier_fn(p_src, p_trg, valid, threshold, threshold_space, calib):
     """Returns `inliers(T_ts (4, 4)) -> (N,) bool` for the chosen error space.
 
@@ -96,6 +108,7 @@ def ransac_pose(
     min_inliers: int = 6,
     refit: bool = True,
     rescore: bool = False,
+    guided: float = 0.0,
 ) -> PoseEstimate:
     """Robust pose of 3-D correspondences: RANSAC on minimal sets, weighted SVD refit on the inliers.
 
@@ -121,6 +134,10 @@ def ransac_pose(
       rescore: after the refit, take the inliers of the refit pose (a minimal-set pose is noisy, so
         its inlier set misses good points and keeps loose ones) and refit once more on them; the
         returned inliers are then that second set. Needs `refit`.
+      guided: share of the minimal sets (static, in [0, 1]) whose points are drawn with probability
+        ∝ weight instead of uniformly: at inlier ratios of a few per cent uniform sets rarely hold
+        three inliers (0.05³ · 2048 ≈ 0.26 all-inlier sets), while the weights (match similarity ×
+        scores) favour the right matches. The uniform rest keeps the search whole when they do not.
     Returns:
       PoseEstimate. With fewer than three valid correspondences, or no well-shaped minimal set:
       identity, no inliers, success False.
@@ -131,6 +148,8 @@ def ransac_pose(
         raise ValueError("threshold_space='stereo' needs calib (stereo intrinsics)")
     if num_hypotheses < 1 or chunk_size < 1:
         raise ValueError(f"num_hypotheses and chunk_size must be positive, got {num_hypotheses}, {chunk_size}")
+    if not 0.0 <= float(guided) <= 1.0:
+        raise ValueError(f"guided must be in [0, 1], got {guided}")
     if calib is not None and not isinstance(calib, StereoCamera):
         calib = StereoCamera.from_calibration(calib)
     if threshold is None:
@@ -138,17 +157,17 @@ def ransac_pose(
     return _ransac_pose(
         p_src, p_trg, weights, valid, key, threshold, calib, num_hypotheses=num_hypotheses,
         chunk_size=chunk_size, threshold_space=threshold_space, min_inliers=min_inliers, refit=refit,
-        rescore=rescore,
+        rescore=rescore, guided=float(guided),
     )
 
 
 @functools.partial(
     jax.jit,
-    static_argnames=("num_hypotheses", "chunk_size", "threshold_space", "min_inliers", "refit", "rescore"),
+    static_argnames=("num_hypotheses", "chunk_size", "threshold_space", "min_inliers", "refit", "rescore", "guided"),
 )
 def _ransac_pose(
     p_src, p_trg, weights, valid, key, threshold, calib, *, num_hypotheses, chunk_size, threshold_space,
-    min_inliers, refit, rescore=False,
+    min_inliers, refit, rescore=False, guided=0.0,
 ) -> PoseEstimate:
     dtype = jnp.result_type(p_src, p_trg, jnp.float32)
     valid = (
@@ -172,7 +191,12 @@ def _ransac_pose(
     valid_index = jnp.nonzero(valid, size=num_points, fill_value=0)[0]
     # Exactly num_hypotheses sets, so that the result does not depend on chunk_size. Their poses are
     # computed all at once: the closed form is cheap, and one batched call beats one per chunk.
-    sets = valid_index[_sample_triples(key, num_valid, num_hypotheses)]
+    num_guided = int(round(guided * num_hypotheses))
+    sets = valid_index[_sample_triples(key, num_valid, num_hypotheses - num_guided)]
+    if num_guided:
+        # Weighted draws over all points (invalid ones weigh 0), after the uniform ones.
+        guided_sets = _sample_weighted_triples(jax.random.fold_in(key, 1), s_weights, num_guided)
+        sets = jnp.concatenate([sets, guided_sets])
     T_hyps, usable = kabsch_three_points(s_src[sets], s_trg[sets])
     padding = num_chunks * chunk_size - num_hypotheses
     T_hyps = jnp.pad(T_hyps, ((0, padding), (0, 0), (0, 0)))

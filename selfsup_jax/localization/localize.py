@@ -63,6 +63,8 @@ class LocalizationSettings:
       the nearest one). It bounds how far a wrong match can land; it gives no pose (0 = whole image).
     rescore: after the refit, take the inliers of the refit pose and refit once more (`ransac_pose`),
       as the training E-step does with `train.rescore`.
+    guided_sampling: share of RANSAC's minimal sets drawn with probability ∝ the correspondence
+      weights (after depth weighting) instead of uniformly (`ransac_pose(guided=...)`; 0 = uniform).
     dense_temperature: tau of the full-resolution soft-argmax window of dense matching (0 = the
       model's matching temperature). A tau much smaller than the ZNCC steps between neighbouring
       pixels makes the window an argmax, whose matches sit on whole pixels.
@@ -86,6 +88,7 @@ class LocalizationSettings:
     search_radius_px: float = 0.0
     dense_temperature: float = 0.0
     rescore: bool = False
+    guided_sampling: float = 0.0
 
     def __post_init__(self):
         for name in ("search_radius_px", "dense_temperature", "cycle_check_px", "depth_edge_px"):
@@ -93,6 +96,8 @@ class LocalizationSettings:
                 raise ValueError(f"localization setting '{name}' must be >= 0, got {getattr(self, name)!r}")
         if self.matcher not in MATCHERS:
             raise ValueError(f"localization setting 'matcher' must be one of {MATCHERS}, got {self.matcher!r}")
+        if not 0.0 <= self.guided_sampling <= 1.0:
+            raise ValueError(f"localization setting 'guided_sampling' must be in [0, 1], got {self.guided_sampling!r}")
         if self.depth_edge_px < 0:
             raise ValueError(f"localization setting 'depth_edge_px' must be >= 0 (0 = off), got {self.depth_edge_px}")
 
@@ -184,6 +189,7 @@ def pose_from_matches(
         min_inliers=settings.min_inliers,
         refit=settings.refit,
         rescore=settings.rescore,
+        guided=settings.guided_sampling,
     )
 
 
