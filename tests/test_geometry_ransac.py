@@ -271,3 +271,25 @@ def test_guided_sampling_finds_the_pose_where_uniform_sets_rarely_hold_three_inl
     assert found[0.0] <= 2 and found[1.0] >= 18, found
     with pytest.raises(ValueError, match="guided"):
         ransac_pose(*args, jax.random.key(0), guided=1.5)
+
+
+def test_prior_bound_keeps_the_consensus_near_the_prior():
+    """Two consistent sets: 8 points moved by a blunder 5 m away, 6 by the true small motion. Unbounded,
+    the larger (wrong) set wins; bounded at 2 m, the true pose does, and a bound that excludes every
+    consistent pose leaves no success."""
+    rng = np.random.default_rng(8)
+    T_true = np.asarray(se3.exp(jnp.array([0.2, 0.0, 0.3, 0.0, 0.03, 0.0])))
+    T_far = np.asarray(se3.exp(jnp.array([4.0, 0.5, -3.0, 0.1, 0.4, 0.0])))
+    p_src = rng.uniform([-8, -2, 2], [8, 2, 25], (40, 3))
+    p_trg = rng.uniform([-8, -2, 2], [8, 2, 25], (40, 3))
+    p_trg[:8] = _apply(T_far, p_src[:8])
+    p_trg[8:14] = _apply(T_true, p_src[8:14])
+    args = [jnp.asarray(x, jnp.float32) for x in (p_src, p_trg, np.ones(40))] + [jnp.ones(40, bool)]
+    kw = dict(num_hypotheses=2048, threshold=0.05, min_inliers=5)
+    free = ransac_pose(*args, jax.random.key(0), **kw)
+    assert np.allclose(np.asarray(free.T_ts), T_far, atol=1e-3)
+    bounded = ransac_pose(*args, jax.random.key(0), max_translation=2.0, max_rotation_deg=10.0, **kw)
+    assert bool(bounded.success) and np.allclose(np.asarray(bounded.T_ts), T_true, atol=1e-3)
+    assert int(bounded.num_inliers) == 6
+    tight = ransac_pose(*args, jax.random.key(0), max_translation=0.1, **kw)
+    assert not bool(tight.success)

@@ -43,6 +43,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.localization.refit = True
     c.localization.rescore = False        # refit again on the refit pose's inliers
     c.localization.guided_sampling = 0.0  # share of minimal sets drawn ∝ match weight (0 = uniform)
+    # The teach & repeat prior as a bound on the pose (0 = none): metres and degrees from the keyframe.
+    c.localization.max_translation = 0.0
+    c.localization.max_rotation_deg = 0.0
     c.localization.min_depth = 0.1
     c.localization.max_depth = 400.0
     c.localization.depth_weighting = True  # weights ÷ (z_live z_map): far points no longer dominate the refit

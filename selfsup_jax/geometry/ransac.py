@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 
 from selfsup_jax.geometry.kabsch import MIN_TOTAL_WEIGHT, kabsch_three_points, weighted_kabsch
+from selfsup_jax.geometry.se3 import rotation_angle
 from selfsup_jax.geometry.stereo import StereoCamera, intrinsics, project_components
 
 # Inlier thresholds used when `threshold` is None: metres for 'metric', pixels for 'stereo'.
@@ -109,6 +110,8 @@ def ransac_pose(
     refit: bool = True,
     rescore: bool = False,
     guided: float = 0.0,
+    max_translation: float = 0.0,
+    max_rotation_deg: float = 0.0,
 ) -> PoseEstimate:
     """Robust pose of 3-D correspondences: RANSAC on minimal sets, weighted SVD refit on the inliers.
 
@@ -138,6 +141,10 @@ def ransac_pose(
         ∝ weight instead of uniformly: at inlier ratios of a few per cent uniform sets rarely hold
         three inliers (0.05³ · 2048 ≈ 0.26 all-inlier sets), while the weights (match similarity ×
         scores) favour the right matches. The uniform rest keeps the search whole when they do not.
+      max_translation, max_rotation_deg: a prior bound (static; 0 = none): hypotheses that move the
+        source by more than this many metres, or rotate it by more than this many degrees, are not
+        scored, and a final pose beyond the bound is no success. Teach & repeat knows the live camera
+        is near its map keyframe; with few inliers, a blunder far from it is otherwise the consensus.
     Returns:
       PoseEstimate. With fewer than three valid correspondences, or no well-shaped minimal set:
       identity, no inliers, success False.
@@ -150,6 +157,9 @@ def ransac_pose(
         raise ValueError(f"num_hypotheses and chunk_size must be positive, got {num_hypotheses}, {chunk_size}")
     if not 0.0 <= float(guided) <= 1.0:
         raise ValueError(f"guided must be in [0, 1], got {guided}")
+    if not (max_translation >= 0 and max_rotation_deg >= 0):
+        raise ValueError(f"max_translation and max_rotation_deg must be >= 0 (0 = no bound), got "
+                         f"{max_translation}, {max_rotation_deg}")
     if calib is not None and not isinstance(calib, StereoCamera):
         calib = StereoCamera.from_calibration(calib)
     if threshold is None:
@@ -157,17 +167,19 @@ def ransac_pose(
     return _ransac_pose(
         p_src, p_trg, weights, valid, key, threshold, calib, num_hypotheses=num_hypotheses,
         chunk_size=chunk_size, threshold_space=threshold_space, min_inliers=min_inliers, refit=refit,
-        rescore=rescore, guided=float(guided),
+        rescore=rescore, guided=float(guided), max_translation=float(max_translation),
+        max_rotation_deg=float(max_rotation_deg),
     )
 
 
 @functools.partial(
     jax.jit,
-    static_argnames=("num_hypotheses", "chunk_size", "threshold_space", "min_inliers", "refit", "rescore", "guided"),
+    static_argnames=("num_hypotheses", "chunk_size", "threshold_space", "min_inliers", "refit", "rescore", "guided",
+                     "max_translation", "max_rotation_deg"),
 )
 def _ransac_pose(
     p_src, p_trg, weights, valid, key, threshold, calib, *, num_hypotheses, chunk_size, threshold_space,
-    min_inliers, refit, rescore=False, guided=0.0,
+    min_inliers, refit, rescore=False, guided=0.0, max_translation=0.0, max_rotation_deg=0.0,
 ) -> PoseEstimate:
     dtype = jnp.result_type(p_src, p_trg, jnp.float32)
     valid = (
@@ -198,6 +210,16 @@ def _ransac_pose(
         guided_sets = _sample_weighted_triples(jax.random.fold_in(key, 1), s_weights, num_guided)
         sets = jnp.concatenate([sets, guided_sets])
     T_hyps, usable = kabsch_three_points(s_src[sets], s_trg[sets])
+
+    def within_bound(T):
+        ok = jnp.ones(T.shape[:-2], bool)
+        if max_translation > 0:
+            ok &= jnp.linalg.norm(T[..., :3, 3], axis=-1) <= max_translation
+        if max_rotation_deg > 0:
+            ok &= rotation_angle(T) <= math.radians(max_rotation_deg)
+        return ok
+
+    usable &= within_bound(T_hyps)
     padding = num_chunks * chunk_size - num_hypotheses
     T_hyps = jnp.pad(T_hyps, ((0, padding), (0, 0), (0, 0)))
     usable = jnp.pad(usable, (0, padding))
@@ -252,5 +274,5 @@ def _ransac_pose(
             num_inliers = jnp.sum(inliers, dtype=jnp.int32)
             T_ts = jnp.where(better, refit_on(inliers, T_ts), T_ts)
     T_ts = jnp.where(found, T_ts, jnp.eye(4, dtype=dtype))
-    success = found & (num_inliers >= min_inliers) & jnp.all(jnp.isfinite(T_ts))
+    success = found & (num_inliers >= min_inliers) & jnp.all(jnp.isfinite(T_ts)) & within_bound(T_ts)
     return PoseEstimate(T_ts, inliers, num_inliers, success)

@@ -65,6 +65,9 @@ class LocalizationSettings:
       as the training E-step does with `train.rescore`.
     guided_sampling: share of RANSAC's minimal sets drawn with probability ∝ the correspondence
       weights (after depth weighting) instead of uniformly (`ransac_pose(guided=...)`; 0 = uniform).
+    max_translation, max_rotation_deg: the teach & repeat prior as a bound on T_map_live (metres,
+      degrees; `ransac_pose`): poses farther from the map keyframe are neither hypotheses nor a
+      success (0 = no bound).
     dense_temperature: tau of the full-resolution soft-argmax window of dense matching (0 = the
       model's matching temperature). A tau much smaller than the ZNCC steps between neighbouring
       pixels makes the window an argmax, whose matches sit on whole pixels.
@@ -89,9 +92,12 @@ class LocalizationSettings:
     dense_temperature: float = 0.0
     rescore: bool = False
     guided_sampling: float = 0.0
+    max_translation: float = 0.0
+    max_rotation_deg: float = 0.0
 
     def __post_init__(self):
-        for name in ("search_radius_px", "dense_temperature", "cycle_check_px", "depth_edge_px"):
+        for name in ("search_radius_px", "dense_temperature", "cycle_check_px", "depth_edge_px", "max_translation",
+                     "max_rotation_deg"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"localization setting '{name}' must be >= 0, got {getattr(self, name)!r}")
         if self.matcher not in MATCHERS:
@@ -190,6 +196,8 @@ def pose_from_matches(
         refit=settings.refit,
         rescore=settings.rescore,
         guided=settings.guided_sampling,
+        max_translation=settings.max_translation,
+        max_rotation_deg=settings.max_rotation_deg,
     )
 
 
