@@ -33,19 +33,24 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # The stereo + RANSAC pipeline, identical for every method.
     c.localization = ml_collections.ConfigDict()
     c.localization.match_threshold = 0.0  # minimum ZNCC of a learned mutual-nearest-neighbour match
-    # With 512 minimal sets RANSAC often missed the best consensus of the learned day matches (median
-    # inliers 117 -> 138 with 2048, and Δy RMSE 0.15 -> 0.08 m on 10:00 -> 07:00; BUILD_NOTES).
-    c.localization.num_hypotheses = 2048
+    # At night the learned matches are 5-8 % inliers: 2048 uniform minimal sets hold three inliers about
+    # 0.3-1 times per frame, so RANSAC mostly returned a wrong consensus. 16384 sets, half of them drawn
+    # in proportion to the match weights, within the prior bound below: night Δy RMSE 2.97 / 1.55 / 2.40 ->
+    # 0.285 / 0.087 / 0.310 m, day 0.035 / 0.023 / 0.036 -> 0.032 / 0.022 / 0.029 m, SIFT unchanged
+    # (BUILD_NOTES, "Night"). 512 -> 2048 earlier: day median inliers 117 -> 138.
+    c.localization.num_hypotheses = 16384
     c.localization.chunk_size = 64
     c.localization.threshold = 2.0        # pixels in (u, v, d)
     c.localization.threshold_space = "stereo"
     c.localization.min_inliers = 10       # success = at least this many RANSAC inliers
     c.localization.refit = True
     c.localization.rescore = False        # refit again on the refit pose's inliers
-    c.localization.guided_sampling = 0.0  # share of minimal sets drawn ∝ match weight (0 = uniform)
+    c.localization.guided_sampling = 0.5  # share of minimal sets drawn ∝ match weight (0 = uniform)
     # The teach & repeat prior as a bound on the pose (0 = none): metres and degrees from the keyframe.
-    c.localization.max_translation = 0.0
-    c.localization.max_rotation_deg = 0.0
+    # Generous: the default world's true offsets from the nearest keyframe are at most 0.9 m and 7.2°
+    # (ground-truth association); a pose beyond the bound is a failure, not a success far off.
+    c.localization.max_translation = 3.0
+    c.localization.max_rotation_deg = 15.0
     c.localization.min_depth = 0.1
     c.localization.max_depth = 400.0
     c.localization.depth_weighting = True  # weights ÷ (z_live z_map): far points no longer dominate the refit

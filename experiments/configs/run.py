@@ -51,7 +51,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         # (one keypoint per cell: 512 at 128x256 with 8x8 cells, above the classical 500, so not by default).
         cell = c.train.model.cell_size
         cells = (c.world.camera.height // cell) * (c.world.camera.width // cell)
-        c.evaluate.methods = ("learned", "learned_sparse", "orb", "sift", "akaze")
+        # learned_sparse (mutual nearest neighbours, 0.12-0.25 m by day: BUILD_NOTES) is left out to keep
+        # the job within 45 minutes with 16384 RANSAC hypotheses; --config.evaluate.methods adds it back.
+        c.evaluate.methods = ("learned", "orb", "sift", "akaze")
         if cells < c.evaluate.classical.max_keypoints:
             c.evaluate.methods += (f"orb:{cells}", f"sift:{cells}")
     return c
