@@ -276,3 +276,19 @@ def test_depth_weighting_reduces_pose_error_with_stereo_noise():
             errors[weighting].append(np.linalg.norm(E[:3, 3]))
     # Far points carry metres of depth noise; weighting by 1 / (z z') keeps them from dominating.
     assert np.median(errors[True]) < 0.5 * np.median(errors[False]), errors
+
+
+def test_akaze_is_found_in_the_main_module_or_in_contribs_xfeatures2d(monkeypatch):
+    import types
+
+    from selfsup_jax.localization import classical
+
+    made = []
+    contrib = types.SimpleNamespace(AKAZE_create=lambda **kw: made.append(kw) or "contrib akaze")
+    monkeypatch.setattr(classical, "cv2", types.SimpleNamespace(__version__="5.x", xfeatures2d=contrib))
+    assert classical.available("akaze") and not classical.available("sift")
+    assert classical.make_detector("akaze", 100) == "contrib akaze" and made == [{"threshold": 1e-4}]
+    monkeypatch.setattr(classical, "cv2", types.SimpleNamespace(__version__="5.x"))
+    assert not classical.available("akaze")
+    with pytest.raises(RuntimeError, match="xfeatures2d"):
+        classical.make_detector("akaze", 100)

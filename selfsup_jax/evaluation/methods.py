@@ -179,7 +179,8 @@ def build_methods(config: Any, settings: LocalizationSettings, learned: dict[str
             continue
         method = spec.partition(":")[0]
         if not classical.available(method):
-            methods[spec] = f"not available in this OpenCV build (cv2 has no {method.upper()}_create)"
+            methods[spec] = (f"not available in this OpenCV build (cv2 has no {method.upper()}_create, nor "
+                             f"cv2.xfeatures2d; pip install opencv-contrib-python-headless has it)")
             continue
         methods[spec] = ClassicalMethod(spec, settings, int(config.classical.max_keypoints),
                                         float(config.classical.ratio), int(config.batch_size), shared[method])

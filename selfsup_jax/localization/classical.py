@@ -6,9 +6,9 @@ their keypoints, descriptors and matcher. Matching: k = 2 nearest neighbours bot
 the binary ORB / AKAZE descriptors, L2 for SIFT), Lowe's ratio test in both directions and a mutual
 check. Keypoints are padded to a fixed count so that every frame reuses one compiled RANSAC.
 
-AKAZE lives in OpenCV's main module up to 4.x; the 5.x wheels on PyPI moved it out (no
-`cv2.AKAZE_create`), so `available(method)` says whether this build has it and the evaluation reports
-an unavailable method as such instead of failing.
+AKAZE lives in OpenCV's main module up to 4.x; the 5.x wheels on PyPI moved it to contrib
+(`cv2.xfeatures2d.AKAZE_create` in opencv-contrib-python-headless), so `available(method)` looks in
+both and the evaluation reports a method this build lacks as unavailable instead of failing.
 """
 
 from __future__ import annotations
@@ -37,18 +37,26 @@ class ClassicalFeatures(NamedTuple):
 _FACTORIES = {"orb": "ORB_create", "sift": "SIFT_create", "akaze": "AKAZE_create"}
 
 
-def available(method: str) -> bool:
-    """Whether this OpenCV build provides the method."""
+def _factory(method: str):
+    """OpenCV's constructor of the method: in the main module, else in contrib's `xfeatures2d` (where
+    the 5.x contrib wheels keep AKAZE); None when this build has neither."""
     if method not in _FACTORIES:
         raise ValueError(f"unknown classical method {method!r}; expected one of {METHODS}")
-    return hasattr(cv2, _FACTORIES[method])
+    name = _FACTORIES[method]
+    return getattr(cv2, name, None) or getattr(getattr(cv2, "xfeatures2d", None), name, None)
+
+
+def available(method: str) -> bool:
+    """Whether this OpenCV build provides the method (main module or contrib's xfeatures2d)."""
+    return _factory(method) is not None
 
 
 def make_detector(method: str, max_keypoints: int) -> cv2.Feature2D:
     """An OpenCV detector + descriptor for 'orb', 'sift' or 'akaze'."""
     if not available(method):
         raise RuntimeError(f"classical method {method!r} is not available in OpenCV {cv2.__version__} "
-                           f"(cv2.{_FACTORIES[method]} is missing)")
+                           f"(neither cv2.{_FACTORIES[method]} nor cv2.xfeatures2d.{_FACTORIES[method]}; "
+                           f"opencv-contrib-python-headless has it)")
     if method == "orb":
         # A small patch size and edge threshold keep keypoints close to the border of small images.
         return cv2.ORB_create(nfeatures=max_keypoints, edgeThreshold=15, patchSize=15)
@@ -57,7 +65,7 @@ def make_detector(method: str, max_keypoints: int) -> cv2.Feature2D:
     if method == "akaze":
         # A lower threshold than OpenCV's default: the default finds very few keypoints on small,
         # dark images.
-        return cv2.AKAZE_create(threshold=1e-4)
+        return _factory("akaze")(threshold=1e-4)
 
 
 def _norm(method: str) -> int:
