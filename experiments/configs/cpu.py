@@ -55,7 +55,12 @@ def get_config(arg=None):
     config.train.ransac_hypotheses = 2048
     config.train.rescore = True
     config.train.min_inliers = 10
-    config.train.min_inlier_ratio = 0.05
+    # 1.0: no E-step pose is a target (an E-step pair would need every valid match to be an inlier). The
+    # cross-drive pairs that the classical teacher refuses are the hardest ones, and their E-step poses
+    # were a median 0.4 m off (split 'targets'); without them night Δy RMSE is 0.161 / 0.067 / 0.149 m
+    # instead of 0.285 / 0.087 / 0.310, day 0.043 / 0.020 / 0.027, validation 90 % (BUILD_NOTES, "Night").
+    # The loss then trains against the stage-1 VO (plain and re-lit) and the classical teacher only.
+    config.train.min_inlier_ratio = 1.0
     # A loss that sharpens matches: the assignment's spread around the teacher's projection, a score
     # head that learns where matches land, and no assignment mass on pixels without depth.
     config.train.spread_weight = 1.0
