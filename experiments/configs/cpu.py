@@ -57,7 +57,7 @@ def get_config(arg=None):
     config.train.min_inliers = 10
     # 1.0: no E-step pose is a target (an E-step pair would need every valid match to be an inlier). The
     # cross-drive pairs that the classical teacher refuses are the hardest ones, and their E-step poses
-    # were a median 0.4 m off (split 'targets'); without them night Δy RMSE is 0.161 / 0.067 / 0.149 m
+    # were a median 0.4 m off (split 'targets'); without them night Δy RMSE is 0.167 / 0.067 / 0.152 m
     # instead of 0.285 / 0.087 / 0.310, day 0.043 / 0.020 / 0.027, validation 90 % (BUILD_NOTES, "Night").
     # The loss then trains against the stage-1 VO (plain and re-lit) and the classical teacher only.
     config.train.min_inlier_ratio = 1.0
