@@ -1,0 +1,121 @@
+"""Stereo VO speed and drift: the full VO (sparse + direct refinement with its rescale) against the
+sparse-only VO, on the same drives in one run, and where the time goes.
+
+    python -m experiments.benchmarks.vo --data=runs/final/world --frames=80 [--drives=exp05_1200,exp11_2200]
+
+For each drive (default: a noon drive and the last, night, one) both variants run on the first
+`--frames` frames with a fresh result folder (no VO cache; disparities come from a fresh disparity
+cache too, computed before the clock starts), so the figures are the VO's own. Printed per drive and
+variant: frames/s, the ratio of the full VO's time to the sparse-only VO's measured in the same run,
+and the drift against ground truth (end translation drift % and rotation drift °/m,
+`odometry.evaluation.odometry_drift`). Then the full VO's time by part, from a profile of one drive:
+keypoints, descriptor matching, sub-pixel / disparity refinement, RANSAC + Gauss–Newton, direct
+alignment (pyramid levels and the rescale), everything else (Python, NumPy glue), and the share of
+JAX's eager (un-jitted) bilinear sampling in it.
+"""
+
+from __future__ import annotations
+
+import cProfile
+import dataclasses
+import pstats
+import tempfile
+import time
+
+from absl import app, flags
+
+from selfsup_jax.data import load_dataset
+from selfsup_jax.data.disparity import DisparityCache, experience_disparity
+from selfsup_jax.data.experience import Experience
+from selfsup_jax.odometry.evaluation import odometry_drift
+from selfsup_jax.odometry.stereo_vo import estimate_odometry
+
+_DATA = flags.DEFINE_string("data", None, "Dataset folder with ground truth (e.g. the main job's world).",
+                            required=True)
+_FRAMES = flags.DEFINE_integer("frames", 80, "Frames per drive (the first ones).")
+_DRIVES = flags.DEFINE_list("drives", [], "Experience names (default: the one nearest noon and the last).")
+
+# Functions of the VO grouped into the parts the profile reports (matched by name, cumulative time).
+_PARTS = {
+    "keypoints (detect)": ("detect",),
+    "descriptor matching": ("match_ratio", "guided_candidates"),
+    "sub-pixel + disparity refinement": ("refine_matches", "refine_disparity", "track_klt"),
+    "direct alignment (pyramid + rescale)": ("align_direct",),
+}
+# The jitted RANSAC + Gauss-Newton call is C code to the profiler: it is `_Poser.pose` less the
+# matching and refinement that `pose` calls.
+_POSE_CHILDREN = ("match_ratio", "refine_matches", "track_klt", "stereo_coordinates")
+
+
+def _first_frames(experience: Experience, count: int) -> Experience:
+    """The experience cut to its first `count` frames (ground truth cut to match)."""
+    n = min(count, len(experience))
+    poses = experience.ground_truth()[:n]
+    return dataclasses.replace(
+        experience, left_paths=experience.left_paths[:n], right_paths=experience.right_paths[:n],
+        timestamps=experience.timestamps[:n], vo=None if experience.vo is None else experience.vo[:n - 1],
+        ground_truth_loader=lambda: poses)
+
+
+def _run(experience: Experience, cache: DisparityCache, direct: bool) -> tuple[float, dict]:
+    with tempfile.TemporaryDirectory() as results:
+        start = time.perf_counter()
+        vo, _ = estimate_odometry(experience, cache, result_dir=results, progress=False, direct=direct)
+        seconds = time.perf_counter() - start
+    return seconds, odometry_drift(vo, experience.ground_truth())
+
+
+def _profile_parts(experience: Experience, cache: DisparityCache) -> dict[str, float]:
+    profiler = cProfile.Profile()
+    with tempfile.TemporaryDirectory() as results:
+        start = time.perf_counter()
+        profiler.enable()
+        estimate_odometry(experience, cache, result_dir=results, progress=False, direct=True)
+        profiler.disable()
+        total = time.perf_counter() - start
+    stats = pstats.Stats(profiler).stats  # {(file, line, name): (cc, nc, tt, ct, callers)}
+    def cumulative(*names):
+        return sum(ct for (_, _, name), (_, _, _, ct, _) in stats.items() if name in names)
+
+    parts = {part: cumulative(*names) for part, names in _PARTS.items()}
+    parts["RANSAC + Gauss-Newton (sparse pose)"] = max(cumulative("pose") - cumulative(*_POSE_CHILDREN), 0.0)
+    parts["everything else (Python, NumPy, loading)"] = max(total - sum(parts.values()), 0.0)
+    # Part of the above, not added: JAX indexing dispatched op by op outside jit (host round trips).
+    parts["  of which eager JAX bilinear sampling"] = cumulative("bilinear_sample")
+    parts["total"] = total
+    return parts
+
+
+def main(argv):
+    del argv
+    dataset = load_dataset(_DATA.value)
+    if _DRIVES.value:
+        drives = [dataset[name] for name in _DRIVES.value]
+    else:
+        hours = [float(e.metadata.get("hour", i)) for i, e in enumerate(dataset)]
+        noon = min(range(len(dataset)), key=lambda i: abs(hours[i] - 12.0))
+        drives = [dataset[noon], dataset[len(dataset) - 1]]
+    with tempfile.TemporaryDirectory() as cache_dir:
+        cache = DisparityCache(cache_dir)
+        drives = [_first_frames(e, _FRAMES.value) for e in drives]
+        for e in drives:  # disparities before the clock starts
+            for k in range(len(e)):
+                experience_disparity(e, k, cache)
+        estimate_odometry(drives[0], cache, result_dir=None, progress=False, direct=True)  # compile once
+        print(f"{'drive':14s} {'variant':12s} {'frames/s':>9s} {'time ratio':>10s} {'drift %':>8s} {'deg/m':>7s}")
+        for e in drives:
+            times = {}
+            for label, direct in (("sparse only", False), ("full", True)):
+                seconds, drift = _run(e, cache, direct)
+                times[label] = seconds
+                ratio = seconds / times["sparse only"]
+                print(f"{e.name:14s} {label:12s} {(len(e) - 1) / seconds:9.2f} {ratio:10.2f} "
+                      f"{drift['end_translation_drift_pct']:8.2f} {drift['end_rotation_drift_deg_per_m']:7.3f}")
+        parts = _profile_parts(drives[-1], cache)
+        print(f"\nfull VO on {drives[-1].name}, {len(drives[-1]) - 1} steps, by part (cumulative, profiled):")
+        for part, seconds in parts.items():
+            print(f"  {part:40s} {seconds:7.2f} s  {100 * seconds / parts['total']:5.1f} %")
+
+
+if __name__ == "__main__":
+    app.run(main)
