@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import errno as errno_lib
+import hashlib
 import os
 import pathlib
 import re
@@ -288,3 +289,15 @@ def staged_folder(out_dir: str | pathlib.Path, overwrite: bool = False,
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def file_record(path: str | pathlib.Path) -> dict:
+    """{'size': bytes, 'blake2b': 128-bit hex digest} of a file, read in 1 MiB blocks: what the
+    checkpoints' CHECKSUMS.json and an exported extractor's JSON record to tell a complete output from
+    a cut or changed one."""
+    path = pathlib.Path(path)
+    digest = hashlib.blake2b(digest_size=16)
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return {"size": path.stat().st_size, "blake2b": digest.hexdigest()}

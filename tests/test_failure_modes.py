@@ -292,8 +292,8 @@ def test_loading_a_checkpoint_checks_only_that_checkpoint(tmp_path, monkeypatch)
     changed[len(changed) // 2] ^= 0x01
     latest.write_bytes(bytes(changed))
     hashed = []
-    real_record = checkpoints._file_record
-    monkeypatch.setattr(checkpoints, "_file_record", lambda path: hashed.append(path) or real_record(path))
+    real_record = atomic.file_record
+    monkeypatch.setattr(atomic, "file_record", lambda path: hashed.append(path) or real_record(path))
 
     best = checkpoints.load_trained(tmp_path, "best")  # the damaged latest one is not asked for
     assert best.step == 1 and best.path == folder / "1"

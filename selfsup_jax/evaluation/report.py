@@ -70,31 +70,29 @@ def record_method(frames_out: dict, results: dict, held_out_mask: np.ndarray | N
     """
     pair = prefix.split("/", 1)[1]
     _, estimated_lateral, estimated_heading = metrics.vehicle_offsets(T_est, T_sv)
-    fields = [("T_map_live", T_est), ("success", success), ("num_inliers", num_inliers),
-              ("estimated_lateral", estimated_lateral), ("estimated_heading", estimated_heading)]
-    if T_world_map is None or T_world_live is None:
-        for field, value in fields:
-            frames_out[f"{prefix}/{name}/{field}"] = value
-        results["all"].setdefault(pair, {})[name] = summarize(success, num_inliers, None, None)
-        if held_out_mask is not None:
-            m = held_out_mask
-            results["held_out"].setdefault(pair, {})[name] = summarize(success[m], num_inliers[m], None, None)
-        return
-    longitudinal, lateral, heading = frame_errors(T_est, T_world_map, T_world_live, T_sv)
-    fields += [("longitudinal", longitudinal), ("lateral", lateral), ("heading", heading)]
-    for field, value in fields:
+    fields = {"T_map_live": T_est, "success": success, "num_inliers": num_inliers,
+              "estimated_lateral": estimated_lateral, "estimated_heading": estimated_heading}
+    with_gt = T_world_map is not None and T_world_live is not None
+    if with_gt:
+        fields["longitudinal"], fields["lateral"], fields["heading"] = frame_errors(
+            T_est, T_world_map, T_world_live, T_sv)
+        true = (frames_out[f"{prefix}/true_lateral"], frames_out[f"{prefix}/true_heading"])
+        identity_lateral = fields["lateral"] if name == IDENTITY else frames_out[f"{prefix}/{IDENTITY}/lateral"]
+    for field, value in fields.items():
         frames_out[f"{prefix}/{name}/{field}"] = value
-    true = (frames_out[f"{prefix}/true_lateral"], frames_out[f"{prefix}/true_heading"])
-    estimated = (estimated_lateral, estimated_heading)
-    identity_lateral = lateral if name == IDENTITY else frames_out[f"{prefix}/{IDENTITY}/lateral"]
-    results["all"].setdefault(pair, {})[name] = summarize(
-        success, num_inliers, lateral, heading, true_offset=true, estimated_offset=estimated,
-        identity_lateral=identity_lateral)
+
+    def summary(m):
+        """The summary over the frames m selects (slice(None): all of them)."""
+        if not with_gt:
+            return summarize(success[m], num_inliers[m], None, None)
+        return summarize(success[m], num_inliers[m], fields["lateral"][m], fields["heading"][m],
+                         true_offset=(true[0][m], true[1][m]),
+                         estimated_offset=(estimated_lateral[m], estimated_heading[m]),
+                         identity_lateral=identity_lateral[m])
+
+    results["all"].setdefault(pair, {})[name] = summary(slice(None))
     if held_out_mask is not None:
-        m = held_out_mask
-        results["held_out"].setdefault(pair, {})[name] = summarize(
-            success[m], num_inliers[m], lateral[m], heading[m], true_offset=(true[0][m], true[1][m]),
-            estimated_offset=(estimated[0][m], estimated[1][m]), identity_lateral=identity_lateral[m])
+        results["held_out"].setdefault(pair, {})[name] = summary(held_out_mask)
 
 
 def summarize(success: np.ndarray, num_inliers: np.ndarray, lateral: np.ndarray | None,
@@ -124,16 +122,17 @@ def summarize(success: np.ndarray, num_inliers: np.ndarray, lateral: np.ndarray 
     """
     n = int(success.size)
     ok = success.astype(bool)
-    if lateral is None or heading is None:
-        lateral = heading = np.full(n, np.nan)
+    if lateral is None or heading is None:  # no ground truth: no errors, nor anything made of them
+        lat = head = np.empty(0)
         true_offset = estimated_offset = identity_lateral = None
-    lat, head = lateral[ok], np.degrees(heading[ok])
+    else:
+        lat, head = lateral[ok], np.degrees(heading[ok])
 
     def rmse(x):
-        return float(np.sqrt(np.mean(x * x))) if x.size and not np.isnan(x).any() else None
+        return float(np.sqrt(np.mean(x * x))) if x.size else None
 
     def median_abs(x):
-        return float(np.median(np.abs(x))) if x.size and not np.isnan(x).any() else None
+        return float(np.median(np.abs(x))) if x.size else None
 
     lateral_slope = heading_slope = share = ratio = None
     if true_offset is not None and estimated_offset is not None:

@@ -29,7 +29,6 @@ they are stored once, as plain arrays, and can be swapped for another training o
 
 from __future__ import annotations
 
-import hashlib
 import json
 import pathlib
 from collections.abc import Callable, Mapping, Sequence
@@ -110,14 +109,6 @@ def unflatten_weights(weights: Mapping[str, Any]) -> dict:
     return tree
 
 
-def _digest(path: pathlib.Path) -> dict:
-    digest = hashlib.blake2b(digest_size=16)
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return {"size": path.stat().st_size, "blake2b": digest.hexdigest()}
-
-
 def export_extractor(
     params: Any,
     config: Any,
@@ -161,8 +152,7 @@ def export_extractor(
     exported = jax.export.export(jax.jit(batched), platforms=tuple(platforms))(*specs)
     if exported.ordered_effects or exported.unordered_effects:
         raise ValueError("export_extractor: the extractor has side effects and cannot be exported")
-    out = jax.tree_util.tree_leaves(exported.out_avals)
-    out = dict(zip(sorted(OUTPUTS), out))  # a dict's leaves come in sorted key order
+    out = jax.tree_util.tree_unflatten(exported.out_tree, exported.out_avals)  # {name: aval}
     files.meta.parent.mkdir(parents=True, exist_ok=True)
     # All three are written to temporaries first and renamed together at the end (the JSON, which
     # names the others' digests, first): a failed write leaves the earlier artifact as it was, and a
@@ -182,8 +172,8 @@ def export_extractor(
             "batch_symbol": BATCH_SYMBOL,
             "platforms": list(exported.platforms),
             "outputs": list(OUTPUTS),
-            "module": {"file": files.module.name, **_digest(pathlib.Path(module_tmp))},
-            "weights": {"file": files.weights.name, "count": len(weights), **_digest(pathlib.Path(weights_tmp))},
+            "module": {"file": files.module.name, **atomic.file_record(module_tmp)},
+            "weights": {"file": files.weights.name, "count": len(weights), **atomic.file_record(weights_tmp)},
             "model_config": plain_config(config),
         }
         pathlib.Path(meta_tmp).write_text(json.dumps(meta, indent=1) + "\n")
@@ -217,7 +207,7 @@ def check_files(path: str | pathlib.Path) -> str | None:
         if not file.is_file():
             return f"{file} is missing"
         expected = meta.get(part) or {}
-        if _digest(file) != {"size": expected.get("size"), "blake2b": expected.get("blake2b")}:
+        if atomic.file_record(file) != {"size": expected.get("size"), "blake2b": expected.get("blake2b")}:
             return f"{file} does not match the digest in {files.meta.name} (changed or from another export)"
     return None
 

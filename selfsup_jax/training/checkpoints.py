@@ -25,7 +25,6 @@ part of the checkpoint: they are neither recorded nor checked.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import pathlib
@@ -100,14 +99,6 @@ def step_dirs(workdir: str | pathlib.Path) -> list[tuple[int, pathlib.Path]]:
     return sorted(found)
 
 
-def _file_record(path: pathlib.Path) -> dict:
-    digest = hashlib.blake2b(digest_size=16)
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return {"size": path.stat().st_size, "blake2b": digest.hexdigest()}
-
-
 def _hidden(relative: str | pathlib.PurePath) -> bool:
     """Whether a path inside a checkpoint folder has a hidden part: a writer's temporary file or folder."""
     return any(part.startswith(".") for part in pathlib.PurePosixPath(relative).parts)
@@ -131,9 +122,9 @@ def write_checksums(step_dir: str | pathlib.Path) -> pathlib.Path:
     """
     step_dir = pathlib.Path(step_dir)
     atomic.remove_stale_temporaries_in(step_dir)
-    record = {"files": {p.relative_to(step_dir).as_posix(): _file_record(p) for p in _checkpoint_files(step_dir)}}
+    record = {"files": {p.relative_to(step_dir).as_posix(): atomic.file_record(p) for p in _checkpoint_files(step_dir)}}
     if (step_dir / EXTRACTOR_FILE).is_file():
-        record["extractor"] = _file_record(step_dir / EXTRACTOR_FILE)
+        record["extractor"] = atomic.file_record(step_dir / EXTRACTOR_FILE)
     return atomic.atomic_write_text(step_dir / CHECKSUM_FILE, json.dumps(record, indent=1, sort_keys=True) + "\n")
 
 
@@ -164,7 +155,7 @@ def _compare(path: pathlib.Path, expected: dict, name: str) -> str | None:
     size = path.stat().st_size
     if size != expected.get("size"):
         return f"{name} has {size} bytes, {expected.get('size')} were written (truncated or replaced)"
-    if _file_record(path)["blake2b"] != expected.get("blake2b"):
+    if atomic.file_record(path)["blake2b"] != expected.get("blake2b"):
         return f"{name} does not match its checksum (changed since it was written)"
     return None
 
