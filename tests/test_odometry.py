@@ -12,7 +12,7 @@ from selfsup_jax.data import DisparityCache, Experience, StereoCalibration, load
 from selfsup_jax.geometry.stereo import StereoCamera
 from selfsup_jax.odometry import (chain_odometry, estimate_odometry, match_ratio, odometry_drift, per_frame_errors,
                                   refine_pose)
-from selfsup_jax.odometry.stereo_vo import descriptor_distances, refine_disparity, track_klt
+from selfsup_jax.odometry.stereo_vo import descriptor_distances, nearest_two, refine_disparity, track_klt
 from selfsup_jax.world.generate import generate_world
 
 
@@ -81,6 +81,28 @@ def test_descriptor_distances_match_brute_force():
     fa, fb = rng.normal(size=(6, 8)).astype(np.float32), rng.normal(size=(9, 8)).astype(np.float32)
     np.testing.assert_allclose(descriptor_distances(fa, fb), np.linalg.norm(fa[:, None] - fb[None], axis=-1),
                                rtol=1e-5, atol=1e-5)
+
+
+def test_nearest_two_equals_sorted_brute_force_distances_with_and_without_a_mask():
+    rng = np.random.default_rng(5)
+    binary = (rng.integers(0, 256, (30, 32), dtype=np.uint8), rng.integers(0, 256, (25, 32), dtype=np.uint8))
+    real = (rng.normal(size=(30, 8)).astype(np.float32), rng.normal(size=(25, 8)).astype(np.float32))
+    allowed = rng.random((30, 25)) < 0.15
+    allowed[0], allowed[1] = False, False
+    allowed[1, 4] = True  # a lone candidate: its second distance is inf
+    for a, b in (binary, real):
+        hamming = a.dtype == np.uint8
+        full = (np.array([[sum(bin(int(x) ^ int(y)).count("1") for x, y in zip(u, v)) for v in b] for u in a],
+                         np.float64) if hamming else np.linalg.norm(a[:, None].astype(np.float64) - b[None], axis=-1))
+        for mask in (None, allowed):
+            dist = full if mask is None else np.where(mask, full, np.inf)
+            two, best = nearest_two(a, b, mask)
+            np.testing.assert_allclose(two, np.sort(dist, axis=1)[:, :2], rtol=1e-5)
+            has = np.isfinite(dist).any(axis=1)
+            assert np.array_equal(best[~has], -np.ones((~has).sum()))
+            np.testing.assert_allclose(dist[has, best[has]], dist[has].min(axis=1), rtol=1e-5)
+    two, best = nearest_two(binary[0], binary[1][:1])  # a single target: no second neighbour
+    assert np.isinf(two[:, 1]).all() and (best == 0).all()
 
 
 def test_refine_disparity_and_tracking_recover_subpixel_shifts():

@@ -83,7 +83,7 @@ def test_photometric_jacobians_match_finite_differences():
     u, v = np.meshgrid(np.arange(_W, dtype=np.float32), np.arange(_H, dtype=np.float32))
     images = jnp.asarray(np.stack([0.7 * u + 0.3 * v, 0.5 * u - 0.9 * v + 40, -0.4 * u + 0.6 * v + 90]))
     gv, gu = np.gradient(np.asarray(images), axis=(1, 2))
-    grads = (jnp.asarray(gu), jnp.asarray(gv))
+    stack = jnp.asarray(np.stack([np.asarray(images), gu, gv], axis=-1))
     rng = np.random.default_rng(0)
     uv = jnp.asarray(np.stack([rng.uniform(30, 100, 20), rng.uniform(15, 50, 20)], 1), jnp.float32)
     disparity = jnp.asarray(rng.uniform(3.0, 9.0, 20), jnp.float32)
@@ -92,11 +92,11 @@ def test_photometric_jacobians_match_finite_differences():
     ab = jnp.asarray([[0.05, 2.0], [-0.03, 1.0], [0.02, -3.0]], jnp.float32)
 
     def residual(xi, ab_flat, d):
-        r, _, _, _ = _stereo_photometric(se3.exp(xi) @ T, ab_flat.reshape(3, 2), d, uv, reference, images, grads,
-                                         _CAMERA, 1.0)
+        r, _, _, _ = _stereo_photometric(se3.exp(xi) @ T, ab_flat.reshape(3, 2), d, uv, reference, stack, _CAMERA,
+                                         1.0)
         return r
 
-    _, J_g, J_d, inside = _stereo_photometric(T, ab, disparity, uv, reference, images, grads, _CAMERA, 1.0)
+    _, J_g, J_d, inside = _stereo_photometric(T, ab, disparity, uv, reference, stack, _CAMERA, 1.0)
     eps = 1e-3  # float32: residuals are exactly linear in (u, v), so only the geometry curves
     xi0 = jnp.zeros(6, jnp.float32)
     numeric = []

@@ -208,7 +208,14 @@ def _project_left(q, camera):
     return left, dl_dq, front, inv_z
 
 
-def _stereo_photometric(T_ts, ab, disparity, uv, reference, images, grads, camera, scale):
+def _image_stack(images: jax.Array) -> jax.Array:
+    """(..., h, w) images → (..., h, w, 3) of [intensity, d/du, d/dv] (central differences inside,
+    one-sided at the border: `np.gradient`'s rule), so that one bilinear gather samples all three."""
+    gv, gu = jnp.gradient(images, axis=(-2, -1))
+    return jnp.stack([images, gu, gv], axis=-1)
+
+
+def _stereo_photometric(T_ts, ab, disparity, uv, reference, stack, camera, scale):
     """Residuals and Jacobians of each source pixel in the three other images at one pyramid level.
 
     Image order: source right, target left, target right. A pixel (u, v) of the source left image
@@ -219,7 +226,7 @@ def _stereo_photometric(T_ts, ab, disparity, uv, reference, images, grads, camer
     Args:
       T_ts: (4, 4); ab: (3, 2) brightness parameters; disparity: (N,) current source disparities.
       uv: (N, 2) source pixels (full resolution); reference: (N,) their source-left intensities.
-      images, grads: (3, h, w) level images and ((3, h, w), (3, h, w)) their d/du, d/dv.
+      stack: (3, h, w, 3) level images with their d/du, d/dv (`_image_stack`).
       camera: full-resolution intrinsics; scale: the level's downsampling factor.
     Returns:
       r: (N, 3) residuals; J_g: (N, 3, 12) w.r.t. (ξ, ab.ravel()); J_d: (N, 3) w.r.t. disparity;
@@ -236,13 +243,12 @@ def _stereo_photometric(T_ts, ab, disparity, uv, reference, images, grads, camer
     src_right = uv - jnp.stack([d, zeros], axis=-1)
     positions = jnp.stack([src_right, left, right], axis=1)  # (N, 3, 2)
     level_uv = _level_coordinates(positions, scale)
-    height, width = images.shape[1:]
+    height, width = stack.shape[1:3]
     inside = ((level_uv[..., 0] >= 1) & (level_uv[..., 0] <= width - 2) & (level_uv[..., 1] >= 1)
               & (level_uv[..., 1] <= height - 2))
     inside = inside & jnp.stack([jnp.ones_like(front), front, front], axis=1)
-    sample = jax.vmap(bilinear_sample, in_axes=(0, 1), out_axes=1)
-    intensity = sample(images, level_uv)  # (N, 3)
-    g = jnp.stack([sample(grads[0], level_uv), sample(grads[1], level_uv)], axis=-1) / scale  # (N, 3, 2)
+    sampled = jax.vmap(bilinear_sample, in_axes=(0, 1), out_axes=1)(stack, level_uv)  # (N, 3, 3)
+    intensity, g = sampled[..., 0], sampled[..., 1:] / scale  # (N, 3), (N, 3, 2)
     gain = 1.0 + ab[:, 0]
     r = intensity * gain + ab[:, 1] - reference[:, None]
     gq_left = jnp.einsum("nk,nkj->nj", g[:, 1], dl_dq) * gain[1]  # (N, 3) d r / d q
@@ -250,9 +256,10 @@ def _stereo_photometric(T_ts, ab, disparity, uv, reference, images, grads, camer
     def pose_jacobian(gq):  # d r / d ξ = gq · [I | −q^]
         return jnp.concatenate([gq, jnp.cross(q, gq)], axis=-1)
     J_pose = jnp.stack([jnp.zeros((len(x), 6), x.dtype), pose_jacobian(gq_left), pose_jacobian(gq_right)], axis=1)
-    J_ab = jnp.zeros((len(x), 3, 3, 2), x.dtype)
-    J_ab = J_ab.at[:, jnp.arange(3), jnp.arange(3), 0].set(intensity).at[:, jnp.arange(3), jnp.arange(3), 1].set(1.0)
-    J_g = jnp.concatenate([J_pose, J_ab.reshape(len(x), 3, 6)], axis=-1)
+    # Image k's residual depends on its own (a_k, b_k) only: columns 2k, 2k + 1 hold (I_k, 1).
+    own = jnp.stack([intensity, jnp.ones_like(intensity)], axis=-1)  # (N, 3, 2)
+    J_ab = (jnp.eye(3, dtype=x.dtype)[None, :, :, None] * own[:, :, None, :]).reshape(len(x), 3, 6)
+    J_g = jnp.concatenate([J_pose, J_ab], axis=-1)
     J_d = jnp.stack([-g[:, 0, 0] * gain[0], jnp.sum(gq_left * dq_dd, -1), jnp.sum(gq_right * dq_dd, -1)], axis=1)
     return r, J_g, J_d, inside
 
@@ -263,7 +270,7 @@ def _huber_cost(r, delta):
 
 
 @functools.partial(jax.jit, static_argnames=("iterations", "refine_depth"))
-def _align_level(T_ts, ab, disparity, disparity_prior, valid, uv, reference, images, grads, camera, scale,
+def _align_level(T_ts, ab, disparity, disparity_prior, valid, uv, reference, stack, camera, scale,
                  huber, prior_weight, iterations: int, refine_depth: bool):
     """Gauss–Newton steps of one level on pose, brightness and (optionally) per-pixel disparity.
 
@@ -276,7 +283,7 @@ def _align_level(T_ts, ab, disparity, disparity_prior, valid, uv, reference, ima
 
     def step(_, state):
         T, ab, disp = state
-        r, J_g, J_d, inside = _stereo_photometric(T, ab, disp, uv, reference, images, grads, camera, scale)
+        r, J_g, J_d, inside = _stereo_photometric(T, ab, disp, uv, reference, stack, camera, scale)
         use = valid[:, None] & inside & use_image[None, :]
         w = jnp.where(use, jnp.minimum(1.0, huber / jnp.maximum(jnp.abs(r), 1e-6)), 0.0)
         H_gg = jnp.einsum("nk,nki,nkj->ij", w, J_g, J_g)
@@ -306,20 +313,20 @@ def _pattern(radius: int) -> np.ndarray:
 
 
 @functools.partial(jax.jit, static_argnames=("group", "iterations"))
-def _motion_disparity(T_ts, ab, disparity, valid, uv, reference, image, grads, camera, huber, group: int,
+def _motion_disparity(T_ts, ab, disparity, valid, uv, reference, stack, camera, huber, group: int,
                       iterations: int):
     """Each source pixel's disparity from the target left image alone, the pose held fixed.
 
     Each of the N source pixels is fitted over `group` neighbourhood pixels (uv, reference:
     (N · group,) rows, pixel-major) that share its disparity; Gauss–Newton steps are clipped to 1 px.
-    image, grads: the full-resolution target left image and its (d/du, d/dv); ab: the fitted
+    stack: (H, W, 3) the full-resolution target left image and its d/du, d/dv; ab: the fitted
     brightness parameters (row 1 is the target left image's). Returns the (N,) disparities and their
     (N,) Gauss–Newton information Σ w J² (grey levels² per pixel²: the inverse variance per unit
     intensity noise variance).
     """
     n = disparity.shape[0]
     use_pixel = jnp.repeat(valid, group)
-    height, width = image.shape
+    height, width = stack.shape[:2]
     gain = 1.0 + ab[1, 0]
 
     def normal_equations(d):
@@ -327,8 +334,9 @@ def _motion_disparity(T_ts, ab, disparity, valid, uv, reference, image, grads, c
         left, dl_dq, front, _ = _project_left(q, camera)
         inside = (front & (left[:, 0] >= 1) & (left[:, 0] <= width - 2) & (left[:, 1] >= 1)
                   & (left[:, 1] <= height - 2))
-        g = jnp.stack([bilinear_sample(grads[0], left), bilinear_sample(grads[1], left)], axis=-1)
-        r = (bilinear_sample(image, left) * gain + ab[1, 1] - reference).reshape(n, group)
+        sampled = bilinear_sample(stack, left)
+        g = sampled[:, 1:]
+        r = (sampled[:, 0] * gain + ab[1, 1] - reference).reshape(n, group)
         J_d = (gain * jnp.einsum("nk,nkj,nj->n", g, dl_dq, dq_dd)).reshape(n, group)
         use = (inside & use_pixel).reshape(n, group)
         w = jnp.where(use, jnp.minimum(1.0, huber / jnp.maximum(jnp.abs(r), 1e-6)), 0.0)
@@ -371,11 +379,56 @@ def stereo_scale(stereo: np.ndarray, motion: np.ndarray, iterations: int = 10) -
     return slope
 
 
-@jax.jit
-def _cost(T_ts, ab, disparity, valid, uv, reference, images, grads, camera):
+def _cost(T_ts, ab, disparity, valid, uv, reference, stack, camera):
     """(N,) residuals of each pixel in the target left image at full resolution, and (N,) use mask."""
-    r, _, _, inside = _stereo_photometric(T_ts, ab, disparity, uv, reference, images, grads, camera, 1.0)
+    r, _, _, inside = _stereo_photometric(T_ts, ab, disparity, uv, reference, stack, camera, 1.0)
     return r[:, 1], valid & inside[:, 1]
+
+
+@functools.partial(jax.jit, static_argnames=("params",))
+def _align_all(T_init, uvd, count, src_levels, other_levels, camera, params: DirectParams):
+    """Every device step of `align_direct` in one compiled program (no host round trip between them).
+
+    Args:
+      T_init: (4, 4) start; uvd: (params.max_pixels, 3) source pixels, the first `count` real.
+      src_levels: the source left pyramid, a tuple of (h, w) per level; other_levels: a tuple of
+        (3, h, w) per level (source right, target left, target right).
+    Returns:
+      T (refined, before the scale correction), the refined disparities, the motion disparities and
+      their information (for the scale, zeros without params.rescale), valid, and the Huber costs
+      and use masks of the start and the end pose at full resolution.
+    """
+    _, valid = stereo_to_points(uvd, camera, params.min_depth, params.max_depth)
+    valid = valid & (jnp.arange(uvd.shape[0]) < count)
+    uv, prior = uvd[:, :2], uvd[:, 2]
+    huber, prior_weight = jnp.float32(params.huber), jnp.float32(params.disparity_prior_weight)
+    references = [bilinear_sample(src_levels[level], _level_coordinates(uv, float(2 ** level)))
+                  for level in range(params.levels)]
+    stacks = [_image_stack(images) for images in other_levels]
+    T, ab, disparity = T_init, jnp.zeros((3, 2), jnp.float32), prior
+    # Coarse to fine on the pose alone, then (optionally) pose and disparities at full resolution:
+    # freeing the disparities far from the solution lets them absorb misalignment.
+    schedule = [(level, False) for level in reversed(range(params.levels))]
+    if params.refine_depth:
+        schedule.append((0, True))
+    for level, refine_depth in schedule:
+        T, ab, disparity = _align_level(T, ab, disparity, prior, valid, uv, references[level], stacks[level],
+                                        camera, jnp.float32(2 ** level), huber, prior_weight, params.iterations,
+                                        refine_depth)
+    if params.rescale:
+        offsets = jnp.asarray(_pattern(params.rescale_radius))
+        patch_uv = (uv[:, None, :] + offsets[None]).reshape(-1, 2)
+        patch_reference = bilinear_sample(src_levels[0], patch_uv)
+        motion, information = _motion_disparity(T, ab, prior, valid, patch_uv, patch_reference, stacks[0][1],
+                                                camera, huber, len(offsets), params.rescale_iterations)
+    else:
+        motion = information = jnp.zeros_like(prior)
+    # Both poses are scored in the target left image with the fitted brightness change, the start with
+    # the stereo-matched disparities, the end with the refined ones.
+    r_start, use_start = _cost(T_init, ab, prior, valid, uv, references[0], stacks[0], camera)
+    r_end, use_end = _cost(T, ab, disparity, valid, uv, references[0], stacks[0], camera)
+    return (T, disparity, motion, information, valid, _huber_cost(r_start, huber), use_start,
+            _huber_cost(r_end, huber), use_end)
 
 
 def align_direct(T_init: np.ndarray, source: tuple[np.ndarray, np.ndarray], target: tuple[np.ndarray, np.ndarray],
@@ -402,58 +455,24 @@ def align_direct(T_init: np.ndarray, source: tuple[np.ndarray, np.ndarray], targ
     # A fixed size keeps one compiled program per image size.
     padded = np.repeat(uvd[:1], params.max_pixels, axis=0)
     padded[:len(uvd)] = uvd
-    _, valid = stereo_to_points(jnp.asarray(padded), camera, params.min_depth, params.max_depth)
-    valid = valid & (jnp.arange(params.max_pixels) < len(uvd))
-    uv, prior = jnp.asarray(padded[:, :2]), jnp.asarray(padded[:, 2])
-    src_levels = pyramid(src_left, params.levels)
-    levels = [np.stack(x) for x in zip(*(pyramid(o, params.levels) for o in others))]  # (3, h, w) each
-    T = jnp.asarray(T_init, jnp.float32)
-    ab = jnp.zeros((3, 2), jnp.float32)
-    disparity = prior
-    huber, prior_weight = jnp.float32(params.huber), jnp.float32(params.disparity_prior_weight)
-
-    def level_inputs(level):
-        scale = float(2 ** level)
-        reference = bilinear_sample(jnp.asarray(src_levels[level]), _level_coordinates(uv, scale))
-        gv, gu = np.gradient(levels[level], axis=(1, 2))
-        return scale, reference, jnp.asarray(levels[level]), (jnp.asarray(gu), jnp.asarray(gv))
-
-    # Full resolution serves the last pose-only stage, the depth stage and the final scoring.
-    inputs = [level_inputs(level) for level in range(params.levels)]
-
-    # Coarse to fine on the pose alone, then (optionally) pose and disparities at full resolution:
-    # freeing the disparities far from the solution lets them absorb misalignment.
-    schedule = [(level, False) for level in reversed(range(params.levels))]
-    if params.refine_depth:
-        schedule.append((0, True))
-    for level, refine_depth in schedule:
-        scale, reference, images, grads = inputs[level]
-        T, ab, disparity = _align_level(T, ab, disparity, prior, valid, uv, reference, images, grads, camera,
-                                        jnp.float32(scale), huber, prior_weight, params.iterations, refine_depth)
-    _, reference, images, grads = inputs[0]
+    src_levels = tuple(pyramid(src_left, params.levels))
+    other_levels = tuple(np.stack(x) for x in zip(*(pyramid(o, params.levels) for o in others)))  # (3, h, w)
+    T, disparity, motion, information, valid, cost_start, use_start, cost_end, use_end = (
+        np.asarray(x) for x in _align_all(np.asarray(T_init, np.float32), padded, len(uvd), src_levels,
+                                          other_levels, camera, params))
+    n = len(uvd)
     scale_correction = 1.0
     if params.rescale:
-        offsets = jnp.asarray(_pattern(params.rescale_radius))
-        patch_uv = (uv[:, None, :] + offsets[None]).reshape(-1, 2)
-        patch_reference = bilinear_sample(jnp.asarray(src_levels[0]), patch_uv)
-        motion, information = (np.asarray(x)[:len(uvd)] for x in _motion_disparity(
-            T, ab, prior, valid, patch_uv, patch_reference, images[1], (grads[0][1], grads[1][1]), camera, huber,
-            len(offsets), params.rescale_iterations))
-        use = np.asarray(valid)[:len(uvd)] & (motion > 0.1) & (information >= params.rescale_min_information)
+        motion, information = motion[:n], information[:n]
+        use = valid[:n] & (motion > 0.1) & (information >= params.rescale_min_information)
         if use.sum() >= params.rescale_min_pixels:
             c = stereo_scale(uvd[use, 2], motion[use])
             if 1.0 / params.max_rescale <= c <= params.max_rescale:
                 scale_correction = c
-    # Both poses are scored in the target left image with the fitted brightness change, the start with
-    # the stereo-matched disparities, the end with the refined ones.
-    r_start, use_start = _cost(jnp.asarray(T_init, jnp.float32), ab, prior, valid, uv, reference, images, grads,
-                               camera)
-    r_end, use_end = _cost(T, ab, disparity, valid, uv, reference, images, grads, camera)
-    both = np.asarray(use_start & use_end)
-    if both.sum() < 16 or not np.all(np.isfinite(np.asarray(T))):
+    both = use_start & use_end
+    if both.sum() < 16 or not np.all(np.isfinite(T)):
         return DirectResult(T_init, np.inf, np.inf, int(both.sum()))
-    start = float(np.asarray(_huber_cost(r_start, huber))[both].mean())
-    end = float(np.asarray(_huber_cost(r_end, huber))[both].mean())
+    start, end = float(cost_start[both].mean()), float(cost_end[both].mean())
     T_ts = np.asarray(T, np.float64)
     T_ts[:3, 3] /= scale_correction
-    return DirectResult(T_ts, start, end, int(both.sum()), np.asarray(disparity)[:len(uvd)], scale_correction)
+    return DirectResult(T_ts, start, end, int(both.sum()), disparity[:n], scale_correction)

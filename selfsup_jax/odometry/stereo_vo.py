@@ -197,6 +197,32 @@ def descriptor_distances(desc_src: np.ndarray, desc_trg: np.ndarray) -> np.ndarr
     return np.sqrt(np.maximum(squared, 0.0))
 
 
+def nearest_two(desc_src: np.ndarray, desc_trg: np.ndarray, allowed: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """Each source descriptor's two smallest distances to the (allowed) targets, and its nearest one.
+
+    OpenCV's k-nearest-neighbour search (`cv2.batchDistance`, vectorised popcounts for Hamming), which
+    skips disallowed pairs and never forms the (Ns, Nt) matrix of `descriptor_distances`.
+
+    Args:
+      desc_src, desc_trg: (Ns, D), (Nt, D) descriptors, uint8 binary (Hamming) or float (Euclidean).
+      allowed: optional (Ns, Nt) bool, the candidate targets of each source.
+    Returns:
+      (Ns, 2) float32 smallest and second-smallest distance (inf where a source has fewer candidates)
+      and (Ns,) int64 index of the nearest target (−1 without any).
+    """
+    binary = desc_src.dtype == np.uint8
+    norm, dtype = (cv2.NORM_HAMMING, cv2.CV_32S) if binary else (cv2.NORM_L2, cv2.CV_32F)
+    a, b = ((x if binary else x.astype(np.float32)) for x in (desc_src, desc_trg))
+    mask = None if allowed is None else np.ascontiguousarray(allowed, np.uint8)
+    dist, index = cv2.batchDistance(np.ascontiguousarray(a), np.ascontiguousarray(b), dtype, normType=norm,
+                                    K=min(2, len(b)), mask=mask)
+    two = np.full((len(a), 2), np.inf, np.float32)
+    found = index >= 0  # OpenCV marks missing neighbours with index −1 (and its type's largest value)
+    two[:, :dist.shape[1]] = np.where(found, dist, np.inf)
+    return two, np.where(found[:, 0], index[:, 0], -1).astype(np.int64)
+
+
 def match_ratio(desc_src: np.ndarray | None, desc_trg: np.ndarray | None, ratio: float,
                 allowed: np.ndarray | None = None) -> np.ndarray:
     """Nearest-neighbour matches passing the ratio test, optionally among allowed pairs only.
@@ -211,13 +237,7 @@ def match_ratio(desc_src: np.ndarray | None, desc_trg: np.ndarray | None, ratio:
     """
     if desc_src is None or desc_trg is None or len(desc_src) == 0 or len(desc_trg) == 0:
         return np.zeros((0, 2), np.int64)
-    dist = descriptor_distances(desc_src, desc_trg)
-    if allowed is not None:
-        dist = np.where(allowed, dist, np.inf)
-    if dist.shape[1] < 2:
-        dist = np.concatenate([dist, np.full((len(dist), 1), np.inf, np.float32)], axis=1)
-    two = np.partition(dist, 1, axis=1)[:, :2]
-    best = np.argmin(dist, axis=1)
+    two, best = nearest_two(desc_src, desc_trg, allowed)
     keep = np.isfinite(two[:, 0]) & (two[:, 0] < ratio * two[:, 1])
     src = np.flatnonzero(keep)
     trg, d = best[src], two[src, 0]
@@ -440,11 +460,18 @@ def predict_positions(uvd_src: np.ndarray, valid_src: np.ndarray, T_pred: np.nda
     Returns:
       (N, 2) float32 predicted (u, v) and (N,) bool (valid depth, in front of the camera).
     """
-    points, ok = stereo_to_points(jnp.asarray(uvd_src, jnp.float32), camera)
-    points = np.asarray(points, np.float64) @ T_pred[:3, :3].T + T_pred[:3, 3]
-    ok = np.asarray(ok) & valid_src & (points[:, 2] > 1e-3)
+    # NumPy, not `stereo_to_points`: the keypoint count changes every frame, and a jitted function
+    # would compile anew for each count.
+    fu, fv, cu, cv, b = (float(x) for x in (camera.fu, camera.fv, camera.cu, camera.cv, camera.baseline))
+    uvd = np.asarray(uvd_src, np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = fu * b / uvd[:, 2]
+        ok = np.isfinite(z) & (uvd[:, 2] > 0) & (z >= 0.1) & (z <= 400.0)
+    z = np.where(ok, z, 1.0)
+    points = np.stack([(uvd[:, 0] - cu) * z / fu, (uvd[:, 1] - cv) * z / fv, z], axis=1)
+    points = points @ T_pred[:3, :3].T + T_pred[:3, 3]
+    ok = ok & valid_src & (points[:, 2] > 1e-3)
     z = np.where(ok, points[:, 2], 1.0)
-    fu, fv, cu, cv = (float(x) for x in (camera.fu, camera.fv, camera.cu, camera.cv))
     predicted = np.stack([fu * points[:, 0] / z + cu, fv * points[:, 1] / z + cv], axis=1)
     return np.where(ok[:, None], predicted, uvd_src[:, :2]).astype(np.float32), ok
 
@@ -466,8 +493,8 @@ def guided_candidates(uvd_src: np.ndarray, valid_src: np.ndarray, uv_trg: np.nda
       (Ns, Nt) bool.
     """
     predicted, ok = predict_positions(uvd_src, valid_src, T_pred, camera)
-    gap = np.linalg.norm(predicted[:, None, :] - uv_trg[None, :, :], axis=-1)
-    return ok[:, None] & (gap <= radius)
+    squared = (np.square(predicted[:, :1] - uv_trg[None, :, 0]) + np.square(predicted[:, 1:] - uv_trg[None, :, 1]))
+    return ok[:, None] & (squared <= np.float32(radius) ** 2)
 
 
 def _cache_key(experience: Experience, params: VOParams) -> str:
