@@ -12,7 +12,8 @@ from selfsup_jax.data import DisparityCache, Experience, StereoCalibration, load
 from selfsup_jax.geometry.stereo import StereoCamera
 from selfsup_jax.odometry import (chain_odometry, estimate_odometry, match_ratio, odometry_drift, per_frame_errors,
                                   refine_pose)
-from selfsup_jax.odometry.stereo_vo import descriptor_distances, nearest_two, refine_disparity, track_klt
+from selfsup_jax.odometry.stereo_vo import (descriptor_distances, guided_candidates, nearest_two, refine_disparity,
+                                            track_klt)
 from selfsup_jax.world.generate import generate_world
 
 
@@ -103,6 +104,28 @@ def test_nearest_two_equals_sorted_brute_force_distances_with_and_without_a_mask
             np.testing.assert_allclose(dist[has, best[has]], dist[has].min(axis=1), rtol=1e-5)
     two, best = nearest_two(binary[0], binary[1][:1])  # a single target: no second neighbour
     assert np.isinf(two[:, 1]).all() and (best == 0).all()
+
+
+def test_guided_candidates_are_the_targets_within_the_radius_of_the_predicted_position():
+    rng = np.random.default_rng(6)
+    fu, cu, cv, b = 200.0, 128.0, 64.0, 0.5
+    camera = StereoCamera(*(np.float32(x) for x in (fu, fu, cu, cv, b)))
+    uvd = np.stack([rng.uniform(0, 256, 200), rng.uniform(0, 128, 200), rng.uniform(1, 30, 200)], 1)
+    uvd = uvd.astype(np.float32)
+    valid = rng.random(200) < 0.9
+    uv_trg = np.stack([rng.uniform(0, 256, 300), rng.uniform(0, 128, 300)], 1).astype(np.float32)
+    T = np.eye(4)
+    T[:3, 3] = [0.1, -0.05, -0.8]
+    allowed = guided_candidates(uvd, valid, uv_trg, T, camera, radius=20.0)
+    # Independent prediction: back-project, move, project, in float64.
+    z = fu * b / uvd[:, 2].astype(np.float64)
+    points = np.stack([(uvd[:, 0] - cu) * z / fu, (uvd[:, 1] - cv) * z / fu, z], 1) + T[:3, 3]
+    predicted = np.stack([fu * points[:, 0] / points[:, 2] + cu, fu * points[:, 1] / points[:, 2] + cv], 1)
+    gap = np.linalg.norm(predicted[:, None] - uv_trg[None], axis=-1)
+    expected = valid[:, None] & (points[:, 2:] > 1e-3) & (gap <= 20.0)
+    near_edge = np.abs(gap - 20.0) < 1e-3  # float32 rounding may decide these either way
+    assert np.array_equal(allowed[~near_edge], expected[~near_edge])
+    assert 0 < expected.sum() < expected.size  # neither vacuous nor trivial
 
 
 def test_refine_disparity_and_tracking_recover_subpixel_shifts():

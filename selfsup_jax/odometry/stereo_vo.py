@@ -53,7 +53,7 @@ from selfsup_jax.odometry.direct import align_direct, select_pixels
 from selfsup_jax.progress import Progress
 
 # Bump when the algorithm changes so that stale cached results are not reused.
-_CACHE_VERSION = 4
+_CACHE_VERSION = 5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -493,7 +493,11 @@ def guided_candidates(uvd_src: np.ndarray, valid_src: np.ndarray, uv_trg: np.nda
       (Ns, Nt) bool.
     """
     predicted, ok = predict_positions(uvd_src, valid_src, T_pred, camera)
-    squared = (np.square(predicted[:, :1] - uv_trg[None, :, 0]) + np.square(predicted[:, 1:] - uv_trg[None, :, 1]))
+    # |p − q|² = |p|² + |q|² − 2 p·q as one matrix product, several times faster than broadcasting
+    # the differences; centring the coordinates keeps the float32 rounding far below a pixel².
+    centre = np.asarray([camera.cu, camera.cv], np.float32)
+    p, q = predicted - centre, np.asarray(uv_trg, np.float32) - centre
+    squared = (p * p).sum(1)[:, None] + (q * q).sum(1)[None, :] - 2.0 * p @ q.T
     return ok[:, None] & (squared <= np.float32(radius) ** 2)
 
 

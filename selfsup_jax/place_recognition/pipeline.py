@@ -30,6 +30,7 @@ matching, the graph, correspondences.npz and the manifests cover the kept experi
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import json
 import pathlib
@@ -156,23 +157,26 @@ def match_experiences(dataset: Dataset, config: ml_collections.ConfigDict,
     timings["quality"] = time.perf_counter() - start
 
     start = time.perf_counter()
-    vo, vo_info = [], []
+    vo, vo_info = [None] * len(dataset), [None] * len(dataset)
+    needed = []
     for i, e in enumerate(dataset):
-        if reasons[i] is not None:
-            vo.append(None)
-            vo_info.append(None)
-            continue
-        if e.vo is not None and not config.vo.recompute:
-            vo.append(e.vo)
-            vo_info.append(None)
-            continue
-        options = {k: v for k, v in config.vo.items() if k not in ("recompute", "detector")}
-        estimate, info = estimate_odometry(e, cache, detector=config.vo.detector, result_dir=root / "vo",
-                                           progress=show, **options)
-        vo.append(estimate)
-        vo_info.append(info)
-        if gate.enabled:
-            reasons[i] = quality.fallback_verdict(info["fallback"], gate)[1]
+        if reasons[i] is None and e.vo is not None and not config.vo.recompute:
+            vo[i] = e.vo
+        elif reasons[i] is None:
+            needed.append(i)
+    options = {k: v for k, v in config.vo.items() if k not in ("recompute", "detector", "workers")}
+
+    def odometry(i):
+        return estimate_odometry(dataset[i], cache, detector=config.vo.detector, result_dir=root / "vo",
+                                 progress=show, **options)
+
+    # Experiences are independent: `workers` of them run at once (threads; OpenCV and XLA release the
+    # interpreter lock), each with the same result as alone.
+    with concurrent.futures.ThreadPoolExecutor(max(1, int(config.vo.get("workers", 1)))) as pool:
+        for i, (estimate, info) in zip(needed, pool.map(odometry, needed)):
+            vo[i], vo_info[i] = estimate, info
+            if gate.enabled:
+                reasons[i] = quality.fallback_verdict(info["fallback"], gate)[1]
     timings["vo"] = time.perf_counter() - start
 
     record = _quality_record(dataset, gate, shares, usable, reasons, vo_info)
