@@ -1,4 +1,4 @@
-"""Teach & repeat evaluation (the paper's Table I): learned features vs ORB / SIFT / AKAZE.
+"""Teach & repeat evaluation (the paper's Table I): learned features vs ORB / SIFT / AKAZE (and SuperPoint).
 
     python -m experiments.evaluate --config=experiments/configs/evaluate.py --workdir=/tmp/train \
         --data=/tmp/world_default [--out=/tmp/train/eval] [--config.stage1.dir=/tmp/pairs_default]
@@ -71,6 +71,14 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.classical = ml_collections.ConfigDict()
     c.classical.max_keypoints = 500       # per frame, strongest first (OpenCV's ORB default)
     c.classical.ratio = 0.8               # Lowe's ratio test, both directions, plus a mutual check
+
+    # SuperPoint (DeTone et al. 2018), Table I's learned baseline: 'superpoint' (or 'superpoint:budget')
+    # in `methods`, with the keypoint budget and matching of the classical ones (L2, as SIFT).
+    c.superpoint = ml_collections.ConfigDict()
+    c.superpoint.weights = ""             # .npz converted from superpoint_v1.pth ('' = reported unavailable)
+    c.superpoint.threshold = 0.015        # minimum heatmap probability of a keypoint
+    c.superpoint.nms_radius = 4           # non-maximum suppression radius, pixels
+    c.superpoint.border = 4               # no keypoints within this many pixels of the image border
 
     # Stage-1 association: a build_pairs output folder (correspondences.npz), or '' to run SeqSLAM +
     # VO validation on each pair with these settings.

@@ -17,7 +17,9 @@ Keyframe association (`config.associations`):
                    given, SeqSLAM + VO validation run on the pair itself: no ground truth at all.
 
 Methods: 'learned' (the workdir's checkpoint), 'orb', 'sift', 'akaze' — the classical ones through
-the same disparity, 3-D points and `ransac_pose` settings; 'orb:500' sets a keypoint budget.
+the same disparity, 3-D points and `ransac_pose` settings; 'orb:500' sets a keypoint budget;
+'superpoint' (the published SuperPoint network from the weights file `superpoint.weights`, unavailable
+without it) through the same pipeline as the classical ones.
 Always evaluated next to them, with no configuration, features or OpenCV: 'identity' ("identity (no
 motion)" in the tables), the trivial estimate T_map_live = I on every frame (success on every frame,
 0 inliers). A figure the identity also reaches shows nothing about a method. It is listed under

@@ -3,7 +3,9 @@
 Every method goes through the same stereo + RANSAC pipeline (`localization.localize`); frames are
 batched to one padded shape so that each method compiles once. 'learned' matches densely over the
 map frame's descriptor maps (or sparsely, `learned_sparse`); 'orb', 'sift', 'akaze' (optionally
-'name:budget') match in OpenCV. The identity ("identity (no motion)") is the estimate T_map_live = I on
+'name:budget') match in OpenCV; 'superpoint' (optionally 'superpoint:budget') is the published
+SuperPoint network (`features.superpoint`, weights from the file `config.superpoint.weights`), its
+keypoints matched like SIFT's. The identity ("identity (no motion)") is the estimate T_map_live = I on
 every frame: success on every frame, 0 inliers; it needs no features.
 """
 
@@ -11,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 from collections.abc import Sequence
 from typing import Any
 
@@ -20,6 +23,7 @@ import numpy as np
 
 from selfsup_jax.evaluation.errors import EvaluationError
 from selfsup_jax.extractor.inference import make_extractor
+from selfsup_jax.features import superpoint
 from selfsup_jax.localization import classical
 from selfsup_jax.localization.localize import (
     LocalizationSettings,
@@ -67,6 +71,7 @@ def _classical_batch(map_kp, live_kp, matches, map_d, live_d, camera, keys, *, s
 
 
 LEARNED_SPECS = ("learned", "learned_sparse")
+SUPERPOINT = "superpoint"
 
 
 class LearnedMethod:
@@ -115,7 +120,7 @@ class ClassicalMethod:
 
     Variants of one detector ('sift', 'sift:128') share its detections: the detector runs once per
     image with the largest budget and a variant keeps the strongest `max_keypoints` of them (OpenCV
-    ranks its own `nfeatures` the same way, by response).
+    ranks its own `nfeatures` the same way, by response). Subclasses change `_detect` and `_match`.
     """
 
     def __init__(self, spec: str, settings: LocalizationSettings, max_keypoints: int, ratio: float,
@@ -126,22 +131,26 @@ class ClassicalMethod:
         self.shared = shared  # {'budget': int, 'detector': cv2.Feature2D, 'cache': {key: ClassicalFeatures}}
         self.settings, self.ratio, self.batch_size = settings, ratio, batch_size
 
-    def features(self, images: Sequence[np.ndarray], keys: Sequence[Any]) -> list:
-        cache, budget = self.shared["cache"], self.shared["budget"]
+    def _detect(self, images: Sequence[np.ndarray]) -> list[classical.ClassicalFeatures]:
+        """Detections of (H, W, 3) uint8 RGB images at the shared (largest) budget."""
+        budget = self.shared["budget"]
         if "detector" not in self.shared:
             self.shared["detector"] = classical.make_detector(self.method, budget)
-        out = []
-        for image, key in zip(images, keys):
-            if key not in cache:
-                cache[key] = classical.detect(self.method, self.shared["detector"], image, budget)
-            full = cache[key]
-            k = self.max_keypoints
-            out.append(classical.ClassicalFeatures(full.keypoints[:k], full.descriptors[:k], min(full.count, k)))
-        return out
+        return [classical.detect(self.method, self.shared["detector"], image, budget) for image in images]
+
+    def _match(self, live: classical.ClassicalFeatures, map_: classical.ClassicalFeatures) -> np.ndarray:
+        return classical.match(self.method, live, map_, self.ratio)
+
+    def features(self, images: Sequence[np.ndarray], keys: Sequence[Any]) -> list:
+        cache = self.shared["cache"]
+        todo = {key: image for image, key in zip(images, keys) if key not in cache}
+        cache.update(zip(todo, self._detect(list(todo.values()))))
+        k = self.max_keypoints
+        return [classical.ClassicalFeatures(cache[key].keypoints[:k], cache[key].descriptors[:k],
+                                            min(cache[key].count, k)) for key in keys]
 
     def localize(self, map_features, live_features, map_disp, live_disp, camera, keys):
-        matches = [classical.match(self.method, live, map_, self.ratio)
-                   for map_, live in zip(map_features, live_features)]
+        matches = [self._match(live, map_) for map_, live in zip(map_features, live_features)]
         b = self.batch_size
         return jax.device_get(_classical_batch(
             _pad_batch([f.keypoints for f in map_features], b), _pad_batch([f.keypoints for f in live_features], b),
@@ -149,24 +158,68 @@ class ClassicalMethod:
             settings=self.settings))
 
 
+class SuperPointMethod(ClassicalMethod):
+    """SuperPoint keypoints and descriptors (`superpoint.detect` on the grey image in [0, 1]), matched as
+    SIFT's are (L2, ratio test both ways, mutual check), then the classical pipeline.
+
+    `shared['detector']` holds the network's variables and keypoint settings; frames go through the
+    network in batches of `batch_size`, the last one padded, so that it compiles once.
+    """
+
+    def _detect(self, images: Sequence[np.ndarray]) -> list[classical.ClassicalFeatures]:
+        variables, detector_settings = self.shared["detector"]
+        out = []
+        for start in range(0, len(images), self.batch_size):
+            chunk = images[start:start + self.batch_size]
+            grey = _pad_batch([classical.grey(image) for image in chunk], self.batch_size)
+            f = superpoint.detect(variables, grey.astype(np.float32) / 255.0, self.shared["budget"],
+                                  detector_settings)
+            out.extend(classical.ClassicalFeatures(f.keypoints[i], f.descriptors[i], int(f.counts[i]))
+                       for i in range(len(chunk)))
+        return out
+
+    def _match(self, live: classical.ClassicalFeatures, map_: classical.ClassicalFeatures) -> np.ndarray:
+        return classical.match_descriptors(live, map_, self.ratio, "l2")
+
+
+def _superpoint_detector(config: Any) -> tuple[Any, superpoint.SuperPointSettings] | str:
+    """(variables, settings) from `config.superpoint`, or the reason SuperPoint is unavailable (no file)."""
+    path = str(config.superpoint.weights)
+    if not path:
+        return ("no weights: set config field 'superpoint.weights' to superpoint_v1.pth converted with "
+                "python -m selfsup_jax.features.superpoint (README)")
+    if not os.path.isfile(path):
+        return f"weights file not found: {path} (config field 'superpoint.weights')"
+    try:
+        variables = superpoint.load_superpoint(path)
+    except (KeyError, ValueError) as e:
+        raise EvaluationError(f"config field 'superpoint.weights': {e}") from e
+    settings = superpoint.SuperPointSettings(threshold=float(config.superpoint.threshold),
+                                             nms_radius=int(config.superpoint.nms_radius),
+                                             border=int(config.superpoint.border))
+    return variables, settings
+
+
 def build_methods(config: Any, settings: LocalizationSettings, learned: dict[str, tuple[Any, Any]]):
     """Method objects by name, in table order (unavailable ones map to the reason, a str), and the
-    detection caches shared by the variants of each classical detector ({method: {...}}).
+    detection caches shared by the variants of each classical detector and of SuperPoint ({method: {...}}).
 
     'learned' in `config.methods` stands for every entry of `learned` ({name: (params, model config)}),
     matched with `settings.matcher`; 'learned_sparse' adds a row '<name>_sparse' per entry with
-    mutual-nearest-neighbour matching of the two frames' own keypoints.
+    mutual-nearest-neighbour matching of the two frames' own keypoints. 'superpoint' is unavailable
+    without its weights file; a file that exists but is not valid SuperPoint weights is an error.
     """
     methods: dict[str, Any] = {}
     budgets: dict[str, int] = {}
     for spec in config.methods:
         method, _, budget = spec.partition(":")
         if spec not in LEARNED_SPECS:
-            if method not in classical.METHODS:
+            if method not in classical.METHODS + (SUPERPOINT,):
                 raise EvaluationError(f"config field 'methods': unknown method {spec!r} (known: learned, "
-                                      f"{', '.join(classical.METHODS)}, optionally 'name:budget')")
+                                      f"{', '.join(classical.METHODS)}, {SUPERPOINT}, optionally 'name:budget')")
             budgets[method] = max(budgets.get(method, 0), int(budget) if budget else int(config.classical.max_keypoints))
     shared = {method: {"budget": b, "cache": {}} for method, b in budgets.items()}
+    superpoint_detector = _superpoint_detector(config) if SUPERPOINT in budgets else None
     for spec in config.methods:
         if spec in LEARNED_SPECS:
             if not learned:
@@ -178,12 +231,20 @@ def build_methods(config: Any, settings: LocalizationSettings, learned: dict[str
                     int(config.batch_size))
             continue
         method = spec.partition(":")[0]
+        args = (spec, settings, int(config.classical.max_keypoints), float(config.classical.ratio),
+                int(config.batch_size), shared[method])
+        if method == SUPERPOINT:
+            if isinstance(superpoint_detector, str):
+                methods[spec] = superpoint_detector
+                continue
+            shared[method]["detector"] = superpoint_detector
+            methods[spec] = SuperPointMethod(*args)
+            continue
         if not classical.available(method):
             methods[spec] = (f"not available in this OpenCV build (cv2 has no {method.upper()}_create, nor "
                              f"cv2.xfeatures2d; pip install opencv-contrib-python-headless has it)")
             continue
-        methods[spec] = ClassicalMethod(spec, settings, int(config.classical.max_keypoints),
-                                        float(config.classical.ratio), int(config.batch_size), shared[method])
+        methods[spec] = ClassicalMethod(*args)
     return methods, shared
 
 

@@ -1,4 +1,5 @@
-"""Stage 2 features: the U-Net keypoint/score/descriptor network and its matching layer."""
+"""Stage 2 features: the U-Net keypoint/score/descriptor network and its matching layer; the SuperPoint
+baseline network (`superpoint`)."""
 
 from selfsup_jax.features.descriptors import (
     dense_descriptors,
@@ -23,6 +24,7 @@ from selfsup_jax.features.sampling import (
     inside_image,
     resize_bilinear,
 )
+from selfsup_jax.features.superpoint import SuperPointNet, load_superpoint
 from selfsup_jax.features.unet import (
     FeatureNet,
     NetOutput,
@@ -35,6 +37,7 @@ __all__ = [
     "FeatureNet",
     "NetOutput",
     "SoftMatch",
+    "SuperPointNet",
     "bilinear_sample",
     "bilinear_sample_finite",
     "block_channels",
@@ -46,6 +49,7 @@ __all__ = [
     "descriptors_on_grid",
     "grid_coordinates",
     "inside_image",
+    "load_superpoint",
     "load_vgg16_weights",
     "mutual_nearest_neighbours",
     "normalize_descriptors",

@@ -14,6 +14,10 @@ torch is needed for that command only (to read the .pth file); it is not a proje
 conversion maps `features.{0,2,5,7,10,12,14,17,19,21,24,26,28}.{weight,bias}` in that order to
 conv1_1 ... conv5_3 and transposes each weight from OIHW to HWIO; both are cross-correlations with
 the same kernel orientation, so no spatial flip is needed.
+
+`save_weights` (atomic write), `read_weights` (names, shapes and finiteness checked, errors naming the
+file and the array) and `read_torch_state_dict` serve the other converted weights too
+(`features.superpoint`).
 """
 
 from __future__ import annotations
@@ -84,6 +88,42 @@ def save_weights(weights: Mapping[str, np.ndarray], path: str | os.PathLike, ove
         raise
 
 
+def read_weights(path: str | os.PathLike, expected: Mapping[str, tuple[int, ...]], what: str,
+                 hint: str = "") -> dict[str, np.ndarray]:
+    """The arrays of a converted weights file, checked against the network they are for.
+
+    Args:
+      path: `.npz` file.
+      expected: array name -> shape; the file must hold each (other arrays are ignored).
+      what: the weights' name in error messages ('VGG16', 'SuperPoint').
+      hint: appended to a shape error (how to get matching shapes).
+
+    Returns:
+      {name: array} for the names of `expected`, all finite and of their expected shapes.
+    """
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{what} weights file not found: {path}")
+    try:
+        archive = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"cannot read {what} weights file {path}: {e}") from e
+    if not isinstance(archive, np.lib.npyio.NpzFile):
+        raise ValueError(f"{what} weights file {path} is not an .npz archive")
+    out = {}
+    with archive:
+        for key, shape in expected.items():
+            if key not in archive.files:
+                raise KeyError(f"{path}: no array '{key}'")
+            value = archive[key]
+            if value.shape != tuple(shape):
+                raise ValueError(f"{path}: '{key}' has shape {value.shape}, expected {tuple(shape)}{hint}")
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"{path}: '{key}' contains non-finite values")
+            out[key] = value
+    return out
+
+
 def load_vgg16_weights(path: str | os.PathLike, params: Mapping[str, Any]) -> dict[str, Any]:
     """Replace the encoder's conv parameters with the VGG16 weights in `path`.
 
@@ -95,50 +135,34 @@ def load_vgg16_weights(path: str | os.PathLike, params: Mapping[str, Any]) -> di
     Returns:
       A new parameter tree of the same structure (the input is not modified); decoders untouched.
     """
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"VGG16 weights file not found: {path}")
     wrapped = "params" in params
     tree = params["params"] if wrapped else params
     if "encoder" not in tree:
         raise KeyError(f"parameters have no 'encoder' entry (top-level keys: {sorted(tree)})")
     encoder = dict(tree["encoder"])
-    try:
-        archive = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as e:
-        raise ValueError(f"cannot read VGG16 weights file {path}: {e}") from e
-    if not isinstance(archive, np.lib.npyio.NpzFile):
-        raise ValueError(f"VGG16 weights file {path} is not an .npz archive")
-    with archive:
-        for name in LAYER_NAMES:
-            if name not in encoder:
-                raise KeyError(f"encoder parameters have no layer '{name}'")
-            layer = dict(encoder[name])
-            for kind in ("kernel", "bias"):
-                key = f"{name}/{kind}"
-                if key not in archive.files:
-                    raise KeyError(f"{path}: no array '{key}'")
-                value = archive[key]
-                expected = tuple(layer[kind].shape)
-                if value.shape != expected:
-                    raise ValueError(
-                        f"{path}: '{key}' has shape {value.shape} but the network's {name} {kind} "
-                        f"is {expected} (pretrained VGG16 weights need FeatureNet width 1.0)"
-                    )
-                if not np.all(np.isfinite(value)):
-                    raise ValueError(f"{path}: '{key}' contains non-finite values")
-                layer[kind] = jnp.asarray(value, dtype=layer[kind].dtype)
-            encoder[name] = layer
+    for name in LAYER_NAMES:
+        if name not in encoder:
+            raise KeyError(f"encoder parameters have no layer '{name}'")
+    expected = {f"{name}/{kind}": tuple(encoder[name][kind].shape)
+                for name in LAYER_NAMES for kind in ("kernel", "bias")}
+    weights = read_weights(path, expected, "VGG16",
+                           " (the network's; pretrained VGG16 weights need FeatureNet width 1.0)")
+    for name in LAYER_NAMES:
+        layer = dict(encoder[name])
+        for kind in ("kernel", "bias"):
+            layer[kind] = jnp.asarray(weights[f"{name}/{kind}"], dtype=layer[kind].dtype)
+        encoder[name] = layer
     new_tree = {**tree, "encoder": encoder}
     return {**params, "params": new_tree} if wrapped else new_tree
 
 
-def _read_torch_state_dict(path: pathlib.Path) -> dict[str, np.ndarray]:
+def read_torch_state_dict(path: pathlib.Path) -> dict[str, np.ndarray]:
+    """The tensors of a PyTorch state dict file (.pth) as numpy arrays (needs torch, imported here only)."""
     try:
         import torch  # Only this command needs torch, to unpickle the .pth file.
     except ImportError:
         raise SystemExit(
-            "reading a torchvision .pth file needs PyTorch, which is not a dependency of this project; "
+            "reading a PyTorch .pth file needs PyTorch, which is not a dependency of this project; "
             "install it in a separate environment (pip install torch) to run this conversion"
         ) from None
     state = torch.load(path, map_location="cpu", weights_only=True)
@@ -162,7 +186,7 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(f"input file not found: {args.torch_state_dict}")
     if args.out.exists() and not args.overwrite:
         raise SystemExit(f"{args.out} exists; pass --overwrite to replace it")
-    weights = convert_torchvision_state_dict(_read_torch_state_dict(args.torch_state_dict))
+    weights = convert_torchvision_state_dict(read_torch_state_dict(args.torch_state_dict))
     save_weights(weights, args.out, overwrite=args.overwrite)
     print(f"wrote {len(weights) // 2} conv layers to {args.out}", file=sys.stderr)
 

@@ -4,7 +4,8 @@ Detection and descriptor matching run in OpenCV; the 3-D points, RANSAC and refi
 pipeline's (`localize.keypoint_points`, `localize.pose_from_matches`), so the methods differ only in
 their keypoints, descriptors and matcher. Matching: k = 2 nearest neighbours both ways (Hamming for
 the binary ORB / AKAZE descriptors, L2 for SIFT), Lowe's ratio test in both directions and a mutual
-check. Keypoints are padded to a fixed count so that every frame reuses one compiled RANSAC.
+check (`match_descriptors`, which serves any float or binary descriptors). Keypoints are padded to a
+fixed count so that every frame reuses one compiled RANSAC.
 
 AKAZE lives in OpenCV's main module up to 4.x; the 5.x wheels on PyPI moved it to contrib
 (`cv2.xfeatures2d.AKAZE_create` in opencv-contrib-python-headless), so `available(method)` looks in
@@ -25,7 +26,7 @@ class ClassicalFeatures(NamedTuple):
     """Keypoints of one image, padded to a fixed count.
 
     keypoints: (K, 2) float32 (u, v) pixels (zeros in the padding).
-    descriptors: (K, D) uint8 (ORB, AKAZE) or float32 (SIFT).
+    descriptors: (K, D) uint8 (ORB, AKAZE) or float32 (SIFT, SuperPoint).
     count: number of real keypoints (the first `count` rows).
     """
 
@@ -68,14 +69,21 @@ def make_detector(method: str, max_keypoints: int) -> cv2.Feature2D:
         return _factory("akaze")(threshold=1e-4)
 
 
-def _norm(method: str) -> int:
-    return cv2.NORM_L2 if method == "sift" else cv2.NORM_HAMMING
+_NORMS = {"l2": cv2.NORM_L2, "hamming": cv2.NORM_HAMMING}
+
+
+def _norm(method: str) -> str:
+    return "l2" if method == "sift" else "hamming"
+
+
+def grey(image: np.ndarray) -> np.ndarray:
+    """(H, W) uint8 luminance of an (H, W, 3) uint8 RGB image (OpenCV's RGB2GRAY weights)."""
+    return cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
 
 
 def detect(method: str, detector: cv2.Feature2D, image: np.ndarray, max_keypoints: int) -> ClassicalFeatures:
     """Keypoints and descriptors of an (H, W, 3) uint8 RGB image, strongest first, padded to max_keypoints."""
-    grey = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
-    keypoints, descriptors = detector.detectAndCompute(grey, None)
+    keypoints, descriptors = detector.detectAndCompute(grey(image), None)
     dim, dtype = (128, np.float32) if method == "sift" else (detector.descriptorSize(), np.uint8)
     if method == "akaze" and descriptors is not None:
         dim = descriptors.shape[1]
@@ -91,15 +99,23 @@ def detect(method: str, detector: cv2.Feature2D, image: np.ndarray, max_keypoint
 
 
 def match(method: str, live: ClassicalFeatures, map_: ClassicalFeatures, ratio: float = 0.8) -> np.ndarray:
+    """Live → map matches of a method's descriptors (`match_descriptors` in its norm)."""
+    return match_descriptors(live, map_, ratio, _norm(method))
+
+
+def match_descriptors(live: ClassicalFeatures, map_: ClassicalFeatures, ratio: float = 0.8,
+                      norm: str = "l2") -> np.ndarray:
     """Live → map matches with the ratio test both ways and a mutual check.
 
+    Args:
+      norm: 'l2' (float descriptors) or 'hamming' (binary uint8 descriptors).
     Returns:
       (K_live,) int32 index into the map keypoints, −1 for none (and for the padding).
     """
     matches = np.full(live.keypoints.shape[0], -1, np.int32)
     if live.count < 2 or map_.count < 2:
         return matches
-    matcher = cv2.BFMatcher(_norm(method))
+    matcher = cv2.BFMatcher(_NORMS[norm])
     d_live, d_map = live.descriptors[: live.count], map_.descriptors[: map_.count]
 
     def ratio_nn(a, b) -> np.ndarray:
