@@ -549,6 +549,28 @@ def test_black_frames_inside_a_good_drive_are_in_no_pair(damaged_world):
     assert used and not used & {10, 11, 12}
 
 
+def test_evaluation_skips_the_stage1_association_of_a_left_out_experience(damaged_world, stage1_cache):
+    from experiments.configs import evaluate as evaluate_config
+    from selfsup_jax.evaluation import report as report_lib
+    from selfsup_jax.evaluation import runner
+
+    root, out, _, _, black, spotted = damaged_world
+    names = load_dataset(root).names
+    good = next(n for n in names if n not in (black, spotted))
+    config = evaluate_config.get_config("tiny")
+    config.pairs = (f"{good}:{black}", f"{good}:{spotted}")
+    config.methods = ()  # the identity only: the associations are what is tested
+    config.associations = ("ground_truth", "stage1")
+    report, _ = runner.run_evaluation(config, load_dataset(root), None, stage1_dir=out, cache_root=stage1_cache)
+    with_black, kept = f"{good}_{black}", f"{good}_{spotted}"
+    assert with_black not in report["results"]["stage1"]["all"] and kept in report["results"]["stage1"]["all"]
+    assert with_black in report["results"]["ground_truth"]["all"]
+    assert any(f"stage 1 left {black} out" in note for note in report["notes"])
+    table = report_lib.format_tables(report, "stage1").splitlines()
+    row = next(line for line in table if line.startswith(f"| {good}→{black} | "))
+    assert row.count("n/a") == 8
+
+
 def _black_frames(experience, frames):
     """The same experience with the given frames' images replaced by black ones (new files)."""
     lefts, rights = list(experience.left_paths), list(experience.right_paths)

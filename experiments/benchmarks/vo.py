@@ -8,14 +8,17 @@ For each drive (default: a noon drive and the last, night, one) both variants ru
 cache too, computed before the clock starts), so the figures are the VO's own. Printed per drive and
 variant: frames/s, the ratio of the full VO's time to the sparse-only VO's measured in the same run,
 and the drift against ground truth (end translation drift % and rotation drift °/m,
-`odometry.evaluation.odometry_drift`). Then the full VO's time by part, from a profile of one drive:
-keypoints, descriptor matching, sub-pixel / disparity refinement, RANSAC + Gauss–Newton, direct
-alignment (pyramid levels and the rescale), everything else (Python, NumPy glue), and the share of
-JAX's eager (un-jitted) bilinear sampling in it.
+`odometry.evaluation.odometry_drift`). Then stage 1's way of using both cores: the full VO of the
+drives one after the other against two at once (`vo.workers=2`, threads), frames/s of each and their
+ratio. Last, the full VO's time by part, from a profile of one drive: keypoints, descriptor matching,
+Lucas–Kanade sub-pixel / disparity refinement, RANSAC + Gauss–Newton, direct alignment (its compiled
+program and the host work around it), everything else (Python, NumPy glue, image loading), and the
+share of XLA compilation (zero once every program has been compiled for the image size).
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import cProfile
 import dataclasses
 import pstats
@@ -39,8 +42,8 @@ _DRIVES = flags.DEFINE_list("drives", [], "Experience names (default: the one ne
 _PARTS = {
     "keypoints (detect)": ("detect",),
     "descriptor matching": ("match_ratio", "guided_candidates"),
-    "sub-pixel + disparity refinement": ("refine_matches", "refine_disparity", "track_klt"),
-    "direct alignment (pyramid + rescale)": ("align_direct",),
+    "Lucas-Kanade sub-pixel + disparity refinement": ("refine_matches", "refine_disparity", "track_klt"),
+    "direct alignment (pixel selection, pyramid, program)": ("align_direct", "select_pixels"),
 }
 # The jitted RANSAC + Gauss-Newton call is C code to the profiler: it is `_Poser.pose` less the
 # matching and refinement that `pose` calls.
@@ -80,8 +83,9 @@ def _profile_parts(experience: Experience, cache: DisparityCache) -> dict[str, f
     parts = {part: cumulative(*names) for part, names in _PARTS.items()}
     parts["RANSAC + Gauss-Newton (sparse pose)"] = max(cumulative("pose") - cumulative(*_POSE_CHILDREN), 0.0)
     parts["everything else (Python, NumPy, loading)"] = max(total - sum(parts.values()), 0.0)
-    # Part of the above, not added: JAX indexing dispatched op by op outside jit (host round trips).
-    parts["  of which eager JAX bilinear sampling"] = cumulative("bilinear_sample")
+    # Part of the above, not added: XLA compilation (a program compiled anew inside the loop, e.g. for
+    # an input whose shape changes from frame to frame, shows here).
+    parts["  of which XLA compilation"] = cumulative("backend_compile_and_load")
     parts["total"] = total
     return parts
 
@@ -111,6 +115,14 @@ def main(argv):
                 ratio = seconds / times["sparse only"]
                 print(f"{e.name:14s} {label:12s} {(len(e) - 1) / seconds:9.2f} {ratio:10.2f} "
                       f"{drift['end_translation_drift_pct']:8.2f} {drift['end_rotation_drift_deg_per_m']:7.3f}")
+        sequential = sum(_run(e, cache, True)[0] for e in drives)
+        with concurrent.futures.ThreadPoolExecutor(2) as pool:
+            start = time.perf_counter()
+            list(pool.map(lambda e: _run(e, cache, True), drives))
+            together = time.perf_counter() - start
+        steps = sum(len(e) - 1 for e in drives)
+        print(f"\nfull VO of the {len(drives)} drives one after the other: {steps / sequential:.2f} frames/s; two at "
+              f"once (vo.workers=2): {steps / together:.2f} frames/s, {sequential / together:.2f}x")
         parts = _profile_parts(drives[-1], cache)
         print(f"\nfull VO on {drives[-1].name}, {len(drives[-1]) - 1} steps, by part (cumulative, profiled):")
         for part, seconds in parts.items():

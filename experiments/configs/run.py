@@ -44,6 +44,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.ablation_gt_pairs.max_distance = 3.0   # metres between paired camera centres
     c.ablation_gt_pairs.seed = 0
     if not smoke:
+        # Stage 1 takes about 6.5 min since its VO got faster (about 14 before): the time goes to training,
+        # whose validation inliers still rose at step 800 (BUILD_NOTES, "Stage 1 on the default world").
+        c.train.num_steps = 1050
         # Every third repeat frame (100 per pair) keeps the whole job within about 45 minutes on 2 cores
         # with 2048 RANSAC hypotheses (--config.evaluate.frame_stride=1 evaluates all of them).
         c.evaluate.frame_stride = 3

@@ -85,15 +85,18 @@ def ground_truth_association(teach: Experience, repeat: Experience) -> np.ndarra
 
 
 def load_stage1_graph(path: str | pathlib.Path, dataset: Dataset) -> ExperienceGraph:
-    """The experience graph stored by build_pairs (`correspondences.npz`)."""
+    """The experience graph stored by build_pairs (`correspondences.npz`), over the experiences that
+    stage 1 kept: those its data-quality gate left out are not in it (`keyframes` skips them)."""
     path = pathlib.Path(path)
     if not path.is_file():
         raise EvaluationError(f"{path}: stage-1 correspondences not found (run experiments.build_pairs first, "
                               f"or leave stage1.dir empty to run SeqSLAM + VO validation on each pair)")
     with np.load(path) as data:
         names = [str(n) for n in data["names"]]
-        if names != dataset.names:
-            raise EvaluationError(f"{path}: experiences {names} do not match the dataset's {dataset.names}")
+        # The kept experiences, in the dataset's order.
+        if [n for n in dataset.names if n in names] != names:
+            raise EvaluationError(f"{path}: experiences {names} are not among the dataset's {dataset.names} "
+                                  f"in its order (stage 1 of another dataset?)")
         direct = {}
         for q, r in data["edges"]:
             tag = f"{q}_{r}"
@@ -113,16 +116,24 @@ def stage1_association_direct(teach: Experience, repeat: Experience, matching_co
     return np.asarray(result.direct[(1, 0)].reference, np.int64)
 
 
+def left_out_by_stage1(graph: ExperienceGraph | None, *experiences: Experience) -> list[str]:
+    """Names of the experiences that the stage-1 graph lacks (its data-quality gate left them out)."""
+    return [] if graph is None else [e.name for e in experiences if e.name not in graph.names]
+
+
 def keyframes(associations, dataset: Dataset, teach_index: int, repeat_index: int, live_frames: np.ndarray,
                graph, config: Any, cache_root: pathlib.Path) -> dict[str, np.ndarray]:
-    """{association: (F,) teach frame of each evaluated repeat frame}."""
+    """{association: (F,) teach frame of each evaluated repeat frame}; 'stage1' is missing when the
+    stage-1 graph lacks the teach or the repeat experience (`left_out_by_stage1`)."""
     teach, repeat = dataset[teach_index], dataset[repeat_index]
     keyframes = {}
     for association in associations:
         if association == "ground_truth":
             frames = ground_truth_association(teach, repeat)
         elif graph is not None:
-            frames = graph.correspondence(repeat_index, teach_index).frames
+            if left_out_by_stage1(graph, teach, repeat):
+                continue
+            frames = graph.correspondence(graph.names.index(repeat.name), graph.names.index(teach.name)).frames
         else:
             frames = stage1_association_direct(teach, repeat, config.stage1.matching, cache_root)
         keyframes[association] = np.asarray(frames, np.int64)[live_frames]

@@ -178,7 +178,7 @@ def format_tables(report: dict, association: str, subset: str = "all") -> str:
     for m, label in labels.items():
         cells = []
         for p in pairs:
-            r = results[p["key"]].get(m)
+            r = results.get(p["key"], {}).get(m)  # none: e.g. stage 1 left the pair's experience out
             if r is None:
                 cells.append("n/a")
                 continue
@@ -191,7 +191,7 @@ def format_tables(report: dict, association: str, subset: str = "all") -> str:
             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for p in pairs:
         for m, label in labels.items():
-            r = results[p["key"]].get(m)
+            r = results.get(p["key"], {}).get(m)
             if r is None:
                 long.append(f"| {p['teach']}→{p['repeat']} | {label} | – |" + " n/a |" * 8)
                 continue

@@ -221,6 +221,10 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
     results = {a: {"all": {}} | ({"held_out": {}} if held_out is not None else {}) for a in names}
     timings = {}
     for t, r in pairs:
+        missing = associations.left_out_by_stage1(graph, dataset[t], dataset[r])
+        if missing:
+            notes.append(f"{dataset[t].name}→{dataset[r].name}: no stage-1 association, stage 1 left "
+                         f"{', '.join(missing)} out (data-quality gate: the pairs stage's report.json 'quality')")
         timings.update(_evaluate_pair(setup, t, r, methods, frames_out, results))
         for shared in detections.values():
             shared["cache"].clear()  # detections are per pair of experiences
