@@ -12,8 +12,8 @@ from selfsup_jax.data import DisparityCache, Experience, StereoCalibration, load
 from selfsup_jax.geometry.stereo import StereoCamera
 from selfsup_jax.odometry import (chain_odometry, estimate_odometry, match_ratio, odometry_drift, per_frame_errors,
                                   refine_pose)
-from selfsup_jax.odometry.stereo_vo import (descriptor_distances, guided_candidates, nearest_two, refine_disparity,
-                                            track_klt)
+from selfsup_jax.odometry.stereo_vo import (descriptor_distances, forward_motion, guided_candidates, nearest_two,
+                                            refine_disparity, track_klt)
 from selfsup_jax.world.generate import generate_world
 
 
@@ -126,6 +126,54 @@ def test_guided_candidates_are_the_targets_within_the_radius_of_the_predicted_po
     near_edge = np.abs(gap - 20.0) < 1e-3  # float32 rounding may decide these either way
     assert np.array_equal(allowed[~near_edge], expected[~near_edge])
     assert 0 < expected.sum() < expected.size  # neither vacuous nor trivial
+
+
+def test_forward_motion_moves_the_camera_along_the_vehicle_x_axis():
+    from selfsup_jax.data.calibration import default_T_sv
+
+    T_sv = default_T_sv(height=1.5, pitch_down_deg=15.0)
+    T = forward_motion(T_sv, 2.0)
+    # Independently: the vehicle moves 2 m along its x axis, T_{k+1,k} = T_sv T_{v'v} T_vs.
+    T_vv = np.eye(4)
+    T_vv[0, 3] = -2.0
+    np.testing.assert_allclose(T, T_sv @ T_vv @ np.linalg.inv(T_sv), atol=1e-12)
+    assert T[1, 3] > 0.4  # pitched down: part of the motion is along the image's y axis
+    np.testing.assert_allclose(forward_motion(np.eye(4), 1.0)[:3, 3], [0.0, 0.0, -1.0])  # no T_sv: optical axis
+
+
+def test_without_a_previous_motion_tracking_also_starts_from_forward_motions():
+    """The first frame pair (no prior): Lucas-Kanade rounds start from no motion and from each forward
+    guess, and the candidate with most inliers wins; with a prior, they start from it alone."""
+    from selfsup_jax.odometry import stereo_vo
+
+    params = stereo_vo.VOParams(guided_radius=0.0, klt_rounds=2, start_forward=(0.5, 1.0))
+    truth = forward_motion(np.eye(4), 1.0)
+
+    class Stub:
+        def __init__(self):
+            self.params, self.camera, self.starts = params, None, []
+
+        def forward(self, distance):
+            return forward_motion(np.eye(4), distance)
+
+        def acceptable(self, candidate, prior):
+            return candidate.success
+
+        def pose(self, src, trg, k, kind, allowed=None, T_pred=None):
+            if kind != "klt":  # descriptor matching finds nothing (night)
+                return stereo_vo._PairPose(kind, np.eye(4), 0, False, 0, 0)
+            self.starts.append(None if T_pred is None else float(-T_pred[2, 3]))
+            start = np.eye(4) if T_pred is None else T_pred
+            inliers = int(100 - 80 * np.abs(start[2, 3] - truth[2, 3]))  # more inliers nearer the truth
+            return stereo_vo._PairPose("klt", start, inliers, True, inliers, inliers)
+
+    stub = Stub()
+    chosen = stereo_vo._select_pose(stub, stereo_vo._candidate_poses(stub, None, None, 0, None), None)
+    assert stub.starts == [None, 0.0, 0.5, 0.5, 1.0, 1.0]  # each start, then a round from its result
+    np.testing.assert_allclose(chosen.T_ts, truth)
+    stub = Stub()
+    stereo_vo._candidate_poses(stub, None, None, 5, forward_motion(np.eye(4), 0.7))
+    assert stub.starts == [0.7, 0.7]
 
 
 def test_refine_disparity_and_tracking_recover_subpixel_shifts():

@@ -12,7 +12,9 @@ Per frame pair k → k+1, candidate poses come from
   2. unguided descriptor matches with a ratio test, when no guided pose is plausible;
   3. Lucas–Kanade tracks of the keypoints (`track_klt`, started at the predicted positions, on
      illumination-normalised images), when the matches leave few inliers, as at night, where noise
-     ruins descriptors and the headlight cone moves with the camera.
+     ruins descriptors and the headlight cone moves with the camera. Without a previous motion (the
+     first pair, or after a run of fallbacks) they start from no motion and from a few forward
+     motions of the vehicle (`VOParams.start_forward`, `forward_motion`).
 Descriptor matches are refined to sub-pixel positions by Lucas–Kanade (`refine_matches`). Each set
 goes to `ransac_pose` (RANSAC on minimal sets in stereo-image or metric space, weighted SVD refit on the
 inliers, weights ∝ disparity² since depth error grows with depth²), followed by a few Gauss–Newton
@@ -53,7 +55,7 @@ from selfsup_jax.odometry.direct import align_direct, select_pixels
 from selfsup_jax.progress import Progress
 
 # Bump when the algorithm changes so that stale cached results are not reused.
-_CACHE_VERSION = 5
+_CACHE_VERSION = 6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,6 +87,13 @@ class VOParams:
         with Lucas–Kanade (`track_klt`) (0 = never).
       klt_window, klt_levels: window side (pixels) and pyramid levels of that tracking.
       klt_rounds: tracking passes, each started from the motion of the previous one.
+      start_forward: without a previous motion (the first frame pair, or after `reset_after`
+        fallbacks), the tracking passes start from no motion and from each of these forward motions
+        (metres per frame) too, and the candidate with most inliers wins. Forward is the vehicle's x
+        axis seen from the camera (the calibration's T_sv; the optical axis when T_sv is the identity,
+        i.e. not given). At night, tracks started at no motion lock onto the far, slow points and give
+        a short, wrong first motion, which the plausibility check then defends (the short-route night
+        drive lost its first 19 frames so); () starts from no motion only.
       max_rotation_change_deg, max_translation_change: a pose is implausible when it differs from
         the previous frame's motion by more than this rotation (degrees) or translation (metres);
         vehicles change their motion smoothly. 0 disables the check.
@@ -116,6 +125,7 @@ class VOParams:
     klt_window: int = 7
     klt_levels: int = 1
     klt_rounds: int = 2
+    start_forward: tuple[float, ...] = (0.5, 1.0, 2.0)
     max_rotation_change_deg: float = 3.0
     max_translation_change: float = 0.5
     reset_after: int = 3
@@ -501,6 +511,19 @@ def guided_candidates(uvd_src: np.ndarray, valid_src: np.ndarray, uv_trg: np.nda
     return ok[:, None] & (squared <= np.float32(radius) ** 2)
 
 
+def forward_motion(T_sv: np.ndarray, distance: float) -> np.ndarray:
+    """(4, 4) T_{k+1,k} of a camera on a vehicle that drives `distance` metres straight ahead.
+
+    Ahead is the vehicle's x axis seen from the camera (first column of T_sv's rotation); a T_sv that
+    is the identity (a calibration without one) is taken as a forward-looking camera: the optical axis.
+    """
+    T_sv = np.asarray(T_sv, np.float64)
+    heading = np.array([0.0, 0.0, 1.0]) if np.allclose(T_sv, np.eye(4)) else T_sv[:3, 0]
+    T = np.eye(4)
+    T[:3, 3] = -distance * heading  # the scene moves back as the camera moves on
+    return T
+
+
 def _cache_key(experience: Experience, params: VOParams) -> str:
     digest = hashlib.sha256()
     digest.update(json.dumps({"version": _CACHE_VERSION, "params": dataclasses.asdict(params),
@@ -592,6 +615,11 @@ class _Poser:
         self.camera = StereoCamera.from_calibration(experience.calibration)
         self.base_key = jax.random.key(params.seed)
         self.width = params.max_features
+        self.T_sv = np.asarray(experience.calibration.T_sv, np.float64)
+
+    def forward(self, distance: float) -> np.ndarray:
+        """`forward_motion` of this experience's camera."""
+        return forward_motion(self.T_sv, distance)
 
     def stereo_coordinates(self, frame: _Frame, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(width, 3) padded (u, v, d) of keypoints at (K, 2) uv and their (width,) validity."""
@@ -694,14 +722,16 @@ def _candidate_poses(poser: _Poser, previous: _Frame, current: _Frame, k: int,
         candidates.append(poser.pose(previous, current, k, "unguided"))
     best = max((c.num_inliers for c in candidates if poser.acceptable(c, prior)), default=0)
     if params.klt_below > 0 and best < params.klt_below:
-        T_pred = prior
-        for _ in range(params.klt_rounds):
-            tracked = poser.pose(previous, current, k, "klt", T_pred=T_pred)
-            if not tracked.success:
-                break
-            candidates.append(tracked)
-            T_pred = tracked.T_ts
+        starts = [prior] if prior is not None else [None] + [poser.forward(s) for s in params.start_forward]
+        for T_pred in starts:
+            for _ in range(params.klt_rounds):
+                tracked = poser.pose(previous, current, k, "klt", T_pred=T_pred)
+                if not tracked.success:
+                    break
+                candidates.append(tracked)
+                T_pred = tracked.T_ts
     return candidates
+
 
 
 def _select_pose(poser: _Poser, candidates: list[_PairPose], prior: np.ndarray | None) -> _PairPose:
