@@ -549,16 +549,22 @@ def test_black_frames_inside_a_good_drive_are_in_no_pair(damaged_world):
     assert used and not used & {10, 11, 12}
 
 
-def test_evaluation_skips_the_stage1_association_of_a_left_out_experience(damaged_world, stage1_cache):
+def _damaged_world_evaluation(damaged_world):
+    """(root, pairs folder, black, spotted, good, tiny evaluation config of good→black and good→spotted)."""
     from experiments.configs import evaluate as evaluate_config
+
+    root, out, _, _, black, spotted = damaged_world
+    good = next(n for n in load_dataset(root).names if n not in (black, spotted))
+    config = evaluate_config.get_config("tiny")
+    config.pairs = (f"{good}:{black}", f"{good}:{spotted}")
+    return root, out, black, spotted, good, config
+
+
+def test_evaluation_skips_the_stage1_association_of_a_left_out_experience(damaged_world, stage1_cache):
     from selfsup_jax.evaluation import report as report_lib
     from selfsup_jax.evaluation import runner
 
-    root, out, _, _, black, spotted = damaged_world
-    names = load_dataset(root).names
-    good = next(n for n in names if n not in (black, spotted))
-    config = evaluate_config.get_config("tiny")
-    config.pairs = (f"{good}:{black}", f"{good}:{spotted}")
+    root, out, black, spotted, good, config = _damaged_world_evaluation(damaged_world)
     config.methods = ()  # the identity only: the associations are what is tested
     config.associations = ("ground_truth", "stage1")
     report, _ = runner.run_evaluation(config, load_dataset(root), None, stage1_dir=out, cache_root=stage1_cache)
@@ -639,3 +645,27 @@ def test_constant_experiences_are_a_clear_error_with_the_gate(tmp_path):
     experiences = tuple(_textured_experience(tmp_path, f"c{i}", 12, constant=True) for i in range(2))
     with pytest.raises(DataError, match=r"leaves 0 of 2 experiences.*'c0': 12 of 12 frames have too little texture"):
         match_experiences(Dataset(experiences), _small_config(), tmp_path / "c")
+
+
+def test_consistency_check_uses_stage1_vo_and_only_removes_successes(damaged_world, stage1_cache):
+    from selfsup_jax.evaluation import runner
+    from selfsup_jax.evaluation.errors import EvaluationError
+
+    root, out, black, spotted, good, config = _damaged_world_evaluation(damaged_world)
+    config.methods = ("sift",)
+    config.associations = ("ground_truth",)
+    config.consistency.window = 4
+    config.consistency.max_translation = 0.5
+    config.consistency.max_rotation_deg = 5.0
+    with pytest.raises(EvaluationError, match="consistency.window.*stage1.dir"):
+        runner.run_evaluation(config, load_dataset(root), None, cache_root=stage1_cache)
+    report, frames = runner.run_evaluation(config, load_dataset(root), None, stage1_dir=out, cache_root=stage1_cache)
+    assert any(f"no consistency check, stage 1 has no VO of {black}" in note for note in report["notes"])
+    assert f"ground_truth/{good}_{black}/sift/ransac_success" not in frames
+    prefix = f"ground_truth/{good}_{spotted}/sift"
+    raw, kept = frames[f"{prefix}/ransac_success"], frames[f"{prefix}/success"]
+    assert raw.sum() >= 3 and not (kept & ~raw).any()
+    assert not kept[np.argmax(raw)]  # the first success has nothing earlier to agree with
+    # The successes the check keeps are the accurate ones (ground truth only scores them here).
+    assert np.abs(frames[f"{prefix}/lateral"][kept]).max() < 0.5
+    assert report["consistency"]["window"] == 4

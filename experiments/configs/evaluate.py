@@ -68,6 +68,14 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.localization.search_radius_px = 32.0
     c.localization.dense_temperature = 0.0  # dense: tau of the sub-pixel window (0 = the model's matching temperature)
 
+    # Temporal consistency along both drives' stage-1 VO (`localization.consistency`): a successful
+    # localization counts only where one of the previous `window` repeat frames' successful
+    # localizations, carried along the teach and repeat VO, agrees with it (0 = off; needs stage1.dir).
+    c.consistency = ml_collections.ConfigDict()
+    c.consistency.window = 0
+    c.consistency.max_translation = 0.15  # metres
+    c.consistency.max_rotation_deg = 1.5
+
     c.classical = ml_collections.ConfigDict()
     c.classical.max_keypoints = 500       # per frame, strongest first (OpenCV's ORB default)
     c.classical.ratio = 0.8               # Lowe's ratio test, both directions, plus a mutual check

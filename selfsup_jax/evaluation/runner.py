@@ -22,10 +22,13 @@ from selfsup_jax.data.loading import load_dataset
 from selfsup_jax.evaluation import associations, methods as methods_lib, report as report_lib
 from selfsup_jax.evaluation.errors import EvaluationError
 from selfsup_jax.geometry import StereoCamera
+from selfsup_jax.localization import consistency as consistency_lib
 from selfsup_jax.localization.localize import LocalizationSettings
+from selfsup_jax.odometry.trajectory import chain_odometry
 from selfsup_jax.plain import json_ready, plain_config
 from selfsup_jax.progress import Progress
 from selfsup_jax.training import checkpoints
+from selfsup_jax.training.data import read_odometry
 
 
 def _load_frames(experience: Experience, frames: np.ndarray, cache: DisparityCache, progress: Progress):
@@ -73,6 +76,8 @@ class _Setup:
     camera: StereoCamera
     T_sv: np.ndarray
     base_key: jax.Array
+    consistency: consistency_lib.ConsistencySettings
+    drive_poses: dict[str, np.ndarray] | None  # stage-1 VO as T_{k,0} per experience (the consistency check)
 
 
 def _check_inputs(config: Any, dataset: Dataset) -> tuple[tuple[str, ...], list[tuple[int, int]], list[str]]:
@@ -159,6 +164,7 @@ def _evaluate_pair(setup: _Setup, t: int, r: int, methods: dict, frames_out: dic
                                  methods_lib.IDENTITY, *methods_lib.identity_estimates(len(live_frames)),
                                  truth(T_world_map, assoc), truth(T_world_live, live_frames), setup.T_sv)
     timings[f"{key}/{methods_lib.IDENTITY}"] = time.perf_counter() - tick
+    checked = setup.consistency.window > 0 and all(n in setup.drive_poses for n in (teach.name, repeat.name))
     for name, method in methods.items():
         if isinstance(method, str):
             continue
@@ -171,6 +177,11 @@ def _evaluate_pair(setup: _Setup, t: int, r: int, methods: dict, frames_out: dic
             T_est, success, num_inliers = _localize_frames(
                 method, map_features, live_features, map_disparity, live_disparity, assoc, live_frames,
                 setup.camera, keys, int(config.batch_size), f"localize {key} {name} ({association})")
+            if checked:
+                frames_out[f"{association}/{key}/{name}/ransac_success"] = success
+                success = consistency_lib.confirmed(T_est, success, assoc, live_frames,
+                                                    setup.drive_poses[teach.name], setup.drive_poses[repeat.name],
+                                                    setup.consistency)
             report_lib.record_method(frames_out, results[association], held_out_masks.get(association),
                                      f"{association}/{key}", name, T_est, success, num_inliers,
                                      truth(T_world_map, assoc), truth(T_world_live, live_frames), setup.T_sv)
@@ -208,6 +219,18 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
     graph = associations.load_stage1_graph(pathlib.Path(stage1_dir) / "correspondences.npz", dataset) \
         if ("stage1" in names and stage1_dir) else None
     held_out = associations.held_out_frames(pathlib.Path(train_pairs), dataset) if train_pairs else None
+    consistency = consistency_lib.ConsistencySettings.from_config(config.consistency) \
+        if "consistency" in config else consistency_lib.ConsistencySettings()
+    drive_poses = None
+    if consistency.window > 0:
+        if not stage1_dir:
+            raise EvaluationError("config field 'consistency.window' > 0 needs the stage-1 VO of both drives: "
+                                  "set 'stage1.dir' to the build_pairs output")
+        drive_poses = {n: chain_odometry(vo) for n, vo in
+                       read_odometry(pathlib.Path(stage1_dir) / "correspondences.npz").items()}
+        notes.append(f"success = RANSAC's success confirmed by an earlier successful localization within "
+                     f"{consistency.window} repeat frames, carried along both drives' stage-1 VO, within "
+                     f"{consistency.max_translation:g} m and {consistency.max_rotation_deg:g}° (consistency.window)")
     methods, detections = methods_lib.build_methods(config, settings, learned or {})
     calib = dataset[pairs[0][0]].calibration
     setup = _Setup(
@@ -215,7 +238,7 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
         cache_root=cache_root, graph=graph, held_out=held_out,
         camera=StereoCamera(*(jnp.float32(getattr(calib, f)) for f in StereoCamera._fields)), T_sv=calib.T_sv,
         # Legacy uint32 keys stack and slice like any array; each live frame's key depends on its index only.
-        base_key=jax.random.PRNGKey(int(config.seed)))
+        base_key=jax.random.PRNGKey(int(config.seed)), consistency=consistency, drive_poses=drive_poses)
 
     frames_out: dict[str, np.ndarray] = {}
     results = {a: {"all": {}} | ({"held_out": {}} if held_out is not None else {}) for a in names}
@@ -225,6 +248,10 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
         if missing:
             notes.append(f"{dataset[t].name}→{dataset[r].name}: no stage-1 association, stage 1 left "
                          f"{', '.join(missing)} out (data-quality gate: the pairs stage's report.json 'quality')")
+        no_vo = [] if drive_poses is None else [dataset[i].name for i in (t, r) if dataset[i].name not in drive_poses]
+        if no_vo:
+            notes.append(f"{dataset[t].name}→{dataset[r].name}: no consistency check, stage 1 has no VO of "
+                         f"{', '.join(no_vo)}")
         timings.update(_evaluate_pair(setup, t, r, methods, frames_out, results))
         for shared in detections.values():
             shared["cache"].clear()  # detections are per pair of experiences
@@ -240,6 +267,7 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
         "associations": list(names),
         "frame_stride": int(config.frame_stride),
         "settings": dataclasses.asdict(settings),
+        "consistency": dataclasses.asdict(consistency),
         "config": plain_config(config),
         "results": results,
         "ground_truth": all(dataset[i].has_ground_truth for pair in pairs for i in pair),
