@@ -44,11 +44,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.ablation_gt_pairs.max_distance = 3.0   # metres between paired camera centres
     c.ablation_gt_pairs.seed = 0
     if not smoke:
-        # Stage 1 takes about 6.5 min since its VO got faster (about 14 before): the time goes to training,
-        # whose validation inliers still rose at step 800 (BUILD_NOTES, "Stage 1 on the default world").
-        c.train.num_steps = 1050
+        # The CPU config's 800 steps. 1050 (the time stage 1 freed) raised the validation and night inliers
+        # by a fifth but made every day pair less precise (Δy 0.037 / 0.019 / 0.035 -> 0.054 / 0.023 /
+        # 0.042 m, same run and data; BUILD_NOTES, "Night"), so the job is shorter instead.
         # Every third repeat frame (100 per pair) keeps the whole job within about 45 minutes on 2 cores
-        # with 2048 RANSAC hypotheses (--config.evaluate.frame_stride=1 evaluates all of them).
+        # (--config.evaluate.frame_stride=1 evaluates all of them).
         c.evaluate.frame_stride = 3
         # The classical methods at the learned keypoint budget too, when that budget is the smaller one
         # (one keypoint per cell: 512 at 128x256 with 8x8 cells, above the classical 500, so not by default).
