@@ -125,6 +125,13 @@ def test_metric_helpers_edge_cases():
                            estimated_offset=(np.zeros(0),) * 2, identity_lateral=np.zeros(0))
     assert s["lateral_slope"] is None and s["share_lateral_below_identity"] is None
     assert s["lateral_rmse_over_identity"] is None
+    # One success where the drives coincide: the identity is exact there, and no ratio to it is given.
+    lateral = np.array([0.44, 0.1])
+    success = np.array([True, False])
+    s = report_lib.summarize(success, np.array([12, 0]), lateral, np.zeros(2), identity_lateral=np.array([6e-10, 0.3]))
+    assert s["lateral_rmse_m"] == pytest.approx(0.44) and s["lateral_rmse_over_identity"] is None
+    s = report_lib.summarize(success, np.array([12, 0]), lateral, np.zeros(2), identity_lateral=np.array([0.02, 0.3]))
+    assert s["lateral_rmse_over_identity"] == pytest.approx(22.0)
 
 
 def test_validation_pose_metrics_against_identity():

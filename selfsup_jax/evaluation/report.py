@@ -23,6 +23,7 @@ from selfsup_jax.geometry import path_errors
 from selfsup_jax.localization import metrics
 
 REPORT_MD, REPORT_JSON, FRAMES_NPZ = "report.md", "report.json", "frames.npz"
+MIN_IDENTITY_RMSE_M = 1e-3  # the smallest identity RMSE a method's RMSE is divided by
 
 
 def frame_errors(T_map_live: np.ndarray, T_world_map: np.ndarray, T_world_live: np.ndarray,
@@ -118,7 +119,8 @@ def summarize(success: np.ndarray, num_inliers: np.ndarray, lateral: np.ndarray 
       lateral offset / yaw over the successful frames: 1 is perfect, 0 is the identity),
       share_lateral_below_identity (share of all frames, failed ones counting as not below, whose
       |lateral error| is below the identity's) and lateral_rmse_over_identity (lateral_rmse_m ÷ the
-      identity's lateral RMSE over the same successful frames).
+      identity's lateral RMSE over the same successful frames; None where that is below
+      `MIN_IDENTITY_RMSE_M`).
     """
     n = int(success.size)
     ok = success.astype(bool)
@@ -143,7 +145,9 @@ def summarize(success: np.ndarray, num_inliers: np.ndarray, lateral: np.ndarray 
         # On the same (successful) frames as the method's RMSE, so that succeeding only on easy frames
         # does not flatter the ratio.
         identity_rmse = rmse(np.asarray(identity_lateral, np.float64)[ok])
-        if rmse(lat) is not None and identity_rmse:
+        # Below a millimetre the identity is right on those frames and a ratio to it says nothing (a
+        # method that succeeded once where the drives coincide gave 0.44 m "= 7e8 × the identity").
+        if rmse(lat) is not None and identity_rmse is not None and identity_rmse >= MIN_IDENTITY_RMSE_M:
             ratio = rmse(lat) / identity_rmse
     return {
         "frames": n,
