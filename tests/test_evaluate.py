@@ -138,8 +138,12 @@ def test_missing_inputs_are_clear_errors(plane, tmp_path):
     with pytest.raises(EvaluationError, match="correspondences.npz.*not found"):
         associations.load_stage1_graph(tmp_path / "correspondences.npz", dataset)
     np.savez(tmp_path / "other.npz", names=np.array(["a", "b"]), edges=np.zeros((0, 2), np.int64))
-    with pytest.raises(EvaluationError, match="do not match"):
+    with pytest.raises(EvaluationError, match=r"other.npz: experiences \[.a., .b.\] are not among the dataset.s"):
         associations.load_stage1_graph(tmp_path / "other.npz", dataset)
+    # The dataset's own experiences, but not in its order: stage 1 of another dataset too.
+    np.savez(tmp_path / "swapped.npz", names=np.array(["exp_01", "exp_00"]), edges=np.zeros((0, 2), np.int64))
+    with pytest.raises(EvaluationError, match="swapped.npz.*in its order"):
+        associations.load_stage1_graph(tmp_path / "swapped.npz", dataset)
     with pytest.raises(checkpoints.CheckpointError, match="config.json.*not found"):
         checkpoints.load_learned(tmp_path / "no_such_workdir")
     workdir = tmp_path / "train"
