@@ -433,8 +433,12 @@ def test_tiny_configs_fit_each_other(tiny_world, stage1_cache, tmp_path):
     assert train_config.model.image_height == 0 and train_config.model.image_width == 0
     train_config.data_dir, train_config.pairs_dir = str(tiny_world), str(tmp_path / "pairs")
     train_config.cache_dir = str(stage1_cache)
+    # With a curriculum over two steps from half the manifest: step 2's batch comes from 3/4 of it.
+    train_config.train.curriculum_steps, train_config.train.curriculum_start = 2, 0.5
     final = train_and_evaluate(train_config, tmp_path / "train")
     assert final["step"] == train_config.train.num_steps == 2 and np.isfinite(final["train_loss"])
+    logged = [json.loads(line) for line in (tmp_path / "train" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["curriculum_share"] for r in logged if r.get("split") == "train"][-1] == pytest.approx(0.75)
     saved = checkpoints.read_config(tmp_path / "train").model
     camera = get_world_config("tiny").camera
     assert (saved.image_height, saved.image_width) == (camera.height, camera.width) == (64, 128)

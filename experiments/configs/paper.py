@@ -67,6 +67,11 @@ def get_config(arg=None):
     config.train.min_inliers = 6  # fewer RANSAC inliers: the pair is left out of the loss
     config.train.temporal_fraction = 0.0  # share of batch pairs replaced by neighbouring frames of one drive
     config.train.temporal_max_gap = 3  # those neighbours are 1..temporal_max_gap frames apart
+    # Curriculum over the lighting gap (training/curriculum.py): cross-drive pairs of similar light
+    # first, night last; batches are drawn from the easiest `curriculum_start` share of the manifest at
+    # step 0, growing linearly to all of it at step `curriculum_steps` (0 = no curriculum).
+    config.train.curriculum_steps = 0
+    config.train.curriculum_start = 0.5
     # Levers beyond the paper (all off here; experiments/configs/cpu.py turns them on, BUILD_NOTES has
     # the ablation): temporal pairs' teacher, E-step re-scoring and gating, spread and score terms.
     config.train.temporal_target = "estep"  # temporal pairs train against 'estep' (the paper) or 'vo' (stage-1 VO)

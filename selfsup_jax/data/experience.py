@@ -262,3 +262,11 @@ class Dataset:
     def index(self, name: str) -> int:
         return self.names.index(name)
 
+
+def mean_brightness(dataset: Dataset, samples: int = 8) -> dict[str, float]:
+    """{experience name: mean intensity of `samples` evenly spaced left images} (no pose, no label)."""
+    out = {}
+    for e in dataset:
+        frames = np.unique(np.linspace(0, len(e) - 1, min(samples, len(e))).round().astype(int))
+        out[e.name] = float(np.mean([e.left(int(k)).mean() for k in frames]))
+    return out

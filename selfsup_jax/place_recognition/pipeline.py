@@ -42,7 +42,7 @@ import numpy as np
 
 from selfsup_jax import atomic, locking, plotting
 from selfsup_jax.data.disparity import DisparityCache, default_cache_dir
-from selfsup_jax.data.experience import DataError, Dataset
+from selfsup_jax.data.experience import DataError, Dataset, mean_brightness
 from selfsup_jax.data.folder import refuse_existing, staged_folder
 from selfsup_jax.data.loading import load_dataset
 from selfsup_jax.data.pairs import TRAIN_FILE, VAL_FILE, Pairs, write_pairs
@@ -273,11 +273,7 @@ def run_seqslam(query: np.ndarray, reference: np.ndarray, settings: ml_collectio
 
 def darkest_experience(dataset: Dataset, samples: int = 8) -> int:
     """Index of the experience whose left images are darkest on average (a few evenly spaced frames)."""
-    means = []
-    for e in dataset:
-        frames = np.unique(np.linspace(0, len(e) - 1, min(samples, len(e))).round().astype(int))
-        means.append(np.mean([e.left(k).mean() for k in frames]))
-    return int(np.argmin(means))
+    return int(np.argmin(list(mean_brightness(dataset, samples).values())))
 
 
 def _precision(distances: np.ndarray, thresholds) -> dict[str, float]:

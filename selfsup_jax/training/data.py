@@ -25,6 +25,7 @@ from selfsup_jax.data.disparity import DisparityCache
 from selfsup_jax.data.pairs import Pairs
 from selfsup_jax.data.transforms import invert
 from selfsup_jax.odometry.trajectory import chain_odometry
+from selfsup_jax.training.curriculum import Curriculum
 from selfsup_jax.training.step import Batch
 
 _INTRINSICS = geometry.StereoCamera._fields
@@ -108,11 +109,17 @@ def read_exclusions(path: str | pathlib.Path) -> dict[str, set[int] | None]:
 
 def training_rows(step: int, batch_size: int, pairs: Pairs, dataset: Dataset, seed: int,
                   temporal_fraction: float = 0.0, temporal_max_gap: int = 3,
-                  excluded: dict[str, set[int] | None] | None = None) -> list[Row]:
-    """The B pairs of the batch taken at `step`: manifest rows in `train_indices` order, each slot
-    replaced with probability `temporal_fraction` by a `temporal_rows` pair (never touching what
-    `excluded` names); a function of the step."""
-    rows = manifest_rows(pairs, train_indices(step, batch_size, len(pairs), seed))
+                  excluded: dict[str, set[int] | None] | None = None,
+                  curriculum: Curriculum | None = None) -> list[Row]:
+    """The B pairs of the batch taken at `step`: manifest rows in `train_indices` order (with a
+    `curriculum`: over its easiest `admitted(step)` rows), each slot replaced with probability
+    `temporal_fraction` by a `temporal_rows` pair (never touching what `excluded` names); a function
+    of the step."""
+    if curriculum is None:
+        index = train_indices(step, batch_size, len(pairs), seed)
+    else:
+        index = curriculum.order[train_indices(step, batch_size, curriculum.admitted(step), seed)]
+    rows = manifest_rows(pairs, index)
     if temporal_fraction > 0:
         rng = np.random.default_rng([seed, step, 1])
         slots = np.flatnonzero(rng.random(batch_size) < temporal_fraction)

@@ -46,6 +46,7 @@ from selfsup_jax.localization import metrics
 from selfsup_jax.progress import Progress
 from selfsup_jax.training import checkpoints, classical_teacher, losses, parallel, relight
 from selfsup_jax.training import curves as curves_lib
+from selfsup_jax.training import curriculum as curriculum_lib
 from selfsup_jax.training import data as data_lib
 from selfsup_jax.training import state as state_lib
 from selfsup_jax.training import step as step_lib
@@ -285,6 +286,7 @@ class _Data(NamedTuple):
     teacher: Any
     night: set[str]
     config: ml_collections.ConfigDict  # with the image size taken from the data where it was unset
+    curriculum: Any  # `curriculum.Curriculum` over the training manifest, or None
 
 
 def _open_data(config: ml_collections.ConfigDict, settings: losses.LossSettings) -> _Data:
@@ -332,7 +334,13 @@ def _open_data(config: ml_collections.ConfigDict, settings: losses.LossSettings)
     _check_image_size(config, val_loader.image_shape, str(pairs_dir / VAL_FILE))
     # "Day" pairs (monitoring): neither experience is labelled night in its metadata.
     night = {e.name for e in dataset if str(e.metadata.get("label", "")).lower() == "night"}
-    return _Data(dataset, train_loader, val_loader, excluded, teacher, night, config)
+    # Pairs of similar light first, night last (`curriculum`; image brightness only, no pose).
+    ramp = int(train_cfg.get("curriculum_steps", 0))
+    if ramp < 0:
+        raise ValueError(f"config field 'train.curriculum_steps' must be >= 0 (0 = no curriculum), got {ramp}")
+    curriculum = curriculum_lib.Curriculum.from_pairs(
+        train_loader.pairs, dataset, float(train_cfg.get("curriculum_start", 0.5)), ramp) if ramp else None
+    return _Data(dataset, train_loader, val_loader, excluded, teacher, night, config, curriculum)
 
 
 class _Monitor:
@@ -363,7 +371,7 @@ class _Monitor:
         num_target = int(train_cfg.get("num_target_pairs", 0)) if settings.loss != "supervised" else 0
         self.target_rows = [r for s in range(1, -(-num_target // batch_size) + 1)
                             for r in data_lib.training_rows(s, batch_size, data.train_loader.pairs, dataset, seed,
-                                                            *temporal, data.excluded)]
+                                                            *temporal, data.excluded, data.curriculum)]
         target_names = {n for r in self.target_rows for n in (r[0], r[2])}
         self.with_target_gt = bool(self.target_rows) and all(dataset[n].has_ground_truth for n in target_names)
         self.target_gt = data_lib.relative_ground_truth(dataset, self.target_rows) if self.with_target_gt else None
@@ -457,7 +465,7 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
     ckpt_every = int(train_cfg.checkpoint_every)
     prefetch = data_lib.Prefetcher(
         lambda s: train_loader.load_rows(data_lib.training_rows(s, batch_size, train_loader.pairs, dataset, seed,
-                                                                *temporal, data.excluded)),
+                                                                *temporal, data.excluded, data.curriculum)),
         start, num_steps)
     progress = Progress("train", total=num_steps - start, unit="steps", interval=10.0)
     last_train: dict = {}
@@ -467,7 +475,9 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
             state, metrics = train_step(state, batch, jax.random.fold_in(root_key, step))
             if step % log_every == 0 or step == num_steps:
                 last_train = _scalars(jax.device_get(metrics))
-                log.write({"step": step, "split": "train", **last_train,
+                # The share of the manifest (easiest light first) this step's batch was drawn from.
+                schedule = {"curriculum_share": data.curriculum.share(step - 1)} if data.curriculum else {}
+                log.write({"step": step, "split": "train", **last_train, **schedule,
                            TIME_KEY: {"wall": time.time(), "elapsed": time.time() - t0}})
             validated = step % eval_every == 0 or step == num_steps
             if validated:
