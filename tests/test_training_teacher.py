@@ -304,3 +304,5 @@ def test_read_odometry_names_the_file_for_a_bare_array(tmp_path):
     (tmp_path / "vo.npy").rename(tmp_path / "correspondences.npz")
     with pytest.raises(DataError, match="correspondences.npz"):
         data_lib.read_odometry(tmp_path / "correspondences.npz")
+    with pytest.raises(DataError, match=r"none\.npz: missing; the stage-1 VO"):
+        data_lib.read_odometry(tmp_path / "none.npz")

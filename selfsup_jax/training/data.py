@@ -147,8 +147,9 @@ def read_odometry(path: str | pathlib.Path) -> dict[str, np.ndarray]:
     """{experience name: (N−1, 4, 4) VO, vo[k] = T_{k+1,k}} from a stage-1 correspondences.npz."""
     path = pathlib.Path(path)
     if not path.is_file():
-        raise DataError(f"{path}: missing; the VO prior of temporal pairs (train.temporal_target='vo') "
-                        f"comes from the stage-1 output (build_pairs)")
+        raise DataError(f"{path}: missing; the stage-1 VO (the prior of temporal pairs with "
+                        f"train.temporal_target='vo', the evaluation's consistency check) comes from the "
+                        f"stage-1 output (build_pairs)")
     try:
         with np.load(path, allow_pickle=False) as f:
             names = [str(n) for n in f["names"]]
