@@ -7,12 +7,11 @@ keyframe K_m to K_n and along the repeat VO from live frame L_m to L_n,
     T_{K_n L_n} ≈ T_{K_n K_m} · T_{K_m L_m} · T_{L_m L_n},
 
 with an error of a few frames of VO drift. A RANSAC blunder (a consistent set of wrong matches) agrees
-with no recent localization; two blunders on different frames rarely agree with each other. So
-`confirmed` keeps a successful localization only where a recent successful one,
-carried this way, agrees with it within a translation and rotation tolerance, where "recent" is
-within `window` frames of the repeat drive (the VO drift of a few metres stays well under the
-tolerance). It is causal: a repeat
-run online can apply it as each frame arrives. No ground truth is involved.
+with no recent localization, and two blunders on different frames rarely agree with each other. So
+`confirmed` keeps a successful localization only where a successful one of the previous `window`
+repeat frames, carried this way, agrees with it within a translation and a rotation tolerance (the
+drift of a few metres of VO stays well under them). It is causal: a repeat run online can apply it as
+each frame arrives. No ground truth is involved.
 """
 
 from __future__ import annotations
