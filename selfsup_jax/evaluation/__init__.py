@@ -35,6 +35,12 @@ frame, and Δy RMSE ÷ the identity's Δy RMSE on the same successful frames. Wh
 also reported on the frames whose teach and repeat images never appeared in a training pair
 ('held-out').
 
+Temporal consistency (`config.consistency.window` > 0, off by default; needs the stage-1 folder for
+both drives' VO): a method's success on a frame then also needs an earlier successful localization
+within the window, carried along both drives' VO, to agree with it (`localization.consistency`);
+frames.npz keeps RANSAC's own verdict as '<assoc>/<pair>/<method>/ransac_success'. The identity is not
+checked.
+
 Outputs in OUT (written to a temporary folder, then renamed): report.md, report.json, frames.npz (per
 frame results), inliers_<assoc>_<teach>_<repeat>.png, errors_<assoc>_{lateral,heading}.png,
 offsets_<assoc>_<teach>_<repeat>_<method>.png (estimated against true lateral offset).
