@@ -5,8 +5,9 @@ r"""The temporal consistency check (`localization.consistency`) replayed on a fi
 
 Reads the evaluation's frames.npz and report.json (estimates, RANSAC's verdicts, ground-truth errors)
 and the stage-1 VO, applies `consistency.confirmed` with each window and tolerance, and prints per
-pair and method: success, median inliers, Δy RMSE (m) and its ratio to the identity's over the same
-frames, Δθ RMSE (°), median |Δy|. No localization is rerun; ground truth only scores.
+pair and method the report's metrics (`evaluation.report.summarize`): success, median inliers over
+all frames, Δy RMSE (m) and its ratio to the identity's over the same frames, Δθ RMSE (°), median
+|Δy|. No localization is rerun; ground truth only scores.
 """
 
 from __future__ import annotations
@@ -17,10 +18,10 @@ import pathlib
 import numpy as np
 from absl import app, flags
 
+from selfsup_jax.evaluation import report as report_lib
 from selfsup_jax.evaluation.methods import IDENTITY
 from selfsup_jax.localization import consistency
-from selfsup_jax.odometry.trajectory import chain_odometry
-from selfsup_jax.training.data import read_odometry
+from selfsup_jax.training.data import read_drive_poses
 
 _EVAL = flags.DEFINE_string("eval", None, "evaluation output folder (frames.npz, report.json)", required=True)
 _PAIRS = flags.DEFINE_string("pairs", None, "build_pairs output folder (correspondences.npz)", required=True)
@@ -30,13 +31,12 @@ _ASSOCIATION = flags.DEFINE_string("association", "ground_truth", "association t
 
 
 def _row(success, inliers, lateral, heading, identity_lateral):
-    ok = success.astype(bool)
-    if not ok.any():
+    m = report_lib.summarize(success, inliers, lateral, heading, identity_lateral=identity_lateral)
+    if not m["successes"]:
         return f"{0:4.0%}  –"
-    rmse = lambda x: float(np.sqrt(np.mean(x[ok] ** 2)))  # noqa: E731
-    return (f"{ok.mean():4.0%}  {np.median(inliers[ok]):5.1f}  Δy {rmse(lateral):.3f} "
-            f"({rmse(lateral) / rmse(identity_lateral):.2f}×)  Δθ {np.degrees(rmse(heading)):.2f}°  "
-            f"median |Δy| {np.median(np.abs(lateral[ok])):.3f}")
+    ratio = "–" if m["lateral_rmse_over_identity"] is None else f"{m['lateral_rmse_over_identity']:.2f}×"
+    return (f"{m['success_rate']:4.0%}  {m['median_inliers']:5.1f}  Δy {m['lateral_rmse_m']:.3f} ({ratio})  "
+            f"Δθ {m['heading_rmse_deg']:.2f}°  median |Δy| {m['lateral_median_abs_m']:.3f}")
 
 
 def main(argv):
@@ -44,7 +44,7 @@ def main(argv):
     folder = pathlib.Path(_EVAL.value)
     report = json.loads((folder / "report.json").read_text())
     frames = dict(np.load(folder / "frames.npz"))
-    poses = {n: chain_odometry(vo) for n, vo in read_odometry(pathlib.Path(_PAIRS.value) / "correspondences.npz").items()}
+    poses = read_drive_poses(pathlib.Path(_PAIRS.value) / "correspondences.npz")
     methods = [m for m in report["methods"] if m not in report.get("unavailable", {})]
     a = _ASSOCIATION.value
     for pair in report["pairs"]:

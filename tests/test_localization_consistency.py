@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from selfsup_jax.localization import consistency
+from selfsup_jax.localization import consistency, metrics
 
 
 def _pose(rotvec, xyz):
@@ -27,11 +27,12 @@ def _drives(rng, n_teach=30, n_repeat=24):
 
 
 def test_disagreement_is_the_translation_and_angle_of_the_relative_pose():
+    # The check measures agreement with `metrics.pose_errors` (of T_reference⁻¹ · T_estimate).
     a = _pose((0.1, -0.2, 0.3), (1.0, 2.0, -1.0))
     b = a @ _pose((0.0, 0.0, np.radians(2.5)), (0.3, 0.0, 0.4))
-    dt, dr = consistency.disagreement(a, b)
+    dt, dr = metrics.pose_errors(b, a)
     np.testing.assert_allclose([dt, dr], [0.5, 2.5], atol=1e-9)
-    dt, dr = consistency.disagreement(np.stack([a, a]), np.stack([a, b]))
+    dt, dr = metrics.pose_errors(np.stack([a, b]), np.stack([a, a]))
     np.testing.assert_allclose(dt, [0.0, 0.5], atol=1e-9)
     np.testing.assert_allclose(dr, [0.0, 2.5], atol=1e-6)
 

@@ -24,11 +24,10 @@ from selfsup_jax.evaluation.errors import EvaluationError
 from selfsup_jax.geometry import StereoCamera
 from selfsup_jax.localization import consistency as consistency_lib
 from selfsup_jax.localization.localize import LocalizationSettings
-from selfsup_jax.odometry.trajectory import chain_odometry
 from selfsup_jax.plain import json_ready, plain_config
 from selfsup_jax.progress import Progress
 from selfsup_jax.training import checkpoints
-from selfsup_jax.training.data import read_odometry
+from selfsup_jax.training.data import read_drive_poses
 
 
 def _load_frames(experience: Experience, frames: np.ndarray, cache: DisparityCache, progress: Progress):
@@ -226,8 +225,7 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
         if not stage1_dir:
             raise EvaluationError("config field 'consistency.window' > 0 needs the stage-1 VO of both drives: "
                                   "set 'stage1.dir' to the build_pairs output")
-        drive_poses = {n: chain_odometry(vo) for n, vo in
-                       read_odometry(pathlib.Path(stage1_dir) / "correspondences.npz").items()}
+        drive_poses = read_drive_poses(pathlib.Path(stage1_dir) / "correspondences.npz")
         notes.append(f"success = RANSAC's success confirmed by an earlier successful localization within "
                      f"{consistency.window} repeat frames, carried along both drives' stage-1 VO, within "
                      f"{consistency.max_translation:g} m and {consistency.max_rotation_deg:g}° (consistency.window)")

@@ -21,6 +21,7 @@ import dataclasses
 import numpy as np
 
 from selfsup_jax.data.transforms import invert
+from selfsup_jax.localization import metrics
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,17 +40,6 @@ class ConsistencySettings:
     def from_config(cls, config) -> "ConsistencySettings":
         return cls(window=int(config.window), max_translation=float(config.max_translation),
                    max_rotation_deg=float(config.max_rotation_deg))
-
-
-def disagreement(T_a: np.ndarray, T_b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Translation (m) and rotation angle (degrees) of T_a⁻¹ T_b, for (..., 4, 4) stacks."""
-    D = invert(np.asarray(T_a, np.float64)) @ np.asarray(T_b, np.float64)
-    R = D[..., :3, :3]
-    # atan2 of the sine (half the skew part's norm) and cosine: accurate at small angles, unlike arccos.
-    skew = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
-    cos = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
-    angle = np.arctan2(np.linalg.norm(skew, axis=-1) / 2.0, cos)
-    return np.linalg.norm(D[..., :3, 3], axis=-1), np.degrees(angle)
 
 
 def carried(T_map_live: np.ndarray, teach_poses: np.ndarray, repeat_poses: np.ndarray,
@@ -82,8 +72,8 @@ def confirmed(T_map_live: np.ndarray, success: np.ndarray, teach_frames: np.ndar
       settings: window and tolerances.
     Returns:
       (F,) bool: success and agreement with at least one successful estimate of the previous
-      `settings.window` live frames, carried to this frame. The first successful frame has nothing to agree with and is
-      not confirmed.
+      `settings.window` live frames, carried to this frame. The first successful frame has nothing
+      to agree with and is not confirmed.
     """
     success = np.asarray(success, bool)
     if settings.window == 0:
@@ -98,7 +88,7 @@ def confirmed(T_map_live: np.ndarray, success: np.ndarray, teach_frames: np.ndar
         for m in reversed(recent):
             predicted = carried(T_map_live[m], teach_poses, repeat_poses, (teach_frames[m], live_frames[m]),
                                 (teach_frames[n], live_frames[n]))
-            dt, dr = disagreement(predicted, T_map_live[n])
+            dt, dr = metrics.pose_errors(T_map_live[n], predicted)  # of predicted⁻¹ · estimate
             if dt <= settings.max_translation and dr <= settings.max_rotation_deg:
                 out[n] = True
                 break

@@ -121,14 +121,18 @@ def pose_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[np.ndarray, np.nda
     """Translation (m) and rotation angle (deg) of the error transform T_gt⁻¹ · T_est.
 
     Args:
-      T_est, T_gt: (K, 4, 4) estimated and true relative poses.
+      T_est, T_gt: (..., 4, 4) estimated and reference poses.
     Returns:
-      (translation, rotation), each (K,) float64.
+      (translation, rotation), each (...) float64.
     """
     T_err = np.linalg.inv(np.asarray(T_gt, np.float64)) @ np.asarray(T_est, np.float64)
-    translation = np.linalg.norm(T_err[:, :3, 3], axis=-1)
-    cos = np.clip((np.trace(T_err[:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1.0, 1.0)
-    return translation, np.degrees(np.arccos(cos))
+    translation = np.linalg.norm(T_err[..., :3, 3], axis=-1)
+    R = T_err[..., :3, :3]
+    # atan2 of the sine (half the skew part's norm) and the cosine: accurate at small angles, where
+    # arccos of a cosine near 1 leaves ~1e-6° of rounding.
+    skew = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    cos = (np.trace(R, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return translation, np.degrees(np.arctan2(np.linalg.norm(skew, axis=-1) / 2.0, cos))
 
 
 def identity_comparison(T_est: np.ndarray, T_gt: np.ndarray, success: np.ndarray) -> dict:

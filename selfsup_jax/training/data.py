@@ -162,6 +162,12 @@ def read_odometry(path: str | pathlib.Path) -> dict[str, np.ndarray]:
     return odometry
 
 
+def read_drive_poses(path: str | pathlib.Path) -> dict[str, np.ndarray]:
+    """{experience name: (N, 4, 4) T_{k,0}}, the stage-1 VO of a correspondences.npz chained
+    (`read_odometry`, `odometry.chain_odometry`)."""
+    return {name: chain_odometry(vo) for name, vo in read_odometry(path).items()}
+
+
 def odometry_pose(poses: np.ndarray, source: int, target: int) -> np.ndarray:
     """(4, 4) T_ts of frames `source` → `target` of one drive, T_{t,0} · T_{s,0}⁻¹.
 
