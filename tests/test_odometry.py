@@ -3,6 +3,7 @@
 import pathlib
 
 import cv2
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -176,6 +177,40 @@ def test_without_a_previous_motion_tracking_also_starts_from_forward_motions():
     assert stub.starts == [0.7, 0.7]
 
 
+@pytest.mark.parametrize("track_inliers, expected_kinds", [
+    (60, ["klt", "klt"]),  # enough: no descriptor matching
+    (20, ["klt", "klt", "guided", "unguided"]),  # too few: matches too, tracks not repeated
+])
+def test_after_a_tracked_pose_tracks_come_first(track_inliers, expected_kinds, monkeypatch):
+    from selfsup_jax.odometry import stereo_vo
+
+    params = stereo_vo.VOParams(klt_below=40, klt_rounds=2)
+    prior = forward_motion(np.eye(4), 1.0)
+
+    class Stub:
+        def __init__(self):
+            self.params, self.camera, self.kinds = params, None, []
+
+        def acceptable(self, candidate, prior):
+            return candidate.success
+
+        def pose(self, src, trg, k, kind, allowed=None, T_pred=None):
+            self.kinds.append(kind)
+            if kind == "klt":
+                return stereo_vo._PairPose(kind, prior, track_inliers, True, 100, 100)
+            return stereo_vo._PairPose(kind, np.eye(4), 0, False, 0, 0)
+
+    stub = Stub()
+    monkeypatch.setattr(stereo_vo, "guided_candidates", lambda *args: None)
+    previous = type("Frame", (), {"uv": np.zeros((0, 2)), "uvd": np.zeros((0, 3)), "valid": np.zeros(0, bool)})()
+    candidates = stereo_vo._candidate_poses(stub, previous, previous, 5, prior, last_kind="klt")
+    assert stub.kinds == expected_kinds
+    assert [c.kind for c in candidates] == expected_kinds
+    stub.kinds = []  # after a pose from matches the order is matches first
+    stereo_vo._candidate_poses(stub, previous, previous, 5, prior, last_kind="matches")
+    assert stub.kinds == ["guided", "unguided", "klt", "klt"]
+
+
 def test_refine_disparity_and_tracking_recover_subpixel_shifts():
     rng = np.random.default_rng(3)
     texture = cv2.GaussianBlur(rng.integers(0, 256, (120, 200)).astype(np.float32), (0, 0), 1.5)
@@ -283,3 +318,25 @@ def test_vo_on_the_tiny_world(tmp_path):
     assert info["fallback"].sum() <= 5
     vo_night, info_night = estimate_odometry(night, cache, progress=False, **_TINY)
     assert np.all(np.isfinite(vo_night)) and vo_night.shape == (len(night) - 1, 4, 4)
+
+
+def test_reprojection_jacobian_matches_forward_differentiation():
+    from selfsup_jax.geometry import se3
+    from selfsup_jax.geometry.stereo import stereo_to_points
+    from selfsup_jax.odometry.stereo_vo import _reprojection_residuals
+    rng = np.random.default_rng(3)
+    calib = StereoCalibration(fu=200.0, fv=210.0, cu=128.0, cv=64.0, baseline=0.24, width=256, height=128)
+    camera = StereoCamera.from_calibration(calib)
+    p = np.stack([rng.uniform(-4, 4, 30), rng.uniform(-1, 1.5, 30), rng.uniform(3, 25, 30)], 1)
+    with jax.enable_x64(True):
+        T = jnp.asarray(_pose([0.1, 1.0, 0.05], 0.05, [0.05, -0.02, -0.9]), jnp.float64)
+        uvd_src = jnp.asarray(_project(p, 200.0, 210.0, 128.0, 64.0, 0.24)) + 0.3
+        uvd_trg = jnp.asarray(_project(p + [0.2, 0.0, -1.0], 200.0, 210.0, 128.0, 64.0, 0.24)) - 0.2
+        p_src, _ = stereo_to_points(uvd_src, camera)
+        p_trg, _ = stereo_to_points(uvd_trg, camera)
+        _, _, J = _reprojection_residuals(T, uvd_src, uvd_trg, p_src, p_trg, camera, with_jacobian=True)
+        numeric = jax.jacfwd(lambda xi: _reprojection_residuals(se3.exp(xi) @ T, uvd_src, uvd_trg, p_src, p_trg,
+                                                                camera)[0])(jnp.zeros(6, jnp.float64))
+    assert J.shape == (60, 3, 6)
+    np.testing.assert_allclose(np.asarray(J), np.asarray(numeric), rtol=1e-7, atol=1e-7)
+    assert np.abs(np.asarray(numeric)).max() > 1.0

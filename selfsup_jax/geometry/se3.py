@@ -67,11 +67,21 @@ def compose(T_ab: jax.Array, T_bc: jax.Array) -> jax.Array:
 
 
 @jax.jit
+def rotate_points(C_ab: jax.Array, p_b: jax.Array) -> jax.Array:
+    """Applies rotations (or any 3 × 3 matrices) C_ab (..., 3, 3) to points p_b (..., N, 3).
+
+    Written as three broadcast products of coordinate and matrix column: XLA on CPUs runs an
+    (N, 3) × (3, 3) matmul as a library call that costs 5–9× this fused elementwise loop
+    (`experiments/benchmarks/geometry_ops.py`).
+    """
+    C = C_ab[..., None, :, :]
+    return p_b[..., 0:1] * C[..., 0] + p_b[..., 1:2] * C[..., 1] + p_b[..., 2:3] * C[..., 2]
+
+
+@jax.jit
 def transform_points(T_ab: jax.Array, p_b: jax.Array) -> jax.Array:
     """Applies T_ab (..., 4, 4) to points p_b (..., N, 3) (or (N, 3)); returns p_a with the broadcast shape."""
-    C_ab = T_ab[..., :3, :3]
-    r_ab = T_ab[..., None, :3, 3]
-    return jnp.matmul(p_b, jnp.swapaxes(C_ab, -1, -2)) + r_ab
+    return rotate_points(T_ab[..., :3, :3], p_b) + T_ab[..., None, :3, 3]
 
 
 def _exp_coefficients(theta2: jax.Array):

@@ -69,6 +69,8 @@ class DirectParams:
       rescale: correct the translation's length last, from a regression of the stereo disparities on
         the disparities that the temporal image motion alone implies (`_motion_disparity`, `stereo_scale`).
       rescale_radius: the motion disparity of a pixel is fitted over its (2r + 1)² neighbourhood.
+      rescale_every: the motion disparities are fitted for every this-many-th aligned pixel only (the
+        pixels are in raster order, so the subset covers the image as the whole set does).
       rescale_iterations: Gauss–Newton steps of each pixel's motion disparity.
       rescale_min_information: pixels whose motion disparity has less Gauss–Newton information
         (grey levels² per pixel² of disparity) than this are not used for the scale.
@@ -91,6 +93,7 @@ class DirectParams:
     disparity_prior_weight: float = 5.0
     rescale: bool = True
     rescale_radius: int = 1
+    rescale_every: int = 2
     rescale_iterations: int = 10
     rescale_min_information: float = 100.0
     rescale_min_pixels: int = 100
@@ -191,7 +194,7 @@ def _warp(T_ts, disparity, uv, camera):
     z = fu * b / d
     p = jnp.stack([(uv[:, 0] - cu) * z / fu, (uv[:, 1] - cv) * z / fv, z], axis=-1)
     C, r_t = T_ts[:3, :3], T_ts[:3, 3]
-    return d, p @ C.T + r_t, (-p / d[:, None]) @ C.T
+    return d, se3.rotate_points(C, p) + r_t, se3.rotate_points(C, -p / d[:, None])
 
 
 def _project_left(q, camera):
@@ -215,8 +218,13 @@ def _image_stack(images: jax.Array) -> jax.Array:
     return jnp.stack([images, gu, gv], axis=-1)
 
 
-def _stereo_photometric(T_ts, ab, disparity, uv, reference, stack, camera, scale):
-    """Residuals and Jacobians of each source pixel in the three other images at one pyramid level.
+# The images a source pixel is compared with, in this order (`_stereo_photometric`).
+SOURCE_RIGHT, TARGET_LEFT, TARGET_RIGHT = 0, 1, 2
+ALL_IMAGES = (SOURCE_RIGHT, TARGET_LEFT, TARGET_RIGHT)
+
+
+def _stereo_photometric(T_ts, ab, disparity, uv, reference, stack, camera, scale, images=ALL_IMAGES):
+    """Residuals and Jacobians of each source pixel in (some of) the three other images at one level.
 
     Image order: source right, target left, target right. A pixel (u, v) of the source left image
     with disparity d is seen at (u − d, v) in the source right image and, moved by T_ts, at its
@@ -226,11 +234,15 @@ def _stereo_photometric(T_ts, ab, disparity, uv, reference, stack, camera, scale
     Args:
       T_ts: (4, 4); ab: (3, 2) brightness parameters; disparity: (N,) current source disparities.
       uv: (N, 2) source pixels (full resolution); reference: (N,) their source-left intensities.
-      stack: (3, h, w, 3) level images with their d/du, d/dv (`_image_stack`).
+      stack: (K, h, w, 3) level images with their d/du, d/dv (`_image_stack`), one per entry of
+        `images`.
       camera: full-resolution intrinsics; scale: the level's downsampling factor.
+      images: which of the three images (static; a sorted tuple of their indices) to compare with.
+        The pose-only stages use the target left image alone: the others' residuals do not depend on
+        the pose, so they would only add zero rows.
     Returns:
-      r: (N, 3) residuals; J_g: (N, 3, 12) w.r.t. (ξ, ab.ravel()); J_d: (N, 3) w.r.t. disparity;
-      inside: (N, 3) bool.
+      r: (N, K) residuals; J_g: (N, K, 6 + 2K) w.r.t. (ξ, the brightness parameters of the K images,
+      ab[images].ravel()); J_d: (N, K) w.r.t. disparity; inside: (N, K) bool.
     """
     fu, b = camera.fu, camera.baseline
     d, q, dq_dd = _warp(T_ts, disparity, uv, camera)
@@ -241,27 +253,35 @@ def _stereo_photometric(T_ts, ab, disparity, uv, reference, stack, camera, scale
     right = left - jnp.stack([fu * b * inv_z, zeros], axis=-1)
     dr_dq = dl_dq.at[:, 0, 2].set(-fu * (x - b) * inv_z ** 2)
     src_right = uv - jnp.stack([d, zeros], axis=-1)
-    positions = jnp.stack([src_right, left, right], axis=1)  # (N, 3, 2)
+    positions = jnp.stack([(src_right, left, right)[k] for k in images], axis=1)  # (N, K, 2)
     level_uv = _level_coordinates(positions, scale)
     height, width = stack.shape[1:3]
     inside = ((level_uv[..., 0] >= 1) & (level_uv[..., 0] <= width - 2) & (level_uv[..., 1] >= 1)
               & (level_uv[..., 1] <= height - 2))
-    inside = inside & jnp.stack([jnp.ones_like(front), front, front], axis=1)
-    sampled = jax.vmap(bilinear_sample, in_axes=(0, 1), out_axes=1)(stack, level_uv)  # (N, 3, 3)
-    intensity, g = sampled[..., 0], sampled[..., 1:] / scale  # (N, 3), (N, 3, 2)
-    gain = 1.0 + ab[:, 0]
-    r = intensity * gain + ab[:, 1] - reference[:, None]
-    gq_left = jnp.einsum("nk,nkj->nj", g[:, 1], dl_dq) * gain[1]  # (N, 3) d r / d q
-    gq_right = jnp.einsum("nk,nkj->nj", g[:, 2], dr_dq) * gain[2]
+    seen = {SOURCE_RIGHT: jnp.ones_like(front), TARGET_LEFT: front, TARGET_RIGHT: front}
+    inside = inside & jnp.stack([seen[k] for k in images], axis=1)
+    sampled = jax.vmap(bilinear_sample, in_axes=(0, 1), out_axes=1)(stack, level_uv)  # (N, K, 3)
+    intensity, g = sampled[..., 0], sampled[..., 1:] / scale  # (N, K), (N, K, 2)
+    gain = 1.0 + ab[jnp.asarray(images), 0]
+    r = intensity * gain + ab[jnp.asarray(images), 1] - reference[:, None]
     def pose_jacobian(gq):  # d r / d ξ = gq · [I | −q^]
         return jnp.concatenate([gq, jnp.cross(q, gq)], axis=-1)
-    J_pose = jnp.stack([jnp.zeros((len(x), 6), x.dtype), pose_jacobian(gq_left), pose_jacobian(gq_right)], axis=1)
+    J_pose, J_d = [], []
+    for i, k in enumerate(images):
+        if k == SOURCE_RIGHT:  # does not depend on the pose
+            J_pose.append(jnp.zeros((len(x), 6), x.dtype))
+            J_d.append(-g[:, i, 0] * gain[i])
+        else:
+            dp_dq = dl_dq if k == TARGET_LEFT else dr_dq  # (N, 2, 3); products written out, not a batched dot
+            gq = (g[:, i, :1] * dp_dq[:, 0] + g[:, i, 1:] * dp_dq[:, 1]) * gain[i]  # d r / d q
+            J_pose.append(pose_jacobian(gq))
+            J_d.append(jnp.sum(gq * dq_dd, -1))
     # Image k's residual depends on its own (a_k, b_k) only: columns 2k, 2k + 1 hold (I_k, 1).
-    own = jnp.stack([intensity, jnp.ones_like(intensity)], axis=-1)  # (N, 3, 2)
-    J_ab = (jnp.eye(3, dtype=x.dtype)[None, :, :, None] * own[:, :, None, :]).reshape(len(x), 3, 6)
-    J_g = jnp.concatenate([J_pose, J_ab], axis=-1)
-    J_d = jnp.stack([-g[:, 0, 0] * gain[0], jnp.sum(gq_left * dq_dd, -1), jnp.sum(gq_right * dq_dd, -1)], axis=1)
-    return r, J_g, J_d, inside
+    count = len(images)
+    own = jnp.stack([intensity, jnp.ones_like(intensity)], axis=-1)  # (N, K, 2)
+    J_ab = (jnp.eye(count, dtype=x.dtype)[None, :, :, None] * own[:, :, None, :]).reshape(len(x), count, 2 * count)
+    J_g = jnp.concatenate([jnp.stack(J_pose, axis=1), J_ab], axis=-1)
+    return r, J_g, jnp.stack(J_d, axis=1), inside
 
 
 def _huber_cost(r, delta):
@@ -279,29 +299,31 @@ def _align_level(T_ts, ab, disparity, disparity_prior, valid, uv, reference, sta
     holds them where the image has no texture along the epipolar line.
     """
     # Without depth refinement only the target left image is used (plain direct alignment).
-    use_image = jnp.array([refine_depth, True, refine_depth])
+    images = ALL_IMAGES if refine_depth else (TARGET_LEFT,)
+    stack = stack[jnp.asarray(images)]
+    unknowns = 6 + 2 * len(images)
 
     def step(_, state):
         T, ab, disp = state
-        r, J_g, J_d, inside = _stereo_photometric(T, ab, disp, uv, reference, stack, camera, scale)
-        use = valid[:, None] & inside & use_image[None, :]
+        r, J_g, J_d, inside = _stereo_photometric(T, ab, disp, uv, reference, stack, camera, scale, images)
+        use = valid[:, None] & inside
         w = jnp.where(use, jnp.minimum(1.0, huber / jnp.maximum(jnp.abs(r), 1e-6)), 0.0)
         H_gg = jnp.einsum("nk,nki,nkj->ij", w, J_g, J_g)
         b_g = jnp.einsum("nk,nki,nk->i", w, J_g, r)
         if refine_depth:
             H_dd = jnp.einsum("nk,nk->n", w, J_d * J_d) + prior_weight
             b_d = jnp.einsum("nk,nk->n", w, J_d * r) + prior_weight * (disp - disparity_prior)
-            H_gd = jnp.einsum("nk,nki,nk->ni", w, J_g, J_d)
+            H_gd = jnp.sum((w * J_d)[..., None] * J_g, axis=1)
             H_gg = H_gg - jnp.einsum("ni,nj,n->ij", H_gd, H_gd, 1.0 / H_dd)
             b_g = b_g - jnp.einsum("ni,n->i", H_gd, b_d / H_dd)
-        A = H_gg + 1e-4 * jnp.diag(jnp.diag(H_gg)) + 1e-6 * jnp.eye(12, dtype=H_gg.dtype)
+        A = H_gg + 1e-4 * jnp.diag(jnp.diag(H_gg)) + 1e-6 * jnp.eye(unknowns, dtype=H_gg.dtype)
         delta = -jnp.linalg.solve(A, b_g)
-        ok = jnp.all(jnp.isfinite(delta)) & (jnp.sum(use[:, 1]) >= 8)
+        ok = jnp.all(jnp.isfinite(delta)) & (jnp.sum(use[:, images.index(TARGET_LEFT)]) >= 8)
         delta = jnp.where(ok, delta, 0.0)
         if refine_depth:
             step_d = -(b_d + H_gd @ delta) / H_dd
             disp = jnp.where(valid & ok, jnp.maximum(disp + jnp.clip(step_d, -1.0, 1.0), 0.05), disp)
-        return se3.exp(delta[:6]) @ T, ab + delta[6:].reshape(3, 2), disp
+        return se3.exp(delta[:6]) @ T, ab.at[jnp.asarray(images)].add(delta[6:].reshape(-1, 2)), disp
 
     return jax.lax.fori_loop(0, iterations, step, (T_ts, ab, disparity))
 
@@ -323,28 +345,42 @@ def _motion_disparity(T_ts, ab, disparity, valid, uv, reference, stack, camera, 
     brightness parameters (row 1 is the target left image's). Returns the (N,) disparities and their
     (N,) Gauss–Newton information Σ w J² (grey levels² per pixel²: the inverse variance per unit
     intensity noise variance).
+
+    With the pose fixed, a pixel with disparity d lands at q = a / d + t in the target camera, where
+    a = fu b C ray(u, v) does not change between steps; the steps are written out per component on
+    that form (the general `_warp` and `_project_left` with their (·, 2, 3) Jacobians cost 2–3× more
+    here, on N · group = 27,000 samples per step).
     """
     n = disparity.shape[0]
-    use_pixel = jnp.repeat(valid, group)
     height, width = stack.shape[:2]
     gain = 1.0 + ab[1, 0]
+    fu, fv, cu, cv, b = camera.fu, camera.fv, camera.cu, camera.cv, camera.baseline
+    C, t = T_ts[:3, :3], T_ts[:3, 3]
+    ray = jnp.stack([(uv[:, 0] - cu) / fu, (uv[:, 1] - cv) / fv, jnp.ones_like(uv[:, 0])], axis=-1)
+    a = se3.rotate_points(C, (fu * b) * ray).reshape(n, group, 3)
+    reference = reference.reshape(n, group)
 
     def normal_equations(d):
-        _, q, dq_dd = _warp(T_ts, jnp.repeat(d, group), uv, camera)
-        left, dl_dq, front, _ = _project_left(q, camera)
-        inside = (front & (left[:, 0] >= 1) & (left[:, 0] <= width - 2) & (left[:, 1] >= 1)
-                  & (left[:, 1] <= height - 2))
-        sampled = bilinear_sample(stack, left)
-        g = sampled[:, 1:]
-        r = (sampled[:, 0] * gain + ab[1, 1] - reference).reshape(n, group)
-        J_d = (gain * jnp.einsum("nk,nkj,nj->n", g, dl_dq, dq_dd)).reshape(n, group)
-        use = (inside & use_pixel).reshape(n, group)
+        inv_d = 1.0 / jnp.maximum(d, 1e-3)[:, None]  # (N, 1), shared by the group
+        qx, qy, qz = (a[..., i] * inv_d + t[i] for i in range(3))
+        front = qz > 1e-2
+        inv_z = 1.0 / jnp.where(front, qz, 1.0)
+        u, v = fu * qx * inv_z + cu, fv * qy * inv_z + cv
+        inside = front & (u >= 1) & (u <= width - 2) & (v >= 1) & (v <= height - 2)
+        sampled = bilinear_sample(stack, jnp.stack([u, v], axis=-1).reshape(-1, 2)).reshape(n, group, 3)
+        r = sampled[..., 0] * gain + ab[1, 1] - reference
+        # dq/dd = −a / d², through the projection's d(u, v)/dq.
+        dq_dd = -inv_d * inv_d
+        du_dd = fu * inv_z * (a[..., 0] - qx * inv_z * a[..., 2]) * dq_dd
+        dv_dd = fv * inv_z * (a[..., 1] - qy * inv_z * a[..., 2]) * dq_dd
+        J_d = gain * (sampled[..., 1] * du_dd + sampled[..., 2] * dv_dd)
+        use = inside & valid[:, None]
         w = jnp.where(use, jnp.minimum(1.0, huber / jnp.maximum(jnp.abs(r), 1e-6)), 0.0)
         return jnp.sum(w * J_d * J_d, axis=1), jnp.sum(w * J_d * r, axis=1)
 
     def step(_, d):
-        H, b = normal_equations(d)
-        moved = jnp.maximum(d - jnp.clip(b / jnp.maximum(H, 1e-6), -1.0, 1.0), 0.05)
+        H, b_d = normal_equations(d)
+        moved = jnp.maximum(d - jnp.clip(b_d / jnp.maximum(H, 1e-6), -1.0, 1.0), 0.05)
         return jnp.where(valid & (H > 1e-6), moved, d)
 
     d = jax.lax.fori_loop(0, iterations, step, disparity)
@@ -381,8 +417,9 @@ def stereo_scale(stereo: np.ndarray, motion: np.ndarray, iterations: int = 10) -
 
 def _cost(T_ts, ab, disparity, valid, uv, reference, stack, camera):
     """(N,) residuals of each pixel in the target left image at full resolution, and (N,) use mask."""
-    r, _, _, inside = _stereo_photometric(T_ts, ab, disparity, uv, reference, stack, camera, 1.0)
-    return r[:, 1], valid & inside[:, 1]
+    r, _, _, inside = _stereo_photometric(T_ts, ab, disparity, uv, reference, stack[TARGET_LEFT:TARGET_LEFT + 1],
+                                          camera, 1.0, (TARGET_LEFT,))
+    return r[:, 0], valid & inside[:, 0]
 
 
 @functools.partial(jax.jit, static_argnames=("params",))
@@ -416,11 +453,13 @@ def _align_all(T_init, uvd, count, src_levels, other_levels, camera, params: Dir
                                         camera, jnp.float32(2 ** level), huber, prior_weight, params.iterations,
                                         refine_depth)
     if params.rescale:
+        every = params.rescale_every
         offsets = jnp.asarray(_pattern(params.rescale_radius))
-        patch_uv = (uv[:, None, :] + offsets[None]).reshape(-1, 2)
+        patch_uv = (uv[::every, None, :] + offsets[None]).reshape(-1, 2)
         patch_reference = bilinear_sample(src_levels[0], patch_uv)
-        motion, information = _motion_disparity(T, ab, prior, valid, patch_uv, patch_reference, stacks[0][1],
-                                                camera, huber, len(offsets), params.rescale_iterations)
+        motion, information = _motion_disparity(T, ab, prior[::every], valid[::every], patch_uv, patch_reference,
+                                                stacks[0][TARGET_LEFT], camera, huber, len(offsets),
+                                                params.rescale_iterations)
     else:
         motion = information = jnp.zeros_like(prior)
     # Both poses are scored in the target left image with the fitted brightness change, the start with
@@ -463,10 +502,11 @@ def align_direct(T_init: np.ndarray, source: tuple[np.ndarray, np.ndarray], targ
     n = len(uvd)
     scale_correction = 1.0
     if params.rescale:
-        motion, information = motion[:n], information[:n]
-        use = valid[:n] & (motion > 0.1) & (information >= params.rescale_min_information)
+        rows = np.arange(0, n, params.rescale_every)  # the pixels whose motion disparity was fitted
+        motion, information = motion[:len(rows)], information[:len(rows)]
+        use = valid[rows] & (motion > 0.1) & (information >= params.rescale_min_information)
         if use.sum() >= params.rescale_min_pixels:
-            c = stereo_scale(uvd[use, 2], motion[use])
+            c = stereo_scale(uvd[rows[use], 2], motion[use])
             if 1.0 / params.max_rescale <= c <= params.max_rescale:
                 scale_correction = c
     both = use_start & use_end

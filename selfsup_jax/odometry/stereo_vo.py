@@ -55,7 +55,7 @@ from selfsup_jax.odometry.direct import align_direct, select_pixels
 from selfsup_jax.progress import Progress
 
 # Bump when the algorithm changes so that stale cached results are not reused.
-_CACHE_VERSION = 6
+_CACHE_VERSION = 7
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,6 +87,10 @@ class VOParams:
         with Lucas–Kanade (`track_klt`) (0 = never).
       klt_window, klt_levels: window side (pixels) and pyramid levels of that tracking.
       klt_rounds: tracking passes, each started from the motion of the previous one.
+      klt_first: when the previous frame pair's pose came from tracks, track first, and match
+        descriptors only when the tracks leave fewer than `klt_below` inliers. At night descriptor
+        matching fails on every frame (22:00 of the default world: none of its poses comes from
+        matches), and its two passes cost a sixth of the frame's time.
       start_forward: without a previous motion (the first frame pair, or after `reset_after`
         fallbacks), the tracking passes start from no motion and from each of these forward motions
         (metres per frame) too, and the candidate with most inliers wins. Forward is the vehicle's x
@@ -125,6 +129,7 @@ class VOParams:
     klt_window: int = 7
     klt_levels: int = 1
     klt_rounds: int = 2
+    klt_first: bool = True
     start_forward: tuple[float, ...] = (0.5, 1.0, 2.0)
     max_rotation_change_deg: float = 3.0
     max_translation_change: float = 0.5
@@ -360,14 +365,37 @@ def _sample_uvd(disparity: jax.Array, uv: jax.Array) -> tuple[jax.Array, jax.Arr
     return jnp.concatenate([uv, d[:, None]], axis=-1), valid & (d > 0)
 
 
-def _reprojection_residuals(T_ts, uvd_src, uvd_trg, p_src, p_trg, camera):
-    """(2N, 3) symmetric stereo reprojection residuals and (2N,) in-front mask."""
+def _reprojection_residuals(T_ts, uvd_src, uvd_trg, p_src, p_trg, camera, with_jacobian: bool = False):
+    """(2N, 3) symmetric stereo reprojection residuals, (2N,) in-front mask and, optionally, their
+    (2N, 3, 6) Jacobian with respect to a left perturbation of the pose, T ← exp(ξ) T.
+
+    Forward rows project q = T p_src, with dq = ρ + φ × q, so dr/dξ = P'(q) [I | −q^]; backward rows
+    project s = T⁻¹ p_trg, which moves by −C^T (ρ + φ × p_trg), so dr/dξ = P'(s) C^T [−I | p_trg^]
+    (P' the derivative of the stereo projection). Points behind the camera get residual rows of a dummy point and a
+    zero Jacobian (callers mask them).
+    """
     p_t = se3.transform_points(T_ts, p_src)
     p_s = se3.transform_points(se3.inverse(T_ts), p_trg)
     front = jnp.concatenate([p_t[:, 2] > 1e-3, p_s[:, 2] > 1e-3])
     p = jnp.concatenate([p_t, p_s])
     p = jnp.where(front[:, None], p, jnp.ones_like(p))
-    return points_to_stereo(p, camera) - jnp.concatenate([uvd_trg, uvd_src]), front
+    residuals = points_to_stereo(p, camera) - jnp.concatenate([uvd_trg, uvd_src])
+    if not with_jacobian:
+        return residuals, front
+    n = p_src.shape[0]
+    eye = jnp.broadcast_to(jnp.eye(3, dtype=p.dtype), (n, 3, 3))
+    dq = jnp.concatenate([eye, -se3.hat(p_t)], axis=-1)  # (N, 3, 6)
+    ds = jnp.swapaxes(se3.rotate_points(T_ts[:3, :3].T, jnp.swapaxes(
+        jnp.concatenate([-eye, se3.hat(p_trg)], axis=-1), 1, 2)), 1, 2)
+    D = jnp.concatenate([dq, ds])  # (2N, 3, 6) d point / d ξ
+    # Through the projection (u, v, d) = (fu x / z + cu, fv y / z + cv, fu b / z), written out (a
+    # batched (2N, 3, 3) × (3, 6) product is a slow library call on CPUs).
+    fu, fv, b = camera.fu, camera.fv, camera.baseline
+    inv_z = (1.0 / p[:, 2])[:, None]
+    J = jnp.stack([fu * inv_z * (D[:, 0] - p[:, 0:1] * inv_z * D[:, 2]),
+                   fv * inv_z * (D[:, 1] - p[:, 1:2] * inv_z * D[:, 2]),
+                   -fu * b * inv_z * inv_z * D[:, 2]], axis=1)
+    return residuals, front, jnp.where(front[:, None, None], J, 0.0)
 
 
 def _huber_weights(residuals: jax.Array, delta: float) -> jax.Array:
@@ -399,17 +427,12 @@ def refine_pose(T_ts: jax.Array, uvd_src: jax.Array, uvd_trg: jax.Array, inliers
     p_trg, _ = stereo_to_points(uvd_trg, camera)
     mask2 = jnp.concatenate([inliers, inliers])
 
-    def residual_of(xi, T0):
-        return _reprojection_residuals(se3.exp(xi) @ T0, uvd_src, uvd_trg, p_src, p_trg, camera)
-
     def cost_of(T):
         r, front = _reprojection_residuals(T, uvd_src, uvd_trg, p_src, p_trg, camera)
         return _robust_cost(r, mask2 & front, huber)
 
     def step(_, T):
-        xi0 = jnp.zeros(6, T.dtype)
-        r, front = residual_of(xi0, T)
-        J = jax.jacfwd(lambda xi: residual_of(xi, T)[0])(xi0)  # (2N, 3, 6)
+        r, front, J = _reprojection_residuals(T, uvd_src, uvd_trg, p_src, p_trg, camera, with_jacobian=True)
         w = jnp.where(mask2 & front, _huber_weights(r, huber), 0.0)
         A = jnp.einsum("n,nij,nik->jk", w, J, J) + 1e-6 * jnp.eye(6, dtype=T.dtype)
         b = -jnp.einsum("n,nij,ni->j", w, J, r)
@@ -705,33 +728,48 @@ class _Poser:
 
 
 def _candidate_poses(poser: _Poser, previous: _Frame, current: _Frame, k: int,
-                     prior: np.ndarray | None) -> list[_PairPose]:
+                     prior: np.ndarray | None, last_kind: str | None = None) -> list[_PairPose]:
     """The candidate poses of frame pair k (previous → current), in the order they are tried.
 
     Guided descriptor matches (prediction = `prior`, the previous motion, which after a fallback
     repeats the last estimate), unguided matches when no guided pose is acceptable, then Lucas–Kanade
     tracks when the matches leave few inliers, each round started from the pose of the one before.
+    With `VOParams.klt_first` and a previous pose from tracks (`last_kind` 'klt'), the tracks come
+    first and the matches only when the tracks leave few inliers.
     """
     params = poser.params
-    candidates = []
-    if params.guided_radius > 0 and prior is not None:
-        allowed = guided_candidates(previous.uvd[:len(previous.uv)], previous.valid[:len(previous.uv)],
-                                    current.uv, prior, poser.camera, params.guided_radius)
-        candidates.append(poser.pose(previous, current, k, "guided", allowed))
-    if not any(poser.acceptable(c, prior) for c in candidates):
-        candidates.append(poser.pose(previous, current, k, "unguided"))
-    best = max((c.num_inliers for c in candidates if poser.acceptable(c, prior)), default=0)
-    if params.klt_below > 0 and best < params.klt_below:
+    use_klt = params.klt_below > 0
+
+    def tracks() -> list[_PairPose]:
+        tracked_poses = []
         starts = [prior] if prior is not None else [None] + [poser.forward(s) for s in params.start_forward]
         for T_pred in starts:
             for _ in range(params.klt_rounds):
                 tracked = poser.pose(previous, current, k, "klt", T_pred=T_pred)
                 if not tracked.success:
                     break
-                candidates.append(tracked)
+                tracked_poses.append(tracked)
                 T_pred = tracked.T_ts
-    return candidates
+        return tracked_poses
 
+    def most_inliers(poses: list[_PairPose]) -> int:
+        return max((c.num_inliers for c in poses if poser.acceptable(c, prior)), default=0)
+
+    candidates = []
+    tracked_first = use_klt and params.klt_first and last_kind == "klt" and prior is not None
+    if tracked_first:
+        candidates = tracks()
+        if most_inliers(candidates) >= params.klt_below:
+            return candidates
+    if params.guided_radius > 0 and prior is not None:
+        allowed = guided_candidates(previous.uvd[:len(previous.uv)], previous.valid[:len(previous.uv)],
+                                    current.uv, prior, poser.camera, params.guided_radius)
+        candidates.append(poser.pose(previous, current, k, "guided", allowed))
+    if not any(poser.acceptable(c, prior) for c in candidates if c.kind != "klt"):
+        candidates.append(poser.pose(previous, current, k, "unguided"))
+    if use_klt and not tracked_first and most_inliers(candidates) < params.klt_below:
+        candidates += tracks()
+    return candidates
 
 
 def _select_pose(poser: _Poser, candidates: list[_PairPose], prior: np.ndarray | None) -> _PairPose:
@@ -765,7 +803,8 @@ def _compute_odometry(experience: Experience, cache: DisparityCache, params: VOP
         prior = vo[k - 1] if k > 0 else None
         if k >= params.reset_after and fallback[k - params.reset_after:k].all():
             prior = None  # a run of rejections: the prediction itself is suspect, start afresh
-        chosen = _select_pose(poser, _candidate_poses(poser, previous, current, k, prior), prior)
+        last_kind = None if k == 0 or fallback[k - 1] else ("klt" if klt[k - 1] else "matches")
+        chosen = _select_pose(poser, _candidate_poses(poser, previous, current, k, prior, last_kind), prior)
         vo[k] = chosen.T_ts
         num_inliers[k], num_valid[k], num_matches[k] = chosen.num_inliers, chosen.num_valid, chosen.num_matches
         fallback[k], guided[k], klt[k] = (chosen.kind == kind for kind in ("fallback", "guided", "klt"))
