@@ -1,5 +1,6 @@
 """Stereo visual odometry: matching, refinement, drift metric, real static frames, synthetic world."""
 
+import dataclasses
 import pathlib
 
 import cv2
@@ -318,6 +319,20 @@ def test_vo_on_the_tiny_world(tmp_path):
     assert info["fallback"].sum() <= 5
     vo_night, info_night = estimate_odometry(night, cache, progress=False, **_TINY)
     assert np.all(np.isfinite(vo_night)) and vo_night.shape == (len(night) - 1, 4, 4)
+
+    # Two worker processes, one per core, fresh results: each experience's VO as alone. An experience
+    # with a closure that cannot be sent to a worker (its rectification, here the identity) runs in
+    # this process: the first 10 frames of the noon drive, whose VO is the first 9 steps of the whole.
+    from selfsup_jax.odometry.parallel import estimate_odometry_all
+    start = dataclasses.replace(noon, left_paths=noon.left_paths[:10], right_paths=noon.right_paths[:10],
+                                timestamps=noon.timestamps[:10], vo=None, transform=lambda left, right: (left, right))
+    results = estimate_odometry_all([noon, night, start], cache, 2, result_dir=tmp_path / "vo_workers",
+                                    progress=False, **_TINY)
+    alone = [(vo, info["fallback"]), (vo_night, info_night["fallback"]), (vo[:9], info["fallback"][:9])]
+    for (vo_worker, info_worker), (vo_alone, fallback_alone) in zip(results, alone):
+        assert not info_worker["cached"]
+        np.testing.assert_allclose(vo_worker, vo_alone, atol=1e-5)
+        np.testing.assert_array_equal(info_worker["fallback"], fallback_alone)
 
 
 def test_reprojection_jacobian_matches_forward_differentiation():

@@ -8,9 +8,11 @@ For each drive (default: a noon drive and the last, night, one) both variants ru
 cache too, computed before the clock starts), so the figures are the VO's own. Printed per drive and
 variant: frames/s, the ratio of the full VO's time to the sparse-only VO's measured in the same run,
 and the drift against ground truth (end translation drift % and rotation drift °/m,
-`odometry.evaluation.odometry_drift`). Then stage 1's way of using both cores: the full VO of the
-drives one after the other against two at once (`vo.workers=2`, threads), frames/s of each and their
-ratio. Last, the full VO's time by part, from a profile of one drive: keypoints, descriptor matching,
+`odometry.evaluation.odometry_drift`). Then the ways of using both cores: the full VO of the drives
+one after the other, against two at once in threads of this process and in two worker processes
+pinned to a core each (`odometry.parallel.estimate_odometry_all`, stage 1's `vo.workers=2`): frames/s
+and the ratios to one after the other. The workers' figure leaves out their start (spawn, imports,
+XLA compilation; printed apart), which stage 1 pays once for all its experiences. Last, the full VO's time by part, from a profile of one drive: keypoints, descriptor matching,
 Lucas–Kanade sub-pixel / disparity refinement, RANSAC + Gauss–Newton, direct alignment (its compiled
 program and the host work around it), everything else (Python, NumPy glue, image loading), and the
 share of XLA compilation (zero once every program has been compiled for the image size).
@@ -31,6 +33,7 @@ from selfsup_jax.data import load_dataset
 from selfsup_jax.data.disparity import DisparityCache, experience_disparity
 from selfsup_jax.data.experience import Experience
 from selfsup_jax.odometry.evaluation import odometry_drift
+from selfsup_jax.odometry.parallel import estimate_odometry_all
 from selfsup_jax.odometry.stereo_vo import estimate_odometry
 
 _DATA = flags.DEFINE_string("data", None, "Dataset folder with ground truth (e.g. the main job's world).",
@@ -66,6 +69,21 @@ def _run(experience: Experience, cache: DisparityCache, direct: bool) -> tuple[f
         vo, _ = estimate_odometry(experience, cache, result_dir=results, progress=False, direct=direct)
         seconds = time.perf_counter() - start
     return seconds, odometry_drift(vo, experience.ground_truth())
+
+
+def _workers(drives: list[Experience], cache: DisparityCache) -> tuple[float, float]:
+    """Seconds to start two worker processes (on 3-frame drives), and the seconds of the drives' full
+    VO in them less that start."""
+    short = [_first_frames(e, 3) for e in drives]
+    with tempfile.TemporaryDirectory() as results:
+        start = time.perf_counter()
+        estimate_odometry_all(short, cache, 2, result_dir=results, progress=False)
+        starting = time.perf_counter() - start
+    with tempfile.TemporaryDirectory() as results:
+        start = time.perf_counter()
+        estimate_odometry_all(drives, cache, 2, result_dir=results, progress=False)
+        total = time.perf_counter() - start
+    return starting, total - starting
 
 
 def _profile_parts(experience: Experience, cache: DisparityCache) -> dict[str, float]:
@@ -119,10 +137,13 @@ def main(argv):
         with concurrent.futures.ThreadPoolExecutor(2) as pool:
             start = time.perf_counter()
             list(pool.map(lambda e: _run(e, cache, True), drives))
-            together = time.perf_counter() - start
+            threads = time.perf_counter() - start
+        starting, workers = _workers(drives, cache)
         steps = sum(len(e) - 1 for e in drives)
-        print(f"\nfull VO of the {len(drives)} drives one after the other: {steps / sequential:.2f} frames/s; two at "
-              f"once (vo.workers=2): {steps / together:.2f} frames/s, {sequential / together:.2f}x")
+        print(f"\nfull VO of the {len(drives)} drives one after the other: {steps / sequential:.2f} frames/s")
+        print(f"two at once, threads:                      {steps / threads:.2f} frames/s, {sequential / threads:.2f}x")
+        print(f"two at once, worker processes (vo.workers=2): {steps / workers:.2f} frames/s, "
+              f"{sequential / workers:.2f}x (their start: {starting:.1f} s more)")
         parts = _profile_parts(drives[-1], cache)
         print(f"\nfull VO on {drives[-1].name}, {len(drives[-1]) - 1} steps, by part (cumulative, profiled):")
         for part, seconds in parts.items():

@@ -22,7 +22,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # Stereo VO, run for experiences that have no odometry (or for all with recompute=True).
     config.vo = ml_collections.ConfigDict()
     config.vo.recompute = False
-    config.vo.workers = 2  # experiences whose VO runs at once (threads); the results do not depend on it
+    config.vo.workers = 2  # experiences whose VO runs at once (one process per core); the results do not depend on it
     config.vo.detector = "orb"  # 'orb' or 'sift'
     config.vo.max_features = 1000  # keypoints per frame
     config.vo.ratio = 0.8  # descriptor ratio test
@@ -90,6 +90,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     if arg == "tiny":
         config.vo.max_features = 400
         config.vo.num_hypotheses = 128
+        config.vo.workers = 1  # starting worker processes would take longer than the tiny drives' VO
         config.sampling.num_train = 200
         config.sampling.num_val = 40
         config.sampling.skip_frames = 2

@@ -30,7 +30,6 @@ matching, the graph, correspondences.npz and the manifests cover the kept experi
 
 from __future__ import annotations
 
-import concurrent.futures
 import dataclasses
 import json
 import pathlib
@@ -47,7 +46,7 @@ from selfsup_jax.data.folder import refuse_existing, staged_folder
 from selfsup_jax.data.loading import load_dataset
 from selfsup_jax.data.pairs import TRAIN_FILE, VAL_FILE, Pairs, write_pairs
 from selfsup_jax.odometry.evaluation import odometry_drift, per_frame_errors
-from selfsup_jax.odometry.stereo_vo import estimate_odometry
+from selfsup_jax.odometry.parallel import estimate_odometry_all
 from selfsup_jax.place_recognition import quality
 from selfsup_jax.place_recognition.graph import ExperienceGraph
 from selfsup_jax.place_recognition.pairs import sample_pairs
@@ -166,17 +165,14 @@ def match_experiences(dataset: Dataset, config: ml_collections.ConfigDict,
             needed.append(i)
     options = {k: v for k, v in config.vo.items() if k not in ("recompute", "detector", "workers")}
 
-    def odometry(i):
-        return estimate_odometry(dataset[i], cache, detector=config.vo.detector, result_dir=root / "vo",
-                                 progress=show, **options)
-
-    # Experiences are independent: `workers` of them run at once (threads; OpenCV and XLA release the
-    # interpreter lock), each with the same result as alone.
-    with concurrent.futures.ThreadPoolExecutor(max(1, int(config.vo.get("workers", 1)))) as pool:
-        for i, (estimate, info) in zip(needed, pool.map(odometry, needed)):
-            vo[i], vo_info[i] = estimate, info
-            if gate.enabled:
-                reasons[i] = quality.fallback_verdict(info["fallback"], gate)[1]
+    # Experiences are independent: `workers` of them run at once (one process per core), each with
+    # the same result as alone.
+    estimates = estimate_odometry_all([dataset[i] for i in needed], cache, int(config.vo.get("workers", 1)),
+                                      detector=config.vo.detector, result_dir=root / "vo", progress=show, **options)
+    for i, (estimate, info) in zip(needed, estimates):
+        vo[i], vo_info[i] = estimate, info
+        if gate.enabled:
+            reasons[i] = quality.fallback_verdict(info["fallback"], gate)[1]
     timings["vo"] = time.perf_counter() - start
 
     record = _quality_record(dataset, gate, shares, usable, reasons, vo_info)

@@ -1,0 +1,92 @@
+"""The stereo VO of several experiences at once, one worker process per CPU core.
+
+Each experience's VO is sequential (every frame pair starts from the previous motion), so the cores
+are used by running experiences side by side. Threads in one process do not do it: XLA's CPU
+runtime and OpenCV each split the small per-frame operations over every core, and two threads of
+VO then fight over both cores; on 2 cores they gave 1.1–1.3× one drive's rate. Processes pinned to
+one core each (`os.sched_setaffinity`) run every operation on their own core and gave 2× (BUILD_NOTES,
+"Stereo VO: speed").
+
+Workers are started by 'spawn' (JAX is not fork-safe) and receive each experience without its
+ground-truth loader, which VO never reads and which is often a closure that cannot be pickled. An
+experience that cannot be pickled even so (a user's `transform` closure) runs in this process. The
+result of each experience is that of `estimate_odometry` alone: the same program on the same inputs.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import multiprocessing
+import os
+import pickle
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+
+from selfsup_jax.data.disparity import DisparityCache
+from selfsup_jax.data.experience import Experience
+from selfsup_jax.odometry.stereo_vo import estimate_odometry
+
+
+def available_cores() -> list[int]:
+    """The CPU cores this process may run on."""
+    if hasattr(os, "sched_getaffinity"):
+        return sorted(os.sched_getaffinity(0))
+    return list(range(os.cpu_count() or 1))
+
+
+def _pin_worker(cores: list[int], counter) -> None:
+    """Initialiser of a worker: its own core (in start order), and single-threaded OpenCV."""
+    with counter.get_lock():
+        index = counter.value
+        counter.value += 1
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {cores[index % len(cores)]})
+    cv2.setNumThreads(1)
+
+
+def _odometry_job(experience: Experience, cache: DisparityCache, kwargs: dict[str, Any]):
+    return estimate_odometry(experience, cache, **kwargs)
+
+
+def _picklable(experience: Experience) -> Experience | None:
+    """The experience as a worker receives it (no ground-truth loader), None if it cannot be sent."""
+    sent = dataclasses.replace(experience, ground_truth_loader=None)
+    try:
+        pickle.dumps(sent)
+    except (pickle.PicklingError, AttributeError, TypeError):
+        return None
+    return sent
+
+
+def estimate_odometry_all(experiences: Sequence[Experience], cache: DisparityCache, workers: int,
+                          **kwargs) -> list[tuple[np.ndarray, dict[str, Any]]]:
+    """`estimate_odometry(e, cache, **kwargs)` of every experience, `workers` at once.
+
+    Args:
+      experiences: the experiences.
+      cache: disparity cache (workers open the same directory; its writes are atomic).
+      workers: processes (each pinned to one of the available cores, round robin); ≤ 1, or a single
+        experience, runs everything in this process.
+      **kwargs: `estimate_odometry`'s keyword arguments (detector, result_dir, progress, VOParams fields).
+    Returns:
+      (vo, info) per experience, in order.
+    """
+    workers = min(int(workers), len(experiences))
+    if workers <= 1:
+        return [estimate_odometry(e, cache, **kwargs) for e in experiences]
+    sent = [_picklable(e) for e in experiences]
+    results: list[Any] = [None] * len(experiences)
+    context = multiprocessing.get_context("spawn")
+    counter = context.Value("i", 0)
+    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context, initializer=_pin_worker,
+                                                initargs=(available_cores(), counter)) as pool:
+        futures = {i: pool.submit(_odometry_job, e, cache, kwargs) for i, e in enumerate(sent) if e is not None}
+        for i, e in enumerate(experiences):
+            if sent[i] is None:  # runs here while the workers run the others
+                results[i] = estimate_odometry(e, cache, **kwargs)
+        for i, future in futures.items():
+            results[i] = future.result()
+    return results
