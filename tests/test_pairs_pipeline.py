@@ -629,7 +629,8 @@ def test_experience_whose_vo_mostly_falls_back_is_left_out(tmp_path, monkeypatch
             fallback[:15] = True  # 15 of 23: 65 %, kept
         return experience.vo, {"fallback": fallback, "num_inliers": np.full(n - 1, 50), "cached": False}
 
-    monkeypatch.setattr(pipeline, "estimate_odometry", fake_odometry)
+    monkeypatch.setattr(pipeline, "estimate_odometry_all",
+                        lambda experiences, cache, workers, **kwargs: [fake_odometry(e, cache) for e in experiences])
     config = _small_config(**{"vo.recompute": True})
     result = match_experiences(Dataset(experiences), config, tmp_path / "c")
     assert result.dataset.names == ["e0", "e2"]

@@ -10,9 +10,10 @@ variant: frames/s, the ratio of the full VO's time to the sparse-only VO's measu
 and the drift against ground truth (end translation drift % and rotation drift °/m,
 `odometry.evaluation.odometry_drift`). Then the ways of using both cores: the full VO of the drives
 one after the other, against two at once in threads of this process and in two worker processes
-pinned to a core each (`odometry.parallel.estimate_odometry_all`, stage 1's `vo.workers=2`): frames/s
-and the ratios to one after the other. The workers' figure leaves out their start (spawn, imports,
-XLA compilation; printed apart), which stage 1 pays once for all its experiences. Last, the full VO's time by part, from a profile of one drive: keypoints, descriptor matching,
+pinned to a core each (`odometry.parallel.worker_pool`, as stage 1's `vo.workers=2`): frames/s and
+the ratios to one after the other. The workers' figure is timed once they have started and run a
+3-frame drive each (spawn, imports, XLA compilation; that start is printed apart), which stage 1 pays
+once for all its experiences. With two drives the slower one (night) sets the workers' time. Last, the full VO's time by part, from a profile of one drive: keypoints, descriptor matching,
 Lucas–Kanade sub-pixel / disparity refinement, RANSAC + Gauss–Newton, direct alignment (its compiled
 program and the host work around it), everything else (Python, NumPy glue, image loading), and the
 share of XLA compilation (zero once every program has been compiled for the image size).
@@ -33,7 +34,7 @@ from selfsup_jax.data import load_dataset
 from selfsup_jax.data.disparity import DisparityCache, experience_disparity
 from selfsup_jax.data.experience import Experience
 from selfsup_jax.odometry.evaluation import odometry_drift
-from selfsup_jax.odometry.parallel import estimate_odometry_all
+from selfsup_jax.odometry.parallel import odometry_job, picklable, worker_pool
 from selfsup_jax.odometry.stereo_vo import estimate_odometry
 
 _DATA = flags.DEFINE_string("data", None, "Dataset folder with ground truth (e.g. the main job's world).",
@@ -71,19 +72,25 @@ def _run(experience: Experience, cache: DisparityCache, direct: bool) -> tuple[f
     return seconds, odometry_drift(vo, experience.ground_truth())
 
 
+def _timed_job(experience: Experience, cache: DisparityCache) -> float:
+    """Seconds of a drive's full VO inside a worker (fresh result folder)."""
+    with tempfile.TemporaryDirectory() as results:
+        start = time.perf_counter()
+        odometry_job(experience, cache, {"result_dir": results, "progress": False})
+        return time.perf_counter() - start
+
+
 def _workers(drives: list[Experience], cache: DisparityCache) -> tuple[float, float]:
-    """Seconds to start two worker processes (on 3-frame drives), and the seconds of the drives' full
-    VO in them less that start."""
-    short = [_first_frames(e, 3) for e in drives]
-    with tempfile.TemporaryDirectory() as results:
+    """Seconds to start two worker processes and run 3-frame drives in them (imports, XLA
+    compilation), and the seconds of the drives' full VO in the started workers, both at once."""
+    sent = [picklable(e) for e in drives]
+    with worker_pool(2) as pool:
         start = time.perf_counter()
-        estimate_odometry_all(short, cache, 2, result_dir=results, progress=False)
+        list(pool.map(_timed_job, [picklable(_first_frames(e, 3)) for e in drives], [cache] * len(drives)))
         starting = time.perf_counter() - start
-    with tempfile.TemporaryDirectory() as results:
         start = time.perf_counter()
-        estimate_odometry_all(drives, cache, 2, result_dir=results, progress=False)
-        total = time.perf_counter() - start
-    return starting, total - starting
+        list(pool.map(_timed_job, sent, [cache] * len(drives)))
+        return starting, time.perf_counter() - start
 
 
 def _profile_parts(experience: Experience, cache: DisparityCache) -> dict[str, float]:

@@ -47,11 +47,7 @@ def _pin_worker(cores: list[int], counter) -> None:
     cv2.setNumThreads(1)
 
 
-def _odometry_job(experience: Experience, cache: DisparityCache, kwargs: dict[str, Any]):
-    return estimate_odometry(experience, cache, **kwargs)
-
-
-def _picklable(experience: Experience) -> Experience | None:
+def picklable(experience: Experience) -> Experience | None:
     """The experience as a worker receives it (no ground-truth loader), None if it cannot be sent."""
     sent = dataclasses.replace(experience, ground_truth_loader=None)
     try:
@@ -61,6 +57,20 @@ def _picklable(experience: Experience) -> Experience | None:
     return sent
 
 
+def worker_pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
+    """`workers` spawned processes, each pinned to one of the available cores (round robin) and
+    running OpenCV single-threaded (use as a context manager)."""
+    context = multiprocessing.get_context("spawn")
+    counter = context.Value("i", 0)
+    return concurrent.futures.ProcessPoolExecutor(workers, mp_context=context, initializer=_pin_worker,
+                                                  initargs=(available_cores(), counter))
+
+
+def odometry_job(experience: Experience, cache: DisparityCache, kwargs: dict[str, Any]):
+    """`estimate_odometry(experience, cache, **kwargs)`, as a worker runs it."""
+    return estimate_odometry(experience, cache, **kwargs)
+
+
 def estimate_odometry_all(experiences: Sequence[Experience], cache: DisparityCache, workers: int,
                           **kwargs) -> list[tuple[np.ndarray, dict[str, Any]]]:
     """`estimate_odometry(e, cache, **kwargs)` of every experience, `workers` at once.
@@ -68,8 +78,7 @@ def estimate_odometry_all(experiences: Sequence[Experience], cache: DisparityCac
     Args:
       experiences: the experiences.
       cache: disparity cache (workers open the same directory; its writes are atomic).
-      workers: processes (each pinned to one of the available cores, round robin); ≤ 1, or a single
-        experience, runs everything in this process.
+      workers: processes (`worker_pool`); ≤ 1, or a single experience, runs everything in this process.
       **kwargs: `estimate_odometry`'s keyword arguments (detector, result_dir, progress, VOParams fields).
     Returns:
       (vo, info) per experience, in order.
@@ -77,13 +86,10 @@ def estimate_odometry_all(experiences: Sequence[Experience], cache: DisparityCac
     workers = min(int(workers), len(experiences))
     if workers <= 1:
         return [estimate_odometry(e, cache, **kwargs) for e in experiences]
-    sent = [_picklable(e) for e in experiences]
+    sent = [picklable(e) for e in experiences]
     results: list[Any] = [None] * len(experiences)
-    context = multiprocessing.get_context("spawn")
-    counter = context.Value("i", 0)
-    with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context, initializer=_pin_worker,
-                                                initargs=(available_cores(), counter)) as pool:
-        futures = {i: pool.submit(_odometry_job, e, cache, kwargs) for i, e in enumerate(sent) if e is not None}
+    with worker_pool(workers) as pool:
+        futures = {i: pool.submit(odometry_job, e, cache, kwargs) for i, e in enumerate(sent) if e is not None}
         for i, e in enumerate(experiences):
             if sent[i] is None:  # runs here while the workers run the others
                 results[i] = estimate_odometry(e, cache, **kwargs)
