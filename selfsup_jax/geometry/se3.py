@@ -71,8 +71,8 @@ def rotate_points(C_ab: jax.Array, p_b: jax.Array) -> jax.Array:
     """Applies rotations (or any 3 × 3 matrices) C_ab (..., 3, 3) to points p_b (..., N, 3).
 
     Written as three broadcast products of coordinate and matrix column: XLA on CPUs runs an
-    (N, 3) × (3, 3) matmul as a library call that costs 5–9× this fused elementwise loop
-    (`experiments/benchmarks/geometry_ops.py`).
+    (N, 3) × (3, 3) matmul as a library call that cost 7× this fused elementwise loop on 2000 points
+    and 19× on a batch of 64 poses (`experiments/benchmarks/geometry_ops.py`, one run).
     """
     C = C_ab[..., None, :, :]
     return p_b[..., 0:1] * C[..., 0] + p_b[..., 1:2] * C[..., 1] + p_b[..., 2:3] * C[..., 2]
