@@ -220,3 +220,20 @@ def test_vmap_over_every_function():
             single = single_fn(*(a[i] for a in args))
             jax.tree.map(lambda b, s: np.testing.assert_allclose(b[i], s, rtol=1e-5, atol=1e-5, err_msg=name),
                          batched, single)
+
+
+def test_rotate_and_transform_points_broadcast_like_matmul():
+    # The broadcast products against NumPy's matmul, for single and batched transforms and points.
+    rng = np.random.default_rng(5)
+    T = np.asarray(se3.exp(jnp.asarray(rng.normal(size=(2, 4, 6)), jnp.float32)), np.float64)  # (2, 4, 4, 4)
+    p_shared = rng.normal(size=(7, 3))
+    p_batched = rng.normal(size=(4, 7, 3))
+    C = T[..., :3, :3]
+    np.testing.assert_allclose(np.asarray(se3.rotate_points(jnp.asarray(C[0, 0]), jnp.asarray(p_shared))),
+                               p_shared @ C[0, 0].T, atol=1e-5)
+    cases = [(T[0, 0], p_shared), (T[0], p_shared), (T[0], p_batched), (T, p_batched)]
+    for T_case, p in cases:
+        expected = p @ np.swapaxes(T_case[..., :3, :3], -1, -2) + T_case[..., None, :3, 3]
+        got = np.asarray(se3.transform_points(jnp.asarray(T_case, jnp.float32), jnp.asarray(p, jnp.float32)))
+        assert got.shape == expected.shape
+        np.testing.assert_allclose(got, expected, atol=1e-5)

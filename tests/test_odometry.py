@@ -355,3 +355,29 @@ def test_reprojection_jacobian_matches_forward_differentiation():
     assert J.shape == (60, 3, 6)
     np.testing.assert_allclose(np.asarray(J), np.asarray(numeric), rtol=1e-7, atol=1e-7)
     assert np.abs(np.asarray(numeric)).max() > 1.0
+
+
+def _worker_state(_):
+    """What a worker process sees: its pid, its CPU cores, its BLAS thread setting."""
+    import os
+    return os.getpid(), frozenset(os.sched_getaffinity(0)), os.environ.get("OPENBLAS_NUM_THREADS")
+
+
+def test_worker_pool_pins_each_worker_to_one_core():
+    import os
+
+    from selfsup_jax.odometry.parallel import available_cores, worker_pool
+
+    if not hasattr(os, "sched_getaffinity"):
+        pytest.skip("no CPU affinity on this platform")
+    before = os.environ.get("OPENBLAS_NUM_THREADS")
+    with worker_pool(2) as pool:
+        states = list(pool.map(_worker_state, range(6)))
+    assert os.environ.get("OPENBLAS_NUM_THREADS") == before  # the parent's environment is restored
+    assert all(pid != os.getpid() for pid, _, _ in states)
+    assert all(len(cores) == 1 and cores <= set(available_cores()) for _, cores, _ in states)
+    assert all(blas == "1" for _, _, blas in states)
+    if len(available_cores()) >= 2:  # two workers on two different cores
+        assert len({pid for pid, _, _ in states}) <= 2
+        by_pid = {pid: cores for pid, cores, _ in states}
+        assert len(by_pid) == 1 or len(set(by_pid.values())) == 2

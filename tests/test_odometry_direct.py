@@ -113,6 +113,17 @@ def test_photometric_jacobians_match_finite_differences():
     np.testing.assert_allclose(np.asarray(J_d), np.asarray(numeric_d), rtol=1e-2, atol=2e-3 * scale)
     assert scale > 1.0  # the check is not vacuous
 
+    # The pose-only stages' form, the target left image alone: its residuals, and its Jacobian w.r.t.
+    # (ξ, a_1, b_1), against the same finite differences.
+    r_left, J_left, J_d_left, inside_left = _stereo_photometric(T, ab, disparity, uv, reference, stack[1:2], _CAMERA,
+                                                                1.0, (1,))
+    np.testing.assert_allclose(np.asarray(r_left[:, 0]), np.asarray(residual(xi0, ab.ravel(), disparity)[:, 1]),
+                               atol=1e-3)
+    assert J_left.shape == (20, 1, 8) and np.asarray(inside_left).all()
+    expected = np.asarray(numeric)[:, 1][:, [0, 1, 2, 3, 4, 5, 8, 9]]
+    np.testing.assert_allclose(np.asarray(J_left[:, 0]), expected, rtol=1e-2, atol=2e-3 * scale)
+    np.testing.assert_allclose(np.asarray(J_d_left[:, 0]), np.asarray(numeric_d)[:, 1], rtol=1e-2, atol=2e-3 * scale)
+
 
 def test_align_direct_recovers_the_pose_from_a_perturbed_start():
     T_true = _pose(1.5, 0.3, [0.06, -0.01, -0.8])

@@ -12,7 +12,7 @@ and the drift against ground truth (end translation drift % and rotation drift �
 one after the other, against two at once in threads of this process and in two worker processes
 pinned to a core each (`odometry.parallel.worker_pool`, as stage 1's `vo.workers=2`): frames/s and
 the ratios to one after the other. The workers' figure is timed once they have started and run a
-3-frame drive each (spawn, imports, XLA compilation; that start is printed apart), which stage 1 pays
+3-frame drive twice each (spawn, imports, XLA compilation; that start is printed apart), which stage 1 pays
 once for all its experiences. With two drives the slower one (night) sets the workers' time. Last, the full VO's time by part, from a profile of one drive: keypoints, descriptor matching,
 Lucas–Kanade sub-pixel / disparity refinement, RANSAC + Gauss–Newton, direct alignment (its compiled
 program and the host work around it), everything else (Python, NumPy glue, image loading), and the
@@ -84,9 +84,14 @@ def _workers(drives: list[Experience], cache: DisparityCache) -> tuple[float, fl
     """Seconds to start two worker processes and run 3-frame drives in them (imports, XLA
     compilation), and the seconds of the drives' full VO in the started workers, both at once."""
     sent = [picklable(e) for e in drives]
+    if any(e is None for e in sent):
+        raise ValueError("a drive cannot be sent to a worker process (its transform cannot be pickled)")
+    # Two short drives per worker, so that each worker most likely compiles before the clock starts
+    # (a pool hands jobs to whichever worker is free first).
+    warm_up = [picklable(_first_frames(e, 3)) for e in drives] * 2
     with worker_pool(2) as pool:
         start = time.perf_counter()
-        list(pool.map(_timed_job, [picklable(_first_frames(e, 3)) for e in drives], [cache] * len(drives)))
+        list(pool.map(_timed_job, warm_up, [cache] * len(warm_up)))
         starting = time.perf_counter() - start
         start = time.perf_counter()
         list(pool.map(_timed_job, sent, [cache] * len(drives)))

@@ -74,8 +74,9 @@ class DirectParams:
       rescale_iterations: Gauss–Newton steps of each pixel's motion disparity.
       rescale_min_information: pixels whose motion disparity has less Gauss–Newton information
         (grey levels² per pixel² of disparity) than this are not used for the scale.
-      rescale_min_pixels, max_rescale: the scale is corrected only with at least this many pixels and
-        when the correction factor lies within [1 / max_rescale, max_rescale].
+      rescale_min_pixels, max_rescale: the scale is corrected only with at least this many pixels
+        (counted among the fitted ones, every `rescale_every`-th) and when the correction factor lies
+        within [1 / max_rescale, max_rescale].
     """
 
     max_pixels: int = 3000
@@ -98,6 +99,10 @@ class DirectParams:
     rescale_min_information: float = 100.0
     rescale_min_pixels: int = 100
     max_rescale: float = 1.25
+
+    def __post_init__(self):
+        if self.rescale_every < 1:
+            raise ValueError(f"rescale_every must be at least 1, got {self.rescale_every}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -349,7 +354,7 @@ def _motion_disparity(T_ts, ab, disparity, valid, uv, reference, stack, camera, 
     With the pose fixed, a pixel with disparity d lands at q = a / d + t in the target camera, where
     a = fu b C ray(u, v) does not change between steps; the steps are written out per component on
     that form (the general `_warp` and `_project_left` with their (·, 2, 3) Jacobians cost 2–3× more
-    here, on N · group = 27,000 samples per step).
+    here, on N · group = 13,500 samples per step with the default parameters).
     """
     n = disparity.shape[0]
     height, width = stack.shape[:2]
@@ -432,7 +437,8 @@ def _align_all(T_init, uvd, count, src_levels, other_levels, camera, params: Dir
         (3, h, w) per level (source right, target left, target right).
     Returns:
       T (refined, before the scale correction), the refined disparities, the motion disparities and
-      their information (for the scale, zeros without params.rescale), valid, and the Huber costs
+      their information (for the scale: of every params.rescale_every-th pixel, ⌈max_pixels /
+      rescale_every⌉ of them; zeros of all pixels without params.rescale), valid, and the Huber costs
       and use masks of the start and the end pose at full resolution.
     """
     _, valid = stereo_to_points(uvd, camera, params.min_depth, params.max_depth)

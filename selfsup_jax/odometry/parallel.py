@@ -9,18 +9,21 @@ one core each (`os.sched_setaffinity`) run every operation on their own core and
 
 Workers are started by 'spawn' (JAX is not fork-safe) and receive each experience without its
 ground-truth loader, which VO never reads and which is often a closure that cannot be pickled. An
-experience that cannot be pickled even so (a user's `transform` closure) runs in this process. The
+experience that cannot be pickled even so (a user's `transform` closure) runs in this process, unpinned.
+One that pickles by reference to something a fresh interpreter cannot import (a function defined in
+a notebook or in `python -c`) stops the pool with an error; set `vo.workers=1` for such data. The
 result of each experience is that of `estimate_odometry` alone: the same program on the same inputs.
 """
 
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import dataclasses
 import multiprocessing
 import os
 import pickle
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import cv2
 import numpy as np
@@ -52,18 +55,39 @@ def picklable(experience: Experience) -> Experience | None:
     sent = dataclasses.replace(experience, ground_truth_loader=None)
     try:
         pickle.dumps(sent)
-    except (pickle.PicklingError, AttributeError, TypeError):
+    except Exception:  # PicklingError, or whatever a member's own __reduce__ raises
         return None
     return sent
 
 
-def worker_pool(workers: int) -> concurrent.futures.ProcessPoolExecutor:
-    """`workers` spawned processes, each pinned to one of the available cores (round robin) and
-    running OpenCV single-threaded (use as a context manager)."""
+# Libraries that start their thread pools when imported, before a worker's initializer pins it:
+# one thread each is what a worker on one core needs. Spawned workers inherit the environment.
+_SINGLE_THREADED = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+@contextlib.contextmanager
+def worker_pool(workers: int) -> Iterator[concurrent.futures.ProcessPoolExecutor]:
+    """`workers` spawned processes, each pinned to one of the available cores (round robin), with
+    OpenCV and the BLAS / OpenMP pools single-threaded. On an error the jobs not yet started are
+    cancelled."""
     context = multiprocessing.get_context("spawn")
     counter = context.Value("i", 0)
-    return concurrent.futures.ProcessPoolExecutor(workers, mp_context=context, initializer=_pin_worker,
-                                                  initargs=(available_cores(), counter))
+    saved = {name: os.environ.get(name) for name in _SINGLE_THREADED}
+    os.environ.update(_SINGLE_THREADED)  # read by the workers, which start with the first jobs
+    try:
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context, initializer=_pin_worker,
+                                                    initargs=(available_cores(), counter)) as pool:
+            try:
+                yield pool
+            except BaseException:
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
 
 
 def odometry_job(experience: Experience, cache: DisparityCache, kwargs: dict[str, Any]):
