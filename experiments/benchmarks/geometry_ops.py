@@ -53,7 +53,8 @@ def main(argv):
     p_batch = rng.uniform(-5, 5, size=(64, 100, 3)).astype(np.float32)
     matmul, broadcast = jax.jit(_matmul_rotation), jax.jit(se3.rotate_points)
     print(f"{'kernel':34s} {'matmul us':>10s} {'rotate_points us':>17s} {'ratio':>6s} {'max diff':>9s}")
-    for label, (rot, pts) in ((f"(N, 3) x (3, 3), N = {len(p)}", (C, p)), ("64 x (100, 3) x (3, 3)", (C_batch, p_batch))):
+    kernels = ((f"(N, 3) x (3, 3), N = {len(p)}", (C, p)), ("64 x (100, 3) x (3, 3)", (C_batch, p_batch)))
+    for label, (rot, pts) in kernels:
         a, b = _median_us(matmul, rot, pts), _median_us(broadcast, rot, pts)
         diff = float(np.abs(np.asarray(matmul(rot, pts)) - np.asarray(broadcast(rot, pts))).max())
         print(f"{label:34s} {a:10.1f} {b:17.1f} {a / b:6.2f} {diff:9.1e}")

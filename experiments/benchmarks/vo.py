@@ -12,8 +12,9 @@ and the drift against ground truth (end translation drift % and rotation drift �
 one after the other, against two at once in threads of this process and in two worker processes
 pinned to a core each (`odometry.parallel.worker_pool`, as stage 1's `vo.workers=2`): frames/s and
 the ratios to one after the other. The workers' figure is timed once they have started and run a
-3-frame drive twice each (spawn, imports, XLA compilation; that start is printed apart), which stage 1 pays
-once for all its experiences. With two drives the slower one (night) sets the workers' time. Last, the full VO's time by part, from a profile of one drive: keypoints, descriptor matching,
+3-frame drive twice each (spawn, imports, XLA compilation; that start is printed apart), which stage
+1 pays once for all its experiences. With two drives the slower one (night) sets the workers' time.
+Last, the full VO's time by part, from a profile of one drive: keypoints, descriptor matching,
 Lucas–Kanade sub-pixel / disparity refinement, RANSAC + Gauss–Newton, direct alignment (its compiled
 program and the host work around it), everything else (Python, NumPy glue, image loading), and the
 share of XLA compilation (zero once every program has been compiled for the image size).

@@ -371,8 +371,8 @@ def _reprojection_residuals(T_ts, uvd_src, uvd_trg, p_src, p_trg, camera, with_j
 
     Forward rows project q = T p_src, with dq = ρ + φ × q, so dr/dξ = P'(q) [I | −q^]; backward rows
     project s = T⁻¹ p_trg, which moves by −C^T (ρ + φ × p_trg), so dr/dξ = P'(s) C^T [−I | p_trg^]
-    (P' the derivative of the stereo projection). Points behind the camera get residual rows of a dummy point and a
-    zero Jacobian (callers mask them).
+    (P' the derivative of the stereo projection). Points behind the camera get residual rows of a
+    dummy point and a zero Jacobian (callers mask them).
     """
     p_t = se3.transform_points(T_ts, p_src)
     p_s = se3.transform_points(se3.inverse(T_ts), p_trg)
