@@ -674,3 +674,30 @@ def test_consistency_check_uses_stage1_vo_and_only_removes_successes(damaged_wor
     # The successes the check keeps are the accurate ones (ground truth only scores them here).
     assert np.abs(frames[f"{prefix}/lateral"][kept]).max() < 0.5
     assert report["consistency"]["window"] == 4
+
+
+def test_tracking_uses_stage1_vo_and_records_which_frames_were_tracked(damaged_world, stage1_cache):
+    from selfsup_jax.evaluation import runner
+    from selfsup_jax.evaluation.errors import EvaluationError
+
+    root, out, black, spotted, good, config = _damaged_world_evaluation(damaged_world)
+    config.methods = ("sift",)
+    config.associations = ("ground_truth",)
+    config.tracking.window = 4
+    with pytest.raises(EvaluationError, match="tracking.window.*stage1.dir"):
+        runner.run_evaluation(config, load_dataset(root), None, cache_root=stage1_cache)
+    report, frames = runner.run_evaluation(config, load_dataset(root), None, stage1_dir=out, cache_root=stage1_cache)
+    assert report["tracking"]["window"] == 4
+    assert any(note.startswith("tracking:") for note in report["notes"])
+    assert f"ground_truth/{good}_{black}/sift/tracked" not in frames  # stage 1 has no VO of it
+    prefix = f"ground_truth/{good}_{spotted}/sift"
+    attempted, tracked, success = (frames[f"{prefix}/{k}"] for k in ("track_attempted", "tracked", "success"))
+    assert not attempted[0] and not (tracked & ~attempted).any()
+    # A frame is tracked exactly when an accepted localization precedes it within the window (stride 2).
+    live = frames[f"ground_truth/{good}_{spotted}/frames"]
+    for i in range(1, len(live)):
+        earlier = np.flatnonzero(success[:i])
+        assert attempted[i] == bool(len(earlier) and live[i] - live[earlier[-1]] <= 4)
+    assert tracked.any()
+    # Tracked successes stay on the track (ground truth only scores them here).
+    assert np.abs(frames[f"{prefix}/lateral"][tracked & success]).max() < 0.5

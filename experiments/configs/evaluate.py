@@ -76,6 +76,21 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.consistency.max_translation = 0.15  # metres
     c.consistency.max_rotation_deg = 1.5
 
+    # Teach & repeat tracking (`localization.tracking`): each live frame's search is centred on the last
+    # accepted localization of the previous `window` repeat frames, carried along both drives' stage-1
+    # VO: dense matches within `search_radius_px` of each point's predicted pixel, classical matches
+    # gated there, the pose within max_translation / max_rotation_deg of the prediction. 0 = off (the
+    # main job turns it on); needs stage1.dir. `fallback` localizes a frame whose tracked search fails
+    # again with the keyframe prior: success 74-84 % -> 96-100 % at night, but Δy RMSE 0.062 / 0.044 /
+    # 0.047 -> 0.099 / 0.051 / 0.066 m (BUILD_NOTES, "Tracking"), so it is off: a frame with no pose is
+    # better for a repeat run than a wrong one.
+    c.tracking = ml_collections.ConfigDict()
+    c.tracking.window = 0
+    c.tracking.search_radius_px = 12.0
+    c.tracking.max_translation = 0.5      # metres from the prediction
+    c.tracking.max_rotation_deg = 3.0
+    c.tracking.fallback = False
+
     c.classical = ml_collections.ConfigDict()
     c.classical.max_keypoints = 500       # per frame, strongest first (OpenCV's ORB default)
     c.classical.ratio = 0.8               # Lowe's ratio test, both directions, plus a mutual check

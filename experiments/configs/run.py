@@ -35,6 +35,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.train.model.image_height = c.world.camera.height
     c.train.model.image_width = c.world.camera.width
     c.evaluate = evaluate_config.get_config("tiny" if smoke else None)
+    # Teach & repeat tracking along both drives' stage-1 VO, which the job always has: each repeat frame is
+    # searched around the last accepted localization of the previous 9 frames (3 evaluated frames at the
+    # stride below), carried along the VO. Night Δy RMSE 0.237 / 0.079 / 0.122 -> 0.062 / 0.044 / 0.047 m
+    # on the same network and frames (BUILD_NOTES, "Tracking"); --config.evaluate.tracking.window=0 turns it off.
+    c.evaluate.tracking.window = 4 if smoke else 9
     # Extra training runs for the ablations, added to the table: the supervised loss with ground-truth
     # pose (upper reference) and self-supervised training on pairs chosen by ground truth.
     c.ablations = False

@@ -30,7 +30,10 @@ from selfsup_jax.localization.localize import (
     keypoint_points,
     localize,
     localize_dense,
+    match_features,
     pose_from_matches,
+    predicted_pixels,
+    prior_gate,
 )
 
 # The trivial "no motion" answer, evaluated on every pair and association next to the methods.
@@ -44,30 +47,56 @@ def _pad_batch(arrays: Sequence[np.ndarray], size: int) -> np.ndarray:
 
 
 @functools.partial(jax.jit, static_argnames=("settings",))
-def _localize_batch(map_f, live_f, map_d, live_d, camera, keys, *, settings):
-    """`localize` over a batch of (map, live) frames: every argument but camera has a leading (B,)."""
-    one = lambda m, l, md, ld, k: localize(m, l, md, ld, camera, k, settings)
-    return jax.vmap(one)(map_f, live_f, map_d, live_d, keys)
+def _localize_batch(map_f, live_f, map_d, live_d, camera, keys, priors=None, *, settings):
+    """`localize` over a batch of (map, live) frames: every argument but camera has a leading (B,).
+    Sparse matching of the frames' own keypoints has no search window, so a prior bounds RANSAC only."""
+
+    def one(m, l, md, ld, k, prior):
+        live_pts, live_valid = keypoint_points(l.keypoints, ld, camera, settings)
+        map_pts, map_valid = keypoint_points(m.keypoints, md, camera, settings)
+        matches, similarity = match_features(m, l, settings.match_threshold, map_valid, live_valid)
+        if prior is not None:
+            predicted = predicted_pixels(live_pts, live_valid, l.keypoints, prior, camera, settings.min_depth)
+            matches = prior_gate(matches, m.keypoints, predicted, settings.search_radius_px)
+        weights = 0.5 * (similarity + 1.0) * l.scores * m.scores[jnp.where(matches >= 0, matches, 0)]
+        return pose_from_matches(live_pts, live_valid, map_pts, map_valid, matches, weights, camera, k, settings,
+                                 prior)
+
+    if priors is None:
+        return jax.vmap(lambda m, l, md, ld, k: localize(m, l, md, ld, camera, k, settings))(
+            map_f, live_f, map_d, live_d, keys)
+    return jax.vmap(one)(map_f, live_f, map_d, live_d, keys, priors)
 
 
 @functools.partial(jax.jit, static_argnames=("settings", "temperature", "eps"))
-def _localize_dense_batch(map_f, live_f, map_d, live_d, camera, keys, *, settings, temperature, eps):
-    """`localize_dense` over a batch of (map, live) frames (leading (B,) on all but camera)."""
-    one = lambda m, l, md, ld, k: localize_dense(m, l, md, ld, camera, k, settings, temperature, eps)
-    return jax.vmap(one)(map_f, live_f, map_d, live_d, keys)
+def _localize_dense_batch(map_f, live_f, map_d, live_d, camera, keys, priors=None, *, settings, temperature, eps):
+    """`localize_dense` over a batch of (map, live) frames (leading (B,) on all but camera), each with
+    its prior T_map_live (B, 4, 4) when `priors` is given."""
+    if priors is None:
+        one = lambda m, l, md, ld, k: localize_dense(m, l, md, ld, camera, k, settings, temperature, eps)
+        return jax.vmap(one)(map_f, live_f, map_d, live_d, keys)
+    one = lambda m, l, md, ld, k, p: localize_dense(m, l, md, ld, camera, k, settings, temperature, eps, p)
+    return jax.vmap(one)(map_f, live_f, map_d, live_d, keys, priors)
 
 
 @functools.partial(jax.jit, static_argnames=("settings",))
-def _classical_batch(map_kp, live_kp, matches, map_d, live_d, camera, keys, *, settings):
-    """Classical matches through the shared pipeline, batched: (B, K, 2) keypoints, (B, K) matches."""
+def _classical_batch(map_kp, live_kp, matches, map_d, live_d, camera, keys, priors=None, *, settings):
+    """Classical matches through the shared pipeline, batched: (B, K, 2) keypoints, (B, K) matches;
+    with `priors` (B, 4, 4), only matches near their predicted map pixel are kept (`prior_gate`)."""
 
-    def one(map_kp, live_kp, matches, map_d, live_d, key):
+    def one(map_kp, live_kp, matches, map_d, live_d, key, prior):
         live_pts, live_valid = keypoint_points(live_kp, live_d, camera, settings)
         map_pts, map_valid = keypoint_points(map_kp, map_d, camera, settings)
+        if prior is not None:
+            predicted = predicted_pixels(live_pts, live_valid, live_kp, prior, camera, settings.min_depth)
+            matches = prior_gate(matches, map_kp, predicted, settings.search_radius_px)
         weights = jnp.ones(live_kp.shape[:1], jnp.float32)
-        return pose_from_matches(live_pts, live_valid, map_pts, map_valid, matches, weights, camera, key, settings)
+        return pose_from_matches(live_pts, live_valid, map_pts, map_valid, matches, weights, camera, key, settings,
+                                 prior)
 
-    return jax.vmap(one)(map_kp, live_kp, matches, map_d, live_d, keys)
+    if priors is None:
+        return jax.vmap(lambda *a: one(*a, None))(map_kp, live_kp, matches, map_d, live_d, keys)
+    return jax.vmap(one)(map_kp, live_kp, matches, map_d, live_d, keys, priors)
 
 
 LEARNED_SPECS = ("learned", "learned_sparse")
@@ -104,15 +133,19 @@ class LearnedMethod:
             out.extend(jax.tree_util.tree_map(lambda x, i=i: x[i], f) for i in range(len(chunk)))
         return out
 
-    def localize(self, map_features, live_features, map_disp, live_disp, camera, keys):
-        b = self.batch_size
+    def localize(self, map_features, live_features, map_disp, live_disp, camera, keys, priors=None, settings=None,
+                 batch_size=None):
+        """Batched localization, padded to `batch_size` frames (None: the method's); `priors`: optional
+        (4, 4) T_map_live per frame (`localize_dense(prior=...)`); `settings` replaces the method's own."""
+        settings = settings or self.settings
+        b = batch_size or self.batch_size
         stack = lambda fs: jax.tree_util.tree_map(lambda *xs: _pad_batch(xs, b), *fs)
         args = (stack(map_features), stack(live_features), _pad_batch(map_disp, b), _pad_batch(live_disp, b),
-                camera, _pad_batch(keys, b))
+                camera, _pad_batch(keys, b), None if priors is None else _pad_batch(priors, b).astype(np.float32))
         if self.dense:
-            return jax.device_get(_localize_dense_batch(*args, settings=self.settings,
+            return jax.device_get(_localize_dense_batch(*args, settings=settings,
                                                         temperature=self.temperature, eps=self.eps))
-        return jax.device_get(_localize_batch(*args, settings=self.settings))
+        return jax.device_get(_localize_batch(*args, settings=settings))
 
 
 class ClassicalMethod:
@@ -149,13 +182,15 @@ class ClassicalMethod:
         return [classical.ClassicalFeatures(cache[key].keypoints[:k], cache[key].descriptors[:k],
                                             min(cache[key].count, k)) for key in keys]
 
-    def localize(self, map_features, live_features, map_disp, live_disp, camera, keys):
+    def localize(self, map_features, live_features, map_disp, live_disp, camera, keys, priors=None, settings=None,
+                 batch_size=None):
+        """As `LearnedMethod.localize`; with `priors`, only matches near their predicted pixel count."""
         matches = [self._match(live, map_) for map_, live in zip(map_features, live_features)]
-        b = self.batch_size
+        b = batch_size or self.batch_size
         return jax.device_get(_classical_batch(
             _pad_batch([f.keypoints for f in map_features], b), _pad_batch([f.keypoints for f in live_features], b),
             _pad_batch(matches, b), _pad_batch(map_disp, b), _pad_batch(live_disp, b), camera, _pad_batch(keys, b),
-            settings=self.settings))
+            None if priors is None else _pad_batch(priors, b).astype(np.float32), settings=settings or self.settings))
 
 
 class SuperPointMethod(ClassicalMethod):

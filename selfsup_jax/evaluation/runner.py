@@ -23,6 +23,7 @@ from selfsup_jax.evaluation import associations, methods as methods_lib, report 
 from selfsup_jax.evaluation.errors import EvaluationError
 from selfsup_jax.geometry import StereoCamera
 from selfsup_jax.localization import consistency as consistency_lib
+from selfsup_jax.localization import tracking as tracking_lib
 from selfsup_jax.localization.localize import LocalizationSettings
 from selfsup_jax.plain import json_ready, plain_config
 from selfsup_jax.progress import Progress
@@ -61,6 +62,33 @@ def _localize_frames(method, map_features: dict, live_features: list, map_dispar
             np.concatenate(inliers).astype(np.int64))
 
 
+def _track_frames(method, map_features: dict, live_features: list, map_disparity: dict, live_disparity: dict,
+                  keyframes: np.ndarray, live_frames: np.ndarray, camera: StereoCamera, keys: np.ndarray,
+                  teach_poses: np.ndarray, repeat_poses: np.ndarray, settings: tracking_lib.TrackingSettings,
+                  label: str) -> tracking_lib.Track:
+    """Every live frame in order, each with the prior of the last accepted one (`tracking.track`)."""
+    tracked_settings = settings.tracked(method.settings)
+    progress = Progress(label, total=len(live_frames), unit="frames")
+    seen = set()  # a fallback localizes a frame twice; progress counts frames
+
+    def localize_one(i, prior):
+        k = int(keyframes[i])
+        # Without a prior: the keyframe prior and the untracked settings. One frame a call: each
+        # frame's prior depends on the one before.
+        est = method.localize([map_features[k]], [live_features[i]], [map_disparity[k]],
+                              [live_disparity[int(live_frames[i])]], camera, [keys[i]],
+                              priors=None if prior is None else [prior],
+                              settings=method.settings if prior is None else tracked_settings, batch_size=1)
+        if i not in seen:
+            seen.add(i)
+            progress.update()
+        return np.asarray(est.T_ts)[0], bool(np.asarray(est.success)[0]), int(np.asarray(est.num_inliers)[0])
+
+    result = tracking_lib.track(localize_one, keyframes, live_frames, teach_poses, repeat_poses, settings)
+    progress.close()
+    return result
+
+
 @dataclasses.dataclass
 class _Setup:
     """What every pair of one evaluation shares (inputs resolved from the config)."""
@@ -76,7 +104,8 @@ class _Setup:
     T_sv: np.ndarray
     base_key: jax.Array
     consistency: consistency_lib.ConsistencySettings
-    drive_poses: dict[str, np.ndarray] | None  # stage-1 VO as T_{k,0} per experience (the consistency check)
+    tracking: tracking_lib.TrackingSettings
+    drive_poses: dict[str, np.ndarray] | None  # stage-1 VO as T_{k,0} per experience (consistency, tracking)
 
 
 def _check_inputs(config: Any, dataset: Dataset) -> tuple[tuple[str, ...], list[tuple[int, int]], list[str]]:
@@ -163,7 +192,9 @@ def _evaluate_pair(setup: _Setup, t: int, r: int, methods: dict, frames_out: dic
                                  methods_lib.IDENTITY, *methods_lib.identity_estimates(len(live_frames)),
                                  truth(T_world_map, assoc), truth(T_world_live, live_frames), setup.T_sv)
     timings[f"{key}/{methods_lib.IDENTITY}"] = time.perf_counter() - tick
-    checked = setup.consistency.window > 0 and all(n in setup.drive_poses for n in (teach.name, repeat.name))
+    have_vo = setup.drive_poses is not None and all(n in setup.drive_poses for n in (teach.name, repeat.name))
+    checked = setup.consistency.window > 0 and have_vo
+    tracked = setup.tracking.window > 0 and have_vo
     for name, method in methods.items():
         if isinstance(method, str):
             continue
@@ -173,9 +204,18 @@ def _evaluate_pair(setup: _Setup, t: int, r: int, methods: dict, frames_out: dic
         live_features = method.features([live_images[k] for k in live_frames.tolist()],
                                         [("live", k) for k in live_frames.tolist()])
         for association, assoc in keyframes.items():
-            T_est, success, num_inliers = _localize_frames(
-                method, map_features, live_features, map_disparity, live_disparity, assoc, live_frames,
-                setup.camera, keys, int(config.batch_size), f"localize {key} {name} ({association})")
+            label = f"localize {key} {name} ({association})"
+            if tracked:
+                result = _track_frames(method, map_features, live_features, map_disparity, live_disparity, assoc,
+                                       live_frames, setup.camera, keys, setup.drive_poses[teach.name],
+                                       setup.drive_poses[repeat.name], setup.tracking, label)
+                T_est, success, num_inliers = result.T_map_live, result.success, result.num_inliers
+                frames_out[f"{association}/{key}/{name}/tracked"] = result.tracked
+                frames_out[f"{association}/{key}/{name}/track_attempted"] = result.attempted
+            else:
+                T_est, success, num_inliers = _localize_frames(
+                    method, map_features, live_features, map_disparity, live_disparity, assoc, live_frames,
+                    setup.camera, keys, int(config.batch_size), label)
             if checked:
                 frames_out[f"{association}/{key}/{name}/ransac_success"] = success
                 success = consistency_lib.confirmed(T_est, success, assoc, live_frames,
@@ -220,12 +260,22 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
     held_out = associations.held_out_frames(pathlib.Path(train_pairs), dataset) if train_pairs else None
     consistency = consistency_lib.ConsistencySettings.from_config(config.consistency) \
         if "consistency" in config else consistency_lib.ConsistencySettings()
+    tracking = tracking_lib.TrackingSettings.from_config(config.tracking) \
+        if "tracking" in config else tracking_lib.TrackingSettings()
     drive_poses = None
-    if consistency.window > 0:
-        if not stage1_dir:
-            raise EvaluationError("config field 'consistency.window' > 0 needs the stage-1 VO of both drives: "
+    for field, window in (("consistency.window", consistency.window), ("tracking.window", tracking.window)):
+        if window > 0 and not stage1_dir:
+            raise EvaluationError(f"config field '{field}' > 0 needs the stage-1 VO of both drives: "
                                   "set 'stage1.dir' to the build_pairs output")
+    if consistency.window > 0 or tracking.window > 0:
         drive_poses = read_drive_poses(pathlib.Path(stage1_dir) / "correspondences.npz")
+    if tracking.window > 0:
+        notes.append(f"tracking: each live frame is searched within {tracking.search_radius_px:g} px of its "
+                     f"points' positions predicted by the last accepted localization of the previous "
+                     f"{tracking.window} repeat frames, carried along both drives' stage-1 VO, and its pose "
+                     f"bounded to {tracking.max_translation:g} m / {tracking.max_rotation_deg:g}° from that "
+                     f"prediction (tracking.window)")
+    if consistency.window > 0:
         notes.append(f"success = RANSAC's success confirmed by an earlier successful localization within "
                      f"{consistency.window} repeat frames, carried along both drives' stage-1 VO, within "
                      f"{consistency.max_translation:g} m and {consistency.max_rotation_deg:g}° (consistency.window)")
@@ -236,7 +286,8 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
         cache_root=cache_root, graph=graph, held_out=held_out,
         camera=StereoCamera(*(jnp.float32(getattr(calib, f)) for f in StereoCamera._fields)), T_sv=calib.T_sv,
         # Legacy uint32 keys stack and slice like any array; each live frame's key depends on its index only.
-        base_key=jax.random.PRNGKey(int(config.seed)), consistency=consistency, drive_poses=drive_poses)
+        base_key=jax.random.PRNGKey(int(config.seed)), consistency=consistency, tracking=tracking,
+        drive_poses=drive_poses)
 
     frames_out: dict[str, np.ndarray] = {}
     results = {a: {"all": {}} | ({"held_out": {}} if held_out is not None else {}) for a in names}
@@ -266,6 +317,7 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
         "frame_stride": int(config.frame_stride),
         "settings": dataclasses.asdict(settings),
         "consistency": dataclasses.asdict(consistency),
+        "tracking": dataclasses.asdict(tracking),
         "config": plain_config(config),
         "results": results,
         "ground_truth": all(dataset[i].has_ground_truth for pair in pairs for i in pair),

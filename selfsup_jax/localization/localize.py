@@ -11,6 +11,13 @@ The estimated transform is `T_map_live` (`T_ts` with source = live, target = map
 the live camera frame into the map keyframe's camera frame, so `PoseEstimate.T_ts` is the pose of the
 live camera in the map camera frame. `PoseEstimate.inliers` is indexed by live keypoint.
 
+A pose prior (`prior`, a T_map_live guess such as an earlier localization carried along both drives'
+VO, `localization.tracking`) moves the search: dense matching looks for each live keypoint around the
+projection of its 3-D point through the prior instead of around its own position, classical matches
+are kept only near that projection (`prior_gate`), and RANSAC's bound (`max_translation`,
+`max_rotation_deg`) measures the distance from the prior instead of from the keyframe. Without a
+prior, or with the identity as the prior, the pipeline is the keyframe-prior one.
+
 Everything is pure and jittable; batch frames with `jax.vmap` (settings are static).
 """
 
@@ -24,8 +31,8 @@ import jax.numpy as jnp
 
 from selfsup_jax.features import descriptors as descriptors_lib
 from selfsup_jax.features import matching, sampling
-from selfsup_jax.geometry import (PoseEstimate, StereoCamera, inverse_depth_weights, ransac_pose,
-                                  stereo_to_points)
+from selfsup_jax.geometry import (PoseEstimate, StereoCamera, inverse_depth_weights, points_to_stereo,
+                                  ransac_pose, stereo_to_points, transform_points)
 from selfsup_jax.extractor.inference import DenseFeatures, Features
 
 MATCHERS = ("dense", "sparse")
@@ -161,6 +168,7 @@ def pose_from_matches(
     calibration: Any,
     key: jax.Array,
     settings: LocalizationSettings = LocalizationSettings(),
+    prior: jax.Array | None = None,
 ) -> PoseEstimate:
     """RANSAC pose `T_map_live` from matched keypoints' 3-D points.
 
@@ -172,15 +180,24 @@ def pose_from_matches(
         z_live · z_map when `settings.depth_weighting`.
       calibration: stereo intrinsics (for the 'stereo' threshold space).
       key: PRNG key.
+      prior: optional (4, 4) T_map_live guess. RANSAC then estimates the correction T_map_live ·
+        prior⁻¹ from the live points moved by the prior, so that the settings' bound is a distance
+        from the prior; the result is that correction composed with the prior.
     Returns:
       PoseEstimate (T_ts = T_map_live, inliers (N,) over live keypoints). Without three valid
-      correspondences: identity, success False.
+      correspondences: the prior (identity without one), success False.
     """
     matched = matches >= 0
     safe = jnp.where(matched, matches, 0)
     valid = matched & live_valid & map_valid[safe]
     if settings.depth_weighting:
         weights = weights * inverse_depth_weights(live_points, map_points[safe], settings.min_depth)
+    if prior is not None:
+        prior = jnp.asarray(prior, jnp.float32)
+        moved = jnp.where(live_valid[:, None], transform_points(prior, live_points), 0.0)
+        correction = pose_from_matches(moved, live_valid, map_points, map_valid, matches, weights, calibration, key,
+                                       dataclasses.replace(settings, depth_weighting=False))
+        return correction._replace(T_ts=correction.T_ts @ prior)
     return ransac_pose(
         live_points,
         map_points[safe],
@@ -199,6 +216,39 @@ def pose_from_matches(
         max_translation=settings.max_translation,
         max_rotation_deg=settings.max_rotation_deg,
     )
+
+
+def predicted_pixels(live_points: jax.Array, live_valid: jax.Array, fallback_uv: jax.Array, prior: jax.Array,
+                     calibration: Any, min_depth: float = 0.1) -> jax.Array:
+    """Where the live keypoints' 3-D points fall in the map image under a prior pose T_map_live.
+
+    Args:
+      live_points: (N, 3) live camera-frame points; live_valid: (N,) bool.
+      fallback_uv: (N, 2) pixels used where a point has no depth or lands behind the map camera
+        (the keypoints' own positions: the keyframe prior).
+      prior: (4, 4) T_map_live.
+    Returns:
+      (N, 2) (u, v) pixels.
+    """
+    moved = transform_points(jnp.asarray(prior, jnp.float32), live_points)
+    ahead = live_valid & (moved[:, 2] >= min_depth)
+    uv = points_to_stereo(jnp.where(ahead[:, None], moved, jnp.array([0.0, 0.0, 1.0])), _camera(calibration))[:, :2]
+    return jnp.where(ahead[:, None], uv, fallback_uv.astype(jnp.float32))
+
+
+def prior_gate(matches: jax.Array, map_uv: jax.Array, predicted_uv: jax.Array, radius: float) -> jax.Array:
+    """Matches whose map keypoint lies within `radius` pixels (max norm) of the predicted pixel.
+
+    Args:
+      matches: (N,) map index per live keypoint (−1 none); map_uv: (M, 2) map keypoints;
+      predicted_uv: (N, 2) (`predicted_pixels`); radius: pixels (0 = keep all).
+    Returns:
+      (N,) matches with those farther away set to −1.
+    """
+    if radius <= 0:
+        return matches
+    offset = jnp.abs(map_uv[jnp.where(matches >= 0, matches, 0)] - predicted_uv).max(axis=-1)
+    return jnp.where((matches >= 0) & (offset <= radius), matches, -1)
 
 
 def match_features(
@@ -266,6 +316,7 @@ def localize_dense(
     settings: LocalizationSettings = LocalizationSettings(),
     temperature: float = 0.01,
     eps: float = 1e-6,
+    prior: jax.Array | None = None,
 ) -> PoseEstimate:
     """Pose of a live frame in a map keyframe by dense matching of the live keypoints.
 
@@ -282,6 +333,9 @@ def localize_dense(
       calibration, key, settings: as in `localize`.
       temperature: tau of the windowed soft-argmax (the model's matching temperature).
       eps: descriptor normalisation guard (the model's).
+      prior: optional (4, 4) T_map_live guess: the search windows are centred on the live points'
+        projections through it (`predicted_pixels`) and RANSAC's bound is measured from it
+        (`pose_from_matches`).
     Returns:
       PoseEstimate with T_ts = T_map_live and inliers over live keypoints.
     """
@@ -289,24 +343,28 @@ def localize_dense(
     live_features = live_dense.features if live_dense is not None else live_features
     map_disparity = jnp.asarray(map_disparity, jnp.float32)
     known = jnp.isfinite(map_disparity) & (map_disparity > 0)
+    live_points, live_valid = keypoint_points(live_features.keypoints, live_disparity, calibration, settings)
+    centres = live_features.keypoints if prior is None else predicted_pixels(
+        live_points, live_valid, live_features.keypoints, prior, calibration, settings.min_depth)
     match = matching.dense_match(live_features.descriptors, map_dense.descriptor_maps, temperature,
                                  settings.dense_stride, settings.dense_radius, eps=eps, trg_valid=known,
-                                 src_uv=live_features.keypoints, search_radius=settings.search_radius_px)
+                                 src_uv=centres, search_radius=settings.search_radius_px)
     if settings.cycle_check_px > 0:
         if live_dense is None:
             raise ValueError("localize_dense: cycle_check_px needs the live frame's DenseFeatures")
+        # The way back is searched around the match moved by the prior's flow backwards.
+        flow = centres - live_features.keypoints
         back = matching.dense_match(descriptors_lib.sample_descriptors(map_dense.descriptor_maps, match.uv, eps),
                                     live_dense.descriptor_maps, temperature, settings.dense_stride,
-                                    settings.dense_radius, eps=eps, src_uv=match.uv,
+                                    settings.dense_radius, eps=eps, src_uv=match.uv - flow,
                                     search_radius=settings.search_radius_px)
         returns = jnp.linalg.norm(back.uv - live_features.keypoints, axis=-1) <= settings.cycle_check_px
         match = match.replace(valid=match.valid & back.valid & returns)
-    live_points, live_valid = keypoint_points(live_features.keypoints, live_disparity, calibration, settings)
     map_points, map_valid = keypoint_points(match.uv, map_disparity, calibration, settings)
     matched = match.valid & (match.similarity >= settings.match_threshold)
     matches = jnp.where(matched, jnp.arange(match.uv.shape[0]), -1)
     map_scores = sampling.bilinear_sample(map_dense.score_map, match.uv)
     weights = 0.5 * (match.similarity + 1.0) * live_features.scores * map_scores
     return pose_from_matches(
-        live_points, live_valid, map_points, map_valid, matches, weights, calibration, key, settings
+        live_points, live_valid, map_points, map_valid, matches, weights, calibration, key, settings, prior
     )

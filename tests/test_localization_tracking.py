@@ -1,0 +1,171 @@
+"""Teach & repeat tracking: localization with a pose prior (`localize`, `localization.tracking`)."""
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from selfsup_jax.geometry import StereoCamera
+from selfsup_jax.localization import tracking
+from selfsup_jax.localization.localize import (LocalizationSettings, pose_from_matches, predicted_pixels,
+                                               prior_gate)
+
+CAMERA = StereoCamera(fu=jnp.float32(100.0), fv=jnp.float32(100.0), cu=jnp.float32(63.5), cv=jnp.float32(47.5),
+                      baseline=jnp.float32(0.24))
+
+
+def _pose(rotvec, xyz):
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(np.asarray(rotvec, np.float64))[0]
+    T[:3, 3] = xyz
+    return T
+
+
+def _project(p):
+    """NumPy pinhole reference: (N, 3) → (N, 2) pixels of CAMERA."""
+    return np.stack([100.0 * p[:, 0] / p[:, 2] + 63.5, 100.0 * p[:, 1] / p[:, 2] + 47.5], 1)
+
+
+def test_predicted_pixels_project_through_the_prior_and_fall_back_without_depth():
+    rng = np.random.default_rng(0)
+    points = np.stack([rng.uniform(-3, 3, 20), rng.uniform(-1, 1, 20), rng.uniform(4, 20, 20)], 1)
+    valid = np.ones(20, bool)
+    valid[[2, 7]] = False
+    own = _project(points)
+    prior = _pose((0.01, -0.04, 0.02), (0.3, -0.1, 0.8))
+    got = np.asarray(predicted_pixels(jnp.asarray(points, jnp.float32), jnp.asarray(valid),
+                                      jnp.asarray(own + 5.0, jnp.float32), jnp.asarray(prior), CAMERA))
+    moved = points @ prior[:3, :3].T + prior[:3, 3]
+    np.testing.assert_allclose(got[valid], _project(moved)[valid], atol=1e-3)
+    np.testing.assert_allclose(got[~valid], own[~valid] + 5.0, atol=1e-5)  # no depth: the fallback
+    # The identity prior predicts each point at its own pixel: the keyframe prior.
+    same = predicted_pixels(jnp.asarray(points, jnp.float32), jnp.asarray(valid), jnp.zeros((20, 2)),
+                            jnp.eye(4), CAMERA)
+    np.testing.assert_allclose(np.asarray(same)[valid], own[valid], atol=1e-3)
+    # A point the prior puts behind the map camera falls back too.
+    behind = predicted_pixels(jnp.asarray([[0.0, 0.0, 1.0]]), jnp.asarray([True]), jnp.asarray([[9.0, 9.0]]),
+                              jnp.asarray(_pose((0, 0, 0), (0, 0, -3.0))), CAMERA)
+    np.testing.assert_allclose(np.asarray(behind), [[9.0, 9.0]])
+
+
+def test_prior_gate_keeps_matches_within_the_radius_in_max_norm():
+    map_uv = jnp.asarray([[10.0, 10.0], [30.0, 12.0], [50.0, 50.0]])
+    predicted = jnp.asarray([[14.0, 9.0], [10.0, 10.0], [49.0, 61.0], [0.0, 0.0]])
+    matches = jnp.asarray([0, 1, 2, -1])
+    # Offsets (max norm): 4, 20, 11, none.
+    np.testing.assert_array_equal(np.asarray(prior_gate(matches, map_uv, predicted, 12.0)), [0, -1, 2, -1])
+    np.testing.assert_array_equal(np.asarray(prior_gate(matches, map_uv, predicted, 4.0)), [0, -1, -1, -1])
+    np.testing.assert_array_equal(np.asarray(prior_gate(matches, map_uv, predicted, 0.0)), [0, 1, 2, -1])
+
+
+def _correspondences(T_map_live, n=60, outliers=10, seed=0):
+    rng = np.random.default_rng(seed)
+    live = np.stack([rng.uniform(-4, 4, n), rng.uniform(-1.5, 1.5, n), rng.uniform(4, 25, n)], 1)
+    map_ = live @ T_map_live[:3, :3].T + T_map_live[:3, 3]
+    map_[:outliers] += rng.uniform(-2, 2, (outliers, 3))
+    return jnp.asarray(live, jnp.float32), jnp.asarray(map_, jnp.float32)
+
+
+SETTINGS = LocalizationSettings(threshold_space="stereo", threshold=1.0, num_hypotheses=256, chunk_size=64,
+                                max_translation=0.3, max_rotation_deg=2.0)
+
+
+def _solve(T_true, prior, settings=SETTINGS):
+    live, map_ = _correspondences(T_true)
+    n = live.shape[0]
+    ones = jnp.ones(n, bool)
+    return jax.jit(pose_from_matches, static_argnums=8)(
+        live, ones, map_, ones, jnp.arange(n), jnp.ones(n), CAMERA, jax.random.key(0), settings,
+        None if prior is None else jnp.asarray(prior, jnp.float32))
+
+
+def test_the_bound_is_measured_from_the_prior():
+    # The true pose is 1 m and 5 degrees from the keyframe: beyond a 0.3 m / 2 degree bound around the
+    # keyframe, within it around a prior 0.2 m / 1 degree off the truth.
+    T_true = _pose((0.0, np.radians(5.0), 0.0), (0.8, 0.0, 0.6))
+    prior = T_true @ _pose((np.radians(1.0), 0.0, 0.0), (0.1, 0.05, -0.15))
+    assert not bool(_solve(T_true, None).success)
+    est = _solve(T_true, prior)
+    assert bool(est.success) and int(est.num_inliers) >= 48
+    np.testing.assert_allclose(np.asarray(est.T_ts), T_true, atol=2e-3)
+    # A prior that is itself beyond the bound from the truth gives no success.
+    far = T_true @ _pose((0.0, 0.0, 0.0), (0.6, 0.0, 0.0))
+    assert not bool(_solve(T_true, far).success)
+
+
+def test_the_identity_prior_is_the_keyframe_prior():
+    T_true = _pose((0.0, np.radians(1.0), 0.0), (0.2, 0.0, 0.1))
+    a, b = _solve(T_true, None), _solve(T_true, np.eye(4))
+    assert bool(a.success) and bool(b.success)
+    np.testing.assert_array_equal(np.asarray(a.inliers), np.asarray(b.inliers))
+    np.testing.assert_allclose(np.asarray(a.T_ts), np.asarray(b.T_ts), atol=1e-5)
+
+
+def _drives(n=40):
+    """Teach and repeat world poses along x (the repeat 0.4 m to the side), and their exact VO T_{k,0}."""
+    teach = np.stack([_pose((0, 0.01 * np.sin(k), 0), (k * 1.0, 0.0, 0.0)) for k in range(n)])
+    repeat = np.stack([_pose((0, 0.03, 0), (k * 1.0 + 0.3, 0.4, 0.0)) for k in range(n)])
+    chain = lambda T_w: np.linalg.inv(T_w) @ T_w[0]  # noqa: E731
+    return teach, repeat, chain(teach), chain(repeat)
+
+
+def test_track_feeds_each_frame_the_last_accepted_localization_carried_along_the_vo():
+    teach, repeat, teach_vo, repeat_vo = _drives()
+    live = np.arange(0, 30, 3)
+    keyframes = live.copy()
+    truth = [np.linalg.inv(teach[k]) @ repeat[l] for k, l in zip(keyframes, live)]
+    calls = []
+    fails = {4}  # the tracked search fails on frame 4, and so does its fallback
+
+    def localize_one(i, prior):
+        calls.append((i, None if prior is None else prior.copy()))
+        return truth[i], i not in fails, 20
+
+    settings = tracking.TrackingSettings(window=6, fallback=True)
+    out = tracking.track(localize_one, keyframes, live, teach_vo, repeat_vo, settings)
+    first_calls = {}
+    for i, prior in calls:
+        first_calls.setdefault(i, prior)
+    assert first_calls[0] is None  # nothing to track from yet
+    for i in (1, 2, 3, 5, 6):  # frame 5 is 6 repeat frames after frame 3, the last accepted one
+        assert first_calls[i] is not None
+        # The exact VO carries an exact localization to the next frame's exact one.
+        np.testing.assert_allclose(first_calls[i], truth[i], atol=1e-9)
+    # Frame 4 failed tracked, then was retried with the keyframe prior.
+    assert [p is None for i, p in calls if i == 4] == [False, True]
+    np.testing.assert_array_equal(out.success, [i not in fails for i in range(len(live))])
+    np.testing.assert_array_equal(out.tracked, [i not in (0, 4) for i in range(len(live))])
+    np.testing.assert_array_equal(out.attempted, [i != 0 for i in range(len(live))])
+
+    # A window shorter than the gap after a failure restarts with the keyframe prior.
+    calls.clear()
+    tracking.track(localize_one, keyframes, live, teach_vo, repeat_vo, tracking.TrackingSettings(window=3, fallback=True))
+    frame_5 = [prior for i, prior in calls if i == 5]
+    assert len(frame_5) == 1 and frame_5[0] is None
+
+
+def test_track_without_fallback_reports_the_tracked_failure():
+    teach, repeat, teach_vo, repeat_vo = _drives()
+    live = np.arange(0, 12, 3)
+    calls = []
+
+    def localize_one(i, prior):
+        calls.append((i, prior is None))
+        return np.eye(4), i != 2, 5
+
+    out = tracking.track(localize_one, live, live, teach_vo, repeat_vo, tracking.TrackingSettings(window=6, fallback=False))
+    assert calls == [(0, True), (1, False), (2, False), (3, False)]  # frame 3 tracks from frame 1
+    np.testing.assert_array_equal(out.success, [True, True, False, True])
+
+
+def test_tracking_settings_are_validated():
+    with pytest.raises(ValueError, match="window"):
+        tracking.TrackingSettings(window=-1)
+    with pytest.raises(ValueError, match="search_radius_px"):
+        tracking.TrackingSettings(window=3, search_radius_px=0.0)
+    with pytest.raises(ValueError, match="unknown"):
+        tracking.TrackingSettings.from_config({"window": 2, "radius": 3})
+    with pytest.raises(ValueError, match="increasing"):
+        tracking.track(lambda i, p: (np.eye(4), True, 0), np.arange(3), np.array([3, 2, 1]), np.tile(np.eye(4), (4, 1, 1)),
+                       np.tile(np.eye(4), (4, 1, 1)), tracking.TrackingSettings(window=2))
