@@ -140,7 +140,8 @@ def test_track_feeds_each_frame_the_last_accepted_localization_carried_along_the
 
     # A window shorter than the gap after a failure restarts with the keyframe prior.
     calls.clear()
-    tracking.track(localize_one, keyframes, live, teach_vo, repeat_vo, tracking.TrackingSettings(window=3, fallback=True))
+    tracking.track(localize_one, keyframes, live, teach_vo, repeat_vo,
+                   tracking.TrackingSettings(window=3, fallback=True))
     frame_5 = [prior for i, prior in calls if i == 5]
     assert len(frame_5) == 1 and frame_5[0] is None
 
@@ -154,7 +155,8 @@ def test_track_without_fallback_reports_the_tracked_failure():
         calls.append((i, prior is None))
         return np.eye(4), i != 2, 5
 
-    out = tracking.track(localize_one, live, live, teach_vo, repeat_vo, tracking.TrackingSettings(window=6, fallback=False))
+    out = tracking.track(localize_one, live, live, teach_vo, repeat_vo,
+                         tracking.TrackingSettings(window=6, fallback=False))
     assert calls == [(0, True), (1, False), (2, False), (3, False)]  # frame 3 tracks from frame 1
     np.testing.assert_array_equal(out.success, [True, True, False, True])
 
@@ -167,5 +169,45 @@ def test_tracking_settings_are_validated():
     with pytest.raises(ValueError, match="unknown"):
         tracking.TrackingSettings.from_config({"window": 2, "radius": 3})
     with pytest.raises(ValueError, match="increasing"):
-        tracking.track(lambda i, p: (np.eye(4), True, 0), np.arange(3), np.array([3, 2, 1]), np.tile(np.eye(4), (4, 1, 1)),
-                       np.tile(np.eye(4), (4, 1, 1)), tracking.TrackingSettings(window=2))
+        identities = np.tile(np.eye(4), (4, 1, 1))
+        tracking.track(lambda i, p: (np.eye(4), True, 0), np.arange(3), np.array([3, 2, 1]), identities, identities,
+                       tracking.TrackingSettings(window=2))
+
+
+def test_blend_moves_the_given_share_along_the_geodesic():
+    a = _pose((0.1, -0.2, 0.05), (1.0, 2.0, 0.5))
+    step = (0.0, np.radians(6.0), 0.0), (0.4, 0.0, -0.2)
+    # Two half steps along the geodesic make the whole step, and a half step turns by half the angle.
+    b = a @ _pose(*step)
+    half = tracking.blend(a, b, 0.5)
+    np.testing.assert_allclose(half @ np.linalg.inv(a) @ half, b, atol=1e-5)  # a (a⁻¹ half)² = b
+    np.testing.assert_allclose(np.degrees(np.arccos((np.trace((np.linalg.inv(a) @ half)[:3, :3]) - 1) / 2)), 3.0,
+                               atol=1e-3)
+    np.testing.assert_allclose(tracking.blend(a, b, 1.0), b, atol=1e-5)
+
+
+def test_a_gain_below_one_filters_tracked_successes_only():
+    teach, repeat, teach_vo, repeat_vo = _drives()
+    live = np.arange(0, 12, 3)
+    truth = [np.linalg.inv(teach[k]) @ repeat[l] for k, l in zip(live, live)]
+    offset = _pose((0, 0, 0), (0.2, 0.0, 0.0))
+
+    def localize_one(i, prior):  # every estimate 0.2 m off the truth in x
+        return truth[i] @ offset, True, 20
+
+    out = tracking.track(localize_one, live, live, teach_vo, repeat_vo, tracking.TrackingSettings(window=6, gain=0.5))
+    # Frame 0 is untracked (reported as is); frame 1's prior is frame 0 carried (0.2 m off, exact VO),
+    # so the blend is 0.2 m off too; with the offset the same on every frame every output is 0.2 m off.
+    for i in range(4):
+        np.testing.assert_allclose(out.T_map_live[i], truth[i] @ offset, atol=1e-5)
+
+    def alternating(i, prior):  # +0.2 m, then -0.2 m, ...
+        return truth[i] @ _pose((0, 0, 0), (0.2 * (-1) ** i, 0.0, 0.0)), True, 20
+
+    out = tracking.track(alternating, live, live, teach_vo, repeat_vo, tracking.TrackingSettings(window=6, gain=0.5))
+    # The carried prior of frame 1 is +0.2 m, the estimate -0.2 m: the blend is on the truth; then
+    # frame 2: prior 0, estimate +0.2 -> +0.1; frame 3: prior +0.1, estimate -0.2 -> -0.05.
+    x_err = [(np.linalg.inv(truth[i]) @ out.T_map_live[i])[0, 3] for i in range(4)]
+    np.testing.assert_allclose(x_err, [0.2, 0.0, 0.1, -0.05], atol=1e-5)
+    with pytest.raises(ValueError, match="gain"):
+        tracking.TrackingSettings(window=3, gain=0.0)

@@ -90,6 +90,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.tracking.max_translation = 0.5      # metres from the prediction
     c.tracking.max_rotation_deg = 3.0
     c.tracking.fallback = False
+    c.tracking.gain = 1.0                 # < 1: a tracked pose is blended with its prediction (a constant-gain filter)
 
     c.classical = ml_collections.ConfigDict()
     c.classical.max_keypoints = 500       # per frame, strongest first (OpenCV's ORB default)

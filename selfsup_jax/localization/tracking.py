@@ -23,8 +23,12 @@ import dataclasses
 from collections.abc import Callable
 from typing import Any
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from selfsup_jax.data.transforms import invert
+from selfsup_jax.geometry import se3
 from selfsup_jax.localization import consistency
 
 
@@ -34,13 +38,16 @@ class TrackingSettings:
     tracking: every frame uses the keyframe prior). search_radius_px: the dense search window and the
     classical match gate around each point's predicted pixel. max_translation (m), max_rotation_deg:
     RANSAC's bound around the prior (a few frames of VO drift and the localization's own error must
-    fit inside). fallback: a tracked frame that fails is localized again with the keyframe prior."""
+    fit inside). fallback: a tracked frame that fails is localized again with the keyframe prior.
+    gain: a tracked success is reported (and carried on) as prior · exp(gain · log(prior⁻¹ · estimate)),
+    a constant-gain filter of the localizations along the VO (1 = the estimate itself, no filtering)."""
 
     window: int = 0
     search_radius_px: float = 12.0
     max_translation: float = 0.5
     max_rotation_deg: float = 3.0
     fallback: bool = False
+    gain: float = 1.0
 
     def __post_init__(self):
         if self.window < 0:
@@ -48,6 +55,8 @@ class TrackingSettings:
         for name in ("search_radius_px", "max_translation", "max_rotation_deg"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"tracking setting '{name}' must be > 0, got {getattr(self, name)!r}")
+        if not 0.0 < self.gain <= 1.0:
+            raise ValueError(f"tracking setting 'gain' must be in (0, 1] (1 = no filtering), got {self.gain!r}")
 
     @classmethod
     def from_config(cls, config: Any) -> "TrackingSettings":
@@ -77,6 +86,17 @@ class Track:
     num_inliers: np.ndarray
     attempted: np.ndarray
     tracked: np.ndarray
+
+
+@jax.jit
+def _scaled(D, gain):
+    return se3.exp(gain * se3.log(D))
+
+
+def blend(T_a: np.ndarray, T_b: np.ndarray, gain: float) -> np.ndarray:
+    """T_a · exp(gain · log(T_a⁻¹ · T_b)): the pose `gain` of the way from T_a to T_b along the geodesic."""
+    D = invert(np.asarray(T_a, np.float64)) @ np.asarray(T_b, np.float64)  # small: float32 suffices for it
+    return np.asarray(T_a, np.float64) @ np.asarray(_scaled(jnp.asarray(D, jnp.float32), gain), np.float64)
 
 
 LocalizeOne = Callable[[int, "np.ndarray | None"], tuple[np.ndarray, bool, int]]
@@ -115,6 +135,8 @@ def track(localize_one: LocalizeOne, teach_frames: np.ndarray, live_frames: np.n
         if prior is not None and not ok and settings.fallback:
             T_i, ok, count = localize_one(i, None)
             tracked[i] = False
+        if tracked[i] and ok and settings.gain < 1.0:
+            T_i = blend(prior, T_i, settings.gain)
         T[i], success[i], inliers[i] = np.asarray(T_i, np.float64), bool(ok), int(count)
         if success[i]:
             last = i
