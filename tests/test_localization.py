@@ -171,6 +171,22 @@ def test_localize_recovers_known_pose_and_inliers(space):
     assert int(est.num_inliers) >= int(expected.sum()) - 2
 
 
+def test_localize_with_a_prior_gates_matches_around_the_predicted_pixels():
+    import dataclasses
+
+    live, map_, live_disp, map_disp, T_map_live, outliers = _synthetic_frames()
+    gated = dataclasses.replace(SETTINGS["stereo"], search_radius_px=4.0)
+    # The true pose as the prior: the outliers (map keypoints moved by 9 px) are gated out, the rest kept.
+    est = localize_jit(map_, live, map_disp, live_disp, CAMERA, jax.random.key(3), gated, jnp.asarray(T_map_live))
+    assert bool(est.success)
+    np.testing.assert_allclose(np.asarray(est.T_ts), T_map_live, atol=2e-3)
+    assert not np.asarray(est.inliers)[outliers].any()
+    assert int(est.num_inliers) >= live.keypoints.shape[0] - len(outliers) - 2
+    # The identity as the prior: the true motion moves the points by more than 4 px, so too few pass.
+    est = localize_jit(map_, live, map_disp, live_disp, CAMERA, jax.random.key(3), gated, jnp.eye(4))
+    assert int(est.num_inliers) < 6 and not bool(est.success)
+
+
 def test_localize_without_valid_points_fails_cleanly():
     live, map_, _, map_disp, _, _ = _synthetic_frames()
     for live_disp in (np.full((96, 128), np.nan, np.float32), np.zeros((96, 128), np.float32)):

@@ -35,6 +35,11 @@ frame, and Δy RMSE ÷ the identity's Δy RMSE on the same successful frames. Wh
 also reported on the frames whose teach and repeat images never appeared in a training pair
 ('held-out').
 
+Tracking (`config.tracking.window` > 0, off by default, on in the main job; needs the stage-1 folder):
+each repeat run is localized frame after frame, each frame searched around the last accepted
+localization of the previous `window` frames carried along both drives' VO (`localization.tracking`);
+frames.npz records '<assoc>/<pair>/<method>/tracked' and '.../track_attempted'. The identity is not tracked.
+
 Temporal consistency (`config.consistency.window` > 0, off by default; needs the stage-1 folder for
 both drives' VO): a method's success on a frame then also needs an earlier successful localization
 within the window, carried along both drives' VO, to agree with it (`localization.consistency`);

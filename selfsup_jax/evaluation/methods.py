@@ -30,7 +30,6 @@ from selfsup_jax.localization.localize import (
     keypoint_points,
     localize,
     localize_dense,
-    match_features,
     pose_from_matches,
     predicted_pixels,
     prior_gate,
@@ -48,23 +47,12 @@ def _pad_batch(arrays: Sequence[np.ndarray], size: int) -> np.ndarray:
 
 @functools.partial(jax.jit, static_argnames=("settings",))
 def _localize_batch(map_f, live_f, map_d, live_d, camera, keys, priors=None, *, settings):
-    """`localize` over a batch of (map, live) frames: every argument but camera has a leading (B,).
-    Sparse matching of the frames' own keypoints has no search window, so a prior bounds RANSAC only."""
-
-    def one(m, l, md, ld, k, prior):
-        live_pts, live_valid = keypoint_points(l.keypoints, ld, camera, settings)
-        map_pts, map_valid = keypoint_points(m.keypoints, md, camera, settings)
-        matches, similarity = match_features(m, l, settings.match_threshold, map_valid, live_valid)
-        if prior is not None:
-            predicted = predicted_pixels(live_pts, live_valid, l.keypoints, prior, camera, settings.min_depth)
-            matches = prior_gate(matches, m.keypoints, predicted, settings.search_radius_px)
-        weights = 0.5 * (similarity + 1.0) * l.scores * m.scores[jnp.where(matches >= 0, matches, 0)]
-        return pose_from_matches(live_pts, live_valid, map_pts, map_valid, matches, weights, camera, k, settings,
-                                 prior)
-
+    """`localize` over a batch of (map, live) frames: every argument but camera has a leading (B,),
+    each frame with its prior T_map_live (B, 4, 4) when `priors` is given."""
     if priors is None:
-        return jax.vmap(lambda m, l, md, ld, k: localize(m, l, md, ld, camera, k, settings))(
-            map_f, live_f, map_d, live_d, keys)
+        one = lambda m, l, md, ld, k: localize(m, l, md, ld, camera, k, settings)
+        return jax.vmap(one)(map_f, live_f, map_d, live_d, keys)
+    one = lambda m, l, md, ld, k, p: localize(m, l, md, ld, camera, k, settings, p)
     return jax.vmap(one)(map_f, live_f, map_d, live_d, keys, priors)
 
 

@@ -279,6 +279,7 @@ def localize(
     calibration: Any,
     key: jax.Array,
     settings: LocalizationSettings = LocalizationSettings(),
+    prior: jax.Array | None = None,
 ) -> PoseEstimate:
     """Pose of a live frame in a map keyframe from learned features.
 
@@ -290,6 +291,10 @@ def localize(
       calibration: `StereoCalibration` or `StereoCamera` (both frames share the camera).
       key: PRNG key for RANSAC.
       settings: `LocalizationSettings` (static).
+      prior: optional (4, 4) T_map_live guess: matches are kept only within `settings.search_radius_px`
+        of the live points' projections through it (`prior_gate`; 0 = all) and RANSAC's bound is
+        measured from it (`pose_from_matches`). Mutual nearest neighbours are found over the whole
+        frames first, so the gate only removes matches.
     Returns:
       PoseEstimate with T_ts = T_map_live; success False (never an exception or NaN) when the live
       frame has too few valid points or matches.
@@ -299,10 +304,14 @@ def localize(
     matches, similarity = match_features(
         map_features, live_features, settings.match_threshold, map_valid, live_valid
     )
+    if prior is not None:
+        predicted = predicted_pixels(live_points, live_valid, live_features.keypoints, prior, calibration,
+                                     settings.min_depth)
+        matches = prior_gate(matches, map_features.keypoints, predicted, settings.search_radius_px)
     map_scores = map_features.scores[jnp.where(matches >= 0, matches, 0)]
     weights = 0.5 * (similarity + 1.0) * live_features.scores * map_scores
     return pose_from_matches(
-        live_points, live_valid, map_points, map_valid, matches, weights, calibration, key, settings
+        live_points, live_valid, map_points, map_valid, matches, weights, calibration, key, settings, prior
     )
 
 
