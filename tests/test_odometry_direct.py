@@ -1,5 +1,6 @@
 """Direct photometric pose refinement: Jacobians, pose recovery, and disparity refinement."""
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -7,7 +8,7 @@ import pytest
 
 from selfsup_jax.geometry import se3
 from selfsup_jax.geometry.stereo import StereoCamera
-from selfsup_jax.odometry import DirectParams, align_direct, select_pixels
+from selfsup_jax.odometry import DirectParams, align_direct, fill_pixels, select_pixels
 from selfsup_jax.odometry.direct import _stereo_photometric, stereo_scale
 
 # A small rectified rig (pixel centres at integers).
@@ -233,6 +234,78 @@ def test_select_pixels_respects_validity_border_and_budget():
     assert (uvd[:, 0] >= 40).all() and (uvd[:, 0] < _W - params.border).all()
     assert (uvd[:, 1] >= params.border).all() and (uvd[:, 1] < _H - params.border).all()
     np.testing.assert_allclose(uvd[:, 2], disparity[uvd[:, 1].astype(int), uvd[:, 0].astype(int)])
+
+
+def _half_covered(disparity):
+    """The disparity with only the bottom rows (the near ground) valid: 30 % coverage, as at night."""
+    covered = np.full_like(disparity, np.nan)
+    rows = int(0.3 * _H)
+    covered[-rows:] = disparity[-rows:]
+    return covered
+
+
+def test_fill_pixels_match_the_true_disparity_where_stereo_left_none():
+    source, _, disparity = _stereo_frames(np.eye(4))
+    covered = _half_covered(disparity)
+    uvd = fill_pixels(source[0].astype(np.uint8), source[1].astype(np.uint8), covered, _CAMERA)
+    assert len(uvd) > 200
+    u, v = uvd[:, 0].astype(int), uvd[:, 1].astype(int)
+    assert np.isnan(covered[v, u]).all()  # only pixels without a stereo disparity
+    # Against the disparity of the rendered depth (the wall at 14 m: 1.1 px, the far ground up to 3 px).
+    error = uvd[:, 2] - disparity[v, u]
+    assert np.median(np.abs(error)) < 0.1
+    assert np.mean(np.abs(error) < 0.5) > 0.9
+    assert len(np.unique(u + _W * v)) == len(uvd)
+    assert (np.diff(u + _W * v) > 0).all()  # raster order
+
+
+def test_fill_pixels_only_where_coverage_is_low_and_within_the_budget():
+    source, _, disparity = _stereo_frames(np.eye(4))
+    left, right = (x.astype(np.uint8) for x in source)
+    covered = _half_covered(disparity)
+    assert len(fill_pixels(left, right, disparity, _CAMERA)) == 0  # full coverage: nothing to fill
+    mostly = disparity.copy()
+    mostly[:int(0.4 * _H)] = np.nan  # 60 % covered, above the 0.5 threshold
+    assert len(fill_pixels(left, right, mostly, _CAMERA)) == 0
+    assert len(fill_pixels(left, right, mostly, _CAMERA, DirectParams(fill_below_coverage=0.7))) > 0
+    assert len(fill_pixels(left, right, covered, _CAMERA, DirectParams(fill_pixels=0))) == 0
+    budget = fill_pixels(left, right, covered, _CAMERA, DirectParams(fill_pixels=50))
+    everything = fill_pixels(left, right, covered, _CAMERA, DirectParams(fill_pixels=100000))
+    assert len(budget) == 50 and len(everything) > 50
+    # The budget keeps those of largest gradient.
+    gy, gx = np.gradient(cv2.GaussianBlur(left.astype(np.float32), (0, 0), DirectParams().blur))
+    magnitude = lambda uvd: np.hypot(gx, gy)[uvd[:, 1].astype(int), uvd[:, 0].astype(int)]
+    assert magnitude(budget).min() >= np.sort(magnitude(everything))[-50] - 1e-4
+
+
+def test_filled_pixels_resolve_the_pose_that_the_near_ground_patch_leaves_ambiguous():
+    T_true = _pose(1.0, 0.5, [0.05, -0.02, -0.8])
+    source, target, disparity = _stereo_frames(T_true)
+    covered = _half_covered(disparity)
+    params = DirectParams(max_pixels=400, fill_pixels=600)
+    uvd = select_pixels(source[0], covered, _CAMERA, params)
+    filled = fill_pixels(source[0].astype(np.uint8), source[1].astype(np.uint8), covered, _CAMERA, params)
+    assert len(uvd) == 400 and len(filled) > 200
+    exact = filled.copy()
+    exact[:, 2] = disparity[filled[:, 1].astype(int), filled[:, 0].astype(int)]
+    start = _pose(-0.5, 0.3, [0.08, 0.03, -0.05]) @ T_true
+    align = lambda pixels: align_direct(start, source, target, pixels, _CAMERA, params)
+    ground, with_filled, with_exact = align(uvd), align(np.concatenate([uvd, filled])), align(np.concatenate([uvd, exact]))
+    # The ground patch alone trades rotation against translation; the wall and the far ground fix it,
+    # as well with the filled disparities as with those of the rendered depth.
+    assert _errors(ground.T_ts, T_true)[0] > 0.3
+    angle, translation = _errors(with_filled.T_ts, T_true)
+    assert angle < 0.25 * _errors(ground.T_ts, T_true)[0] and translation < 0.025
+    assert angle <= _errors(with_exact.T_ts, T_true)[0] + 0.02
+    assert with_filled.improved and len(with_filled.disparity) == len(uvd) + len(filled)
+
+
+@pytest.mark.parametrize("field, value", [("fill_pixels", -1), ("fill_below_coverage", 1.5), ("fill_window", 4),
+                                          ("fill_max_disparity", 1), ("fill_uniqueness", 0.0),
+                                          ("fill_min_gradient", -1.0), ("fill_lk_window", 2)])
+def test_direct_params_reject_invalid_fill_settings(field, value):
+    with pytest.raises(ValueError, match=field):
+        DirectParams(**{field: value})
 
 
 if __name__ == "__main__":

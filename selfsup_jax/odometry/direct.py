@@ -21,6 +21,12 @@ small patch; the temporal baseline is several times the stereo one) and divides 
 the robust slope of the stereo disparities against these (`stereo_scale`), a fit in which the stereo
 noise sits in the response and biases nothing.
 
+At night dense stereo matches little more than the headlit road close to the car, and pixels from
+one small patch of the image leave a roll or yaw of the camera hard to tell from a sideways
+translation. In frames where few pixels have a stereo disparity, textured pixels without one (the
+skyline against the night sky, lamp posts, the edges of the lit area) get their own by block matching
+and Lucas–Kanade (`fill_pixels`) and are aligned with the others.
+
 Intensities are those of illumination-normalised images (`stereo_vo.normalise_illumination`): with raw
 night images the headlight pattern, which moves with the camera, pulls the estimate to zero motion.
 An affine brightness change of each image is estimated with the pose.
@@ -77,6 +83,30 @@ class DirectParams:
       rescale_min_pixels, max_rescale: the scale is corrected only with at least this many pixels
         (counted among the fitted ones, every `rescale_every`-th) and when the correction factor lies
         within [1 / max_rescale, max_rescale].
+      fill_pixels: at most this many textured pixels that the dense stereo left without a disparity
+        get one of their own (`fill_pixels`) and are aligned too, after the `max_pixels` ones
+        (0 = never). At night SGBM covers little more than the headlit road close to the car, whose
+        pixels all lie in one small patch of the image: a roll or yaw of the camera moves that patch
+        much as a sideways translation does, and the per-step rotation error adds up as a random walk
+        (22:00 on the 150 m routes of seeds 1 and 2: 0.054 and 0.061 °/m). The skyline against the
+        night sky, lamp posts and the edges of the lit area lie elsewhere in the image and further
+        away; with them the median per-step rotation error there fell from 0.150° / 0.128° to
+        0.112° / 0.115° and the rotation drift to 0.039 / 0.047 °/m (BUILD_NOTES, "Decisions").
+      fill_below_coverage: pixels are filled only in frames where fewer than this share of the
+        pixels has a stereo disparity (a property of the image pair, not of its time of day: 0.29–0.34
+        at night, 0.6–0.85 by day and at dawn on the generator's worlds). By day the aligned pixels
+        already spread over the image, and filling would only cost time.
+      fill_min_gradient: smallest intensity gradient magnitude (grey levels per pixel, of the raw
+        image blurred by `blur`) of a filled pixel. The raw image, not the illumination-normalised one:
+        normalising amplifies the noise of the dark areas, whose "texture" has no stereo match.
+      fill_window: side (pixels) of the square window of the block matching that finds each filled
+        pixel's integer disparity (sum of absolute differences over 0 … fill_max_disparity).
+      fill_max_disparity: largest disparity searched (pixels).
+      fill_uniqueness: the best block-matching cost must be below this times the best cost at least
+        2 px away from it, otherwise the pixel is not filled (repetitive or flat neighbourhoods).
+      fill_lk_window: the matched disparity is then refined by Lucas–Kanade from the left into the
+        right image over a window of this side (pixels); pixels whose refinement fails, leaves the row
+        or moves by more than 1 px are not filled.
     """
 
     max_pixels: int = 3000
@@ -99,10 +129,31 @@ class DirectParams:
     rescale_min_information: float = 100.0
     rescale_min_pixels: int = 100
     max_rescale: float = 1.25
+    fill_pixels: int = 1500
+    fill_below_coverage: float = 0.5
+    fill_min_gradient: float = 2.0
+    fill_window: int = 9
+    fill_max_disparity: int = 16
+    fill_uniqueness: float = 0.9
+    fill_lk_window: int = 11
 
     def __post_init__(self):
         if self.rescale_every < 1:
             raise ValueError(f"rescale_every must be at least 1, got {self.rescale_every}")
+        if self.fill_pixels < 0:
+            raise ValueError(f"fill_pixels must be non-negative, got {self.fill_pixels}")
+        if not 0.0 <= self.fill_below_coverage <= 1.0:
+            raise ValueError(f"fill_below_coverage must be in [0, 1], got {self.fill_below_coverage}")
+        if self.fill_min_gradient < 0:
+            raise ValueError(f"fill_min_gradient must be non-negative, got {self.fill_min_gradient}")
+        if self.fill_window < 1 or self.fill_window % 2 == 0:
+            raise ValueError(f"fill_window must be a positive odd number, got {self.fill_window}")
+        if self.fill_lk_window < 3:
+            raise ValueError(f"fill_lk_window must be at least 3, got {self.fill_lk_window}")
+        if self.fill_max_disparity < 2:
+            raise ValueError(f"fill_max_disparity must be at least 2, got {self.fill_max_disparity}")
+        if not 0.0 < self.fill_uniqueness <= 1.0:
+            raise ValueError(f"fill_uniqueness must be in (0, 1], got {self.fill_uniqueness}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -181,6 +232,92 @@ def select_pixels(image: np.ndarray, disparity: np.ndarray, camera: StereoCamera
         keep = np.sort(np.argpartition(-magnitude[rows, cols], params.max_pixels - 1)[:params.max_pixels])
         rows, cols = rows[keep], cols[keep]
     return np.stack([cols, rows, disparity[rows, cols]], axis=1).astype(np.float32)
+
+
+def fill_pixels(grey_left: np.ndarray, grey_right: np.ndarray, disparity: np.ndarray, camera: StereoCamera,
+                params: DirectParams = DirectParams()) -> np.ndarray:
+    """(M, 3) float32 (u, v, d) of textured pixels without a dense stereo disparity, with one of their own.
+
+    Only in frames where the dense disparity covers less than `params.fill_below_coverage` of the
+    image (M = 0 otherwise, and when `params.fill_pixels` is 0). Candidates are pixels without a
+    valid disparity whose gradient in the blurred raw left image is at least `fill_min_gradient`;
+    each gets the integer disparity of least sum of absolute differences over a `fill_window` square
+    (0 … `fill_max_disparity`) if that minimum is unique (`fill_uniqueness`) and the right pixel's best
+    match in the left image lies within 1 px of it (left–right check), then a sub-pixel one by
+    Lucas–Kanade into the right image started there, kept when it converges on the same row within
+    1 px of the match and gives a depth within [min_depth, max_depth]. At most `fill_pixels` of them,
+    those of largest gradient, in raster order (as `select_pixels`).
+
+    Args:
+      grey_left, grey_right: (H, W) uint8 rectified images.
+      disparity: (H, W) dense disparity with NaN where invalid.
+      camera: stereo intrinsics.
+      params: direct alignment parameters.
+    """
+    empty = np.zeros((0, 3), np.float32)
+    finite = np.isfinite(np.asarray(disparity, np.float32))
+    if params.fill_pixels == 0 or finite.mean() >= params.fill_below_coverage:
+        return empty
+    left, right = (np.asarray(x, np.float32) for x in (grey_left, grey_right))
+    gy, gx = np.gradient(_blurred(left, params.blur))
+    magnitude = np.hypot(gx, gy)
+    height, width = left.shape
+    top = params.fill_max_disparity
+    ok = ~finite & (magnitude >= params.fill_min_gradient)
+    # Room for the block window and, on the left, for the whole disparity range.
+    margin = max(params.border, params.fill_lk_window // 2 + 1, params.fill_window // 2 + 1)
+    ok[:margin], ok[-margin:], ok[:, :margin + top], ok[:, -margin:] = False, False, False, False
+    rows, cols = np.nonzero(ok)
+    if len(rows) == 0:
+        return empty
+    # Block matching: cost[d] = window sum of |L(u, v) − R(u − d, v)|.
+    volume = np.empty((top + 1, height, width), np.float32)
+    window = (params.fill_window, params.fill_window)
+    for d in range(top + 1):
+        shifted = np.empty_like(right)
+        shifted[:, d:] = right[:, :width - d]
+        shifted[:, :d] = right[:, :1]
+        volume[d] = cv2.boxFilter(np.abs(left - shifted), -1, window, normalize=False)
+    costs = volume[:, rows, cols]
+    steps = np.arange(top + 1)[:, None]
+    best = np.argmin(costs, axis=0)
+    index = np.arange(len(rows))
+    lowest = costs[best, index]
+    second = np.where(np.abs(steps - best[None, :]) >= 2, costs, np.inf).min(axis=0)
+    # Left–right check: the right pixel's own best match in the left image (the same window sums,
+    # volume[d, v, u_r + d]) must lie within 1 px of it.
+    seen_from_right = np.minimum(cols - best + steps, width - 1)
+    best_right = np.argmin(volume[steps, rows[None, :], seen_from_right], axis=0)
+    keep = (lowest < params.fill_uniqueness * second) & (best < top) & (np.abs(best_right - best) <= 1)
+    # Sub-pixel start from a parabola through the neighbouring costs (at d = 0 from the right side only).
+    below = costs[np.maximum(best - 1, 0), index]
+    above = costs[np.minimum(best + 1, top), index]
+    curvature = below - 2 * lowest + above
+    with np.errstate(invalid="ignore", divide="ignore"):
+        offset = np.where((best > 0) & (curvature > 0), 0.5 * (below - above) / curvature, 0.0)
+    start_d = best + np.clip(offset, -0.5, 0.5)
+    rows, cols, start_d, magnitude_kept = rows[keep], cols[keep], start_d[keep], magnitude[rows[keep], cols[keep]]
+    if len(rows) == 0:
+        return empty
+    start = np.stack([cols, rows], axis=1).astype(np.float32).reshape(-1, 1, 2)
+    guess = start.copy()
+    guess[:, 0, 0] -= start_d
+    tracked, status, _ = cv2.calcOpticalFlowPyrLK(
+        np.ascontiguousarray(grey_left), np.ascontiguousarray(grey_right), start, guess,
+        winSize=(params.fill_lk_window, params.fill_lk_window), maxLevel=0, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01))
+    tracked = tracked.reshape(-1, 2)
+    d = cols - tracked[:, 0]
+    fb = float(camera.fu) * float(camera.baseline)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        depth = fb / d
+    good = ((status.reshape(-1) == 1) & np.isfinite(d) & (np.abs(tracked[:, 1] - rows) <= 0.5)
+            & (np.abs(d - start_d) <= 1.0) & (d > 0) & (depth >= params.min_depth) & (depth <= params.max_depth))
+    rows, cols, d, magnitude_kept = rows[good], cols[good], d[good], magnitude_kept[good]
+    if len(rows) > params.fill_pixels:
+        chosen = np.sort(np.argpartition(-magnitude_kept, params.fill_pixels - 1)[:params.fill_pixels])
+        rows, cols, d = rows[chosen], cols[chosen], d[chosen]
+    return np.stack([cols, rows, d], axis=1).astype(np.float32)
 
 
 def _level_coordinates(uv: jax.Array, scale: float) -> jax.Array:
@@ -432,12 +569,13 @@ def _align_all(T_init, uvd, count, src_levels, other_levels, camera, params: Dir
     """Every device step of `align_direct` in one compiled program (no host round trip between them).
 
     Args:
-      T_init: (4, 4) start; uvd: (params.max_pixels, 3) source pixels, the first `count` real.
+      T_init: (4, 4) start; uvd: (params.max_pixels, 3) or, with filled pixels, (params.max_pixels +
+        params.fill_pixels, 3) source pixels, the first `count` real.
       src_levels: the source left pyramid, a tuple of (h, w) per level; other_levels: a tuple of
         (3, h, w) per level (source right, target left, target right).
     Returns:
       T (refined, before the scale correction), the refined disparities, the motion disparities and
-      their information (for the scale: of every params.rescale_every-th pixel, ⌈max_pixels /
+      their information (for the scale: of every params.rescale_every-th pixel, ⌈len(uvd) /
       rescale_every⌉ of them; zeros of all pixels without params.rescale), valid, and the Huber costs
       and use masks of the start and the end pose at full resolution.
     """
@@ -484,21 +622,23 @@ def align_direct(T_init: np.ndarray, source: tuple[np.ndarray, np.ndarray], targ
       T_init: (4, 4) starting T_ts (e.g. from sparse matches, or the previous motion).
       source, target: (left, right) (H, W) uint8 or float rectified images of each frame, e.g.
         illumination-normalised (the right images are used only with params.refine_depth).
-      uvd_src: (N, 3) source pixels and their disparities (`select_pixels`, possibly refined); at most
-        params.max_pixels rows are used.
+      uvd_src: (N, 3) source pixels and their disparities (`select_pixels`, possibly refined, then
+        any `fill_pixels`); at most params.max_pixels + params.fill_pixels rows are used.
       camera: stereo intrinsics of the rectified pair.
       params: alignment parameters.
     Returns:
       `DirectResult`; its T_ts equals T_init when fewer than 16 pixels qualify.
     """
     T_init = np.asarray(T_init, np.float64)
-    uvd = np.asarray(uvd_src, np.float32)[:params.max_pixels]
+    uvd = np.asarray(uvd_src, np.float32)[:params.max_pixels + params.fill_pixels]
     if len(uvd) < 16:
         return DirectResult(T_init, np.inf, np.inf, len(uvd))
     src_left = _blurred(source[0], params.blur)
     others = [_blurred(x, params.blur) for x in (source[1], target[0], target[1])]
-    # A fixed size keeps one compiled program per image size.
-    padded = np.repeat(uvd[:1], params.max_pixels, axis=0)
+    # A fixed size keeps one compiled program per image size, and a second one for frames with filled
+    # pixels (`fill_pixels`), so that the others do not pay for their rows.
+    size = params.max_pixels if len(uvd) <= params.max_pixels else params.max_pixels + params.fill_pixels
+    padded = np.repeat(uvd[:1], size, axis=0)
     padded[:len(uvd)] = uvd
     src_levels = tuple(pyramid(src_left, params.levels))
     other_levels = tuple(np.stack(x) for x in zip(*(pyramid(o, params.levels) for o in others)))  # (3, h, w)

@@ -51,11 +51,11 @@ from selfsup_jax.features.sampling import bilinear_sample_finite
 from selfsup_jax.geometry import se3
 from selfsup_jax.geometry.ransac import ransac_pose
 from selfsup_jax.geometry.stereo import StereoCamera, points_to_stereo, stereo_to_points
-from selfsup_jax.odometry.direct import align_direct, select_pixels
+from selfsup_jax.odometry.direct import align_direct, fill_pixels, select_pixels
 from selfsup_jax.progress import Progress
 
 # Bump when the algorithm changes so that stale cached results are not reused.
-_CACHE_VERSION = 7
+_CACHE_VERSION = 8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -716,10 +716,14 @@ class _Poser:
                       prior: np.ndarray | None) -> np.ndarray | None:
         """Direct photometric refinement of the (4, 4) T_ts (previous → current); None when it is not kept."""
         params, camera = self.params, self.camera
-        uvd = select_pixels(previous.track, np.asarray(previous.disparity), camera)
+        disparity = np.asarray(previous.disparity)
+        uvd = select_pixels(previous.track, disparity, camera)
         if params.subpixel:
             uvd, _ = refine_disparity(previous.grey, previous.grey_right, uvd, np.ones(len(uvd), bool),
                                       params.subpixel_window)
+        # Where dense stereo covers little of the image (night), textured pixels without a disparity get
+        # their own, so that the aligned pixels are not all in one patch (`DirectParams.fill_pixels`).
+        uvd = np.concatenate([uvd, fill_pixels(previous.grey, previous.grey_right, disparity, camera)])
         result = align_direct(T_ts, (previous.track, previous.track_right), (current.track, current.track_right),
                               uvd, camera)
         if not (result.improved and self.plausible(result.T_ts, prior)):
