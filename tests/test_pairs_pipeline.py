@@ -512,10 +512,16 @@ def test_black_experience_is_left_out_warned_and_reported(damaged_world):
     dataset = load_dataset(root)
     train, val = read_pairs(out / TRAIN_FILE), read_pairs(out / VAL_FILE)
     assert len(train) > 0 and len(val) > 0
-    for pairs in (train, val):
-        used = set(pairs.source_experience.tolist()) | set(pairs.target_experience.tolist())
-        assert black not in used
-        assert used == set(dataset.names) - {black}
+    used = {}
+    for name, pairs in (("train", train), ("val", val)):
+        used[name] = set(pairs.source_experience.tolist()) | set(pairs.target_experience.tolist())
+        assert black not in used[name]
+    # Every other experience is paired. Whether a drive's pairs land in the training or the validation
+    # split depends on where its frames are located along the route (through experience 0), which for
+    # the tiny world's 22:00 drive rests on a VO that drifts by more than 80 %; so only the union is
+    # asserted, and that the validation split pairs experiences too.
+    assert used["train"] | used["val"] == set(dataset.names) - {black}
+    assert len(used["val"]) >= 2
     gate = report["quality"]
     assert gate["left_out_experiences"] == [black]
     entry = gate["experiences"][black]

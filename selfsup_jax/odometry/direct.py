@@ -289,7 +289,7 @@ def fill_pixels(grey_left: np.ndarray, grey_right: np.ndarray, disparity: np.nda
     seen_from_right = np.minimum(cols - best + steps, width - 1)
     best_right = np.argmin(volume[steps, rows[None, :], seen_from_right], axis=0)
     keep = (lowest < params.fill_uniqueness * second) & (best < top) & (np.abs(best_right - best) <= 1)
-    # Sub-pixel start from a parabola through the neighbouring costs (at d = 0 from the right side only).
+    # Sub-pixel start from a parabola through the neighbouring costs (the integer one at d = 0).
     below = costs[np.maximum(best - 1, 0), index]
     above = costs[np.minimum(best + 1, top), index]
     curvature = below - 2 * lowest + above
