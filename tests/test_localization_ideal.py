@@ -251,3 +251,43 @@ def test_cycle_check_keeps_consistent_matches_and_needs_the_live_maps(views):
                                      (jnp.asarray(map_view.descriptor_map("scene")),), jnp.ones((HEIGHT, WIDTH))),
                        _features(live_view.descriptor_map("scene"), uv), jnp.asarray(map_view.disparity),
                        jnp.asarray(live_view.disparity), CALIB, jax.random.PRNGKey(0), settings=settings)
+
+
+def test_dense_search_around_a_pose_prior(views):
+    """A prior near the true pose lets a 4 px window and a 0.2 m / 1° bound find it; the keyframe
+    prior (identity), 0.5 m / 3° away, cannot under the same window and bound. The cycle check's way
+    back is searched around the match moved back by the prior's flow, so it keeps the matches."""
+    import dataclasses
+
+    from selfsup_jax.evaluation.methods import _localize_dense_batch
+    from selfsup_jax.geometry import StereoCamera
+
+    map_view, live_view = views
+    uv = _live_keypoints(live_view)
+    live = _features(live_view.descriptor_map("scene"), uv)
+    map_dense = DenseFeatures(features=_features(map_view.descriptor_map("scene"), uv),
+                              descriptor_maps=(jnp.asarray(map_view.descriptor_map("scene")),),
+                              score_map=jnp.ones((HEIGHT, WIDTH), jnp.float32))
+    live_dense = DenseFeatures(features=live, descriptor_maps=(jnp.asarray(live_view.descriptor_map("scene")),),
+                               score_map=jnp.ones((HEIGHT, WIDTH), jnp.float32))
+    tight = dataclasses.replace(SETTINGS, search_radius_px=4.0, max_translation=0.2, max_rotation_deg=1.0)
+    near = T_MAP_LIVE @ _planar(0.05, -0.08, math.radians(0.4))  # a prior 0.1 m / 0.4° off
+    disparities = (jnp.asarray(map_view.disparity), jnp.asarray(live_view.disparity))
+    for settings, live_input in ((tight, live), (dataclasses.replace(tight, cycle_check_px=1.0), live_dense)):
+        est = localize_dense(map_dense, live_input, *disparities, CALIB, jax.random.PRNGKey(0), settings,
+                             TEMPERATURES[0], prior=jnp.asarray(near, jnp.float32))
+        _, lat, head = _errors(est.T_ts)
+        assert bool(est.success) and int(est.num_inliers) > 0.5 * len(uv)
+        assert abs(lat) < 0.03 and abs(head) < 0.3
+    keyframe = localize_dense(map_dense, live, *disparities, CALIB, jax.random.PRNGKey(0), tight, TEMPERATURES[0],
+                              prior=jnp.eye(4))
+    assert not bool(keyframe.success)
+    # The batched evaluation path with a prior per frame gives the single-frame answer.
+    batch = lambda x: jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], x)  # noqa: E731
+    cam = StereoCamera(*(jnp.float32(getattr(CALIB, f)) for f in StereoCamera._fields))
+    batched = _localize_dense_batch(batch(map_dense), batch(live), *(d[None] for d in disparities), cam,
+                                    jax.random.PRNGKey(0)[None], jnp.asarray(near, jnp.float32)[None],
+                                    settings=tight, temperature=TEMPERATURES[0], eps=1e-6)
+    single = localize_dense(map_dense, live, *disparities, cam, jax.random.PRNGKey(0), tight, TEMPERATURES[0],
+                            prior=jnp.asarray(near, jnp.float32))
+    np.testing.assert_allclose(np.asarray(batched.T_ts)[0], np.asarray(single.T_ts), atol=1e-4)

@@ -211,3 +211,24 @@ def test_a_gain_below_one_filters_tracked_successes_only():
     np.testing.assert_allclose(x_err, [0.2, 0.0, 0.1, -0.05], atol=1e-5)
     with pytest.raises(ValueError, match="gain"):
         tracking.TrackingSettings(window=3, gain=0.0)
+
+
+def test_a_prior_without_a_bound_changes_nothing():
+    # RANSAC on the live points moved by any prior, composed back with it, is RANSAC on the points
+    # themselves: same minimal sets, same residuals, and the depth weights of the unmoved points.
+    T_true = _pose((0.02, np.radians(4.0), -0.01), (0.6, -0.05, 0.9))
+    live, map_ = _correspondences(T_true, n=80, outliers=15, seed=3)
+    rng = np.random.default_rng(4)
+    map_ = map_ + jnp.asarray(rng.normal(0.0, 0.02, map_.shape), jnp.float32)  # stereo-like noise
+    n = live.shape[0]
+    ones = jnp.ones(n, bool)
+    settings = LocalizationSettings(threshold_space="stereo", threshold=2.0, num_hypotheses=256, chunk_size=64,
+                                    depth_weighting=True)
+    run = jax.jit(pose_from_matches, static_argnums=8)
+    args = (live, ones, map_, ones, jnp.arange(n), jnp.asarray(rng.uniform(0.5, 1.0, n), jnp.float32), CAMERA,
+            jax.random.key(1), settings)
+    plain = run(*args)
+    moved = run(*args, jnp.asarray(_pose((0.1, -0.3, 0.2), (2.0, -1.0, 3.0)), jnp.float32))
+    assert bool(plain.success) and bool(moved.success)
+    np.testing.assert_array_equal(np.asarray(moved.inliers), np.asarray(plain.inliers))
+    np.testing.assert_allclose(np.asarray(moved.T_ts), np.asarray(plain.T_ts), atol=2e-4)

@@ -696,6 +696,7 @@ def test_tracking_uses_stage1_vo_and_records_which_frames_were_tracked(damaged_w
     assert report["tracking"]["window"] == 4
     assert any(note.startswith("tracking:") for note in report["notes"])
     assert f"ground_truth/{good}_{black}/sift/tracked" not in frames  # stage 1 has no VO of it
+    assert any(f"no tracking, stage 1 has no VO of {black}" in note for note in report["notes"])
     prefix = f"ground_truth/{good}_{spotted}/sift"
     attempted, tracked, success = (frames[f"{prefix}/{k}"] for k in ("track_attempted", "tracked", "success"))
     assert not attempted[0] and not (tracked & ~attempted).any()

@@ -81,9 +81,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # VO: dense matches within `search_radius_px` of each point's predicted pixel, classical matches
     # gated there, the pose within max_translation / max_rotation_deg of the prediction. 0 = off (the
     # main job turns it on); needs stage1.dir. `fallback` localizes a frame whose tracked search fails
-    # again with the keyframe prior: success 74-84 % -> 96-100 % at night, but Δy RMSE 0.062 / 0.044 /
-    # 0.047 -> 0.099 / 0.051 / 0.066 m (BUILD_NOTES, "Tracking"), so it is off: a frame with no pose is
-    # better for a repeat run than a wrong one.
+    # again with the keyframe prior: with it (window 6 or 12) success 96-100 % at night, but Δy RMSE
+    # 0.099 / 0.051 / 0.066 m against 0.062 / 0.044 / 0.047 m without it (window 9, 74-84 % success;
+    # BUILD_NOTES, "Tracking"), so it is off: a frame with no pose is better for a repeat run than a
+    # wrong one.
     c.tracking = ml_collections.ConfigDict()
     c.tracking.window = 0
     c.tracking.search_radius_px = 12.0

@@ -299,7 +299,9 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
                          f"{', '.join(missing)} out (data-quality gate: the pairs stage's report.json 'quality')")
         no_vo = [] if drive_poses is None else [dataset[i].name for i in (t, r) if dataset[i].name not in drive_poses]
         if no_vo:
-            notes.append(f"{dataset[t].name}→{dataset[r].name}: no consistency check, stage 1 has no VO of "
+            skipped = " and ".join(name for name, on in (("no tracking", tracking.window > 0),
+                                                         ("no consistency check", consistency.window > 0)) if on)
+            notes.append(f"{dataset[t].name}→{dataset[r].name}: {skipped}, stage 1 has no VO of "
                          f"{', '.join(no_vo)}")
         timings.update(_evaluate_pair(setup, t, r, methods, frames_out, results))
         for shared in detections.values():

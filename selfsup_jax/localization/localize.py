@@ -15,8 +15,9 @@ A pose prior (`prior`, a T_map_live guess such as an earlier localization carrie
 VO, `localization.tracking`) moves the search: dense matching looks for each live keypoint around the
 projection of its 3-D point through the prior instead of around its own position, classical matches
 are kept only near that projection (`prior_gate`), and RANSAC's bound (`max_translation`,
-`max_rotation_deg`) measures the distance from the prior instead of from the keyframe. Without a
-prior, or with the identity as the prior, the pipeline is the keyframe-prior one.
+`max_rotation_deg`) applies to the correction T_map_live · prior⁻¹ instead of to T_map_live itself.
+Without a prior the pipeline is the keyframe-prior one; for dense matching and RANSAC the identity
+prior is too (the sparse and classical matchers' gate also drops matches then).
 
 Everything is pure and jittable; batch frames with `jax.vmap` (settings are static).
 """
@@ -64,17 +65,22 @@ class LocalizationSettings:
     cycle_check_px: dense matching only: the matched map point's descriptor is searched back over the
       live frame's descriptor maps, and the match is kept only when it returns within this many pixels
       of the live keypoint (a forward-backward check that drops ambiguous matches; 0 = off).
-    search_radius_px: dense matching only: each live keypoint is searched only within this many
-      pixels (max norm) of its own position in the map frame, the window of a prior that puts the
-      live camera near the map keyframe (teach & repeat follows the taught path, and the keyframe is
-      the nearest one). It bounds how far a wrong match can land; it gives no pose (0 = whole image).
+    search_radius_px: dense matching: each live keypoint is searched only within this many pixels
+      (max norm) of its own position in the map frame, the window of a prior that puts the live
+      camera near the map keyframe (teach & repeat follows the taught path, and the keyframe is the
+      nearest one). It bounds how far a wrong match can land; it gives no pose (0 = whole image).
+      With a pose prior (`prior=`), the window is centred on each point's projection through it, and
+      the sparse and classical matches are gated by the same radius (`prior_gate`).
     rescore: after the refit, take the inliers of the refit pose and refit once more (`ransac_pose`),
       as the training E-step does with `train.rescore`.
     guided_sampling: share of RANSAC's minimal sets drawn with probability ∝ the correspondence
       weights (after depth weighting) instead of uniformly (`ransac_pose(guided=...)`; 0 = uniform).
     max_translation, max_rotation_deg: the teach & repeat prior as a bound on T_map_live (metres,
       degrees; `ransac_pose`): poses farther from the map keyframe are neither hypotheses nor a
-      success (0 = no bound).
+      success (0 = no bound). With a pose prior they bound the correction T_map_live · prior⁻¹: its
+      rotation angle exactly, and its translation, which differs from the distance between the two
+      camera centres by at most the correction's angle times the prior's translation (≈ 0.08 m for
+      3° and 1.5 m).
     dense_temperature: tau of the full-resolution soft-argmax window of dense matching (0 = the
       model's matching temperature). A tau much smaller than the ZNCC steps between neighbouring
       pixels makes the window an argmax, whose matches sit on whole pixels.

@@ -13,7 +13,9 @@ night, is then out of reach.
 A frame without a recent accepted localization (the first one, or after `window` frames of
 failures) is localized with the keyframe prior alone (the untracked settings), which is how a wrong
 track is left; with `fallback`, so is every tracked frame whose tracked search fails (more successes,
-more of them wrong at night). It is causal and reads no ground truth; the VO is the stage-1 VO of
+more of them wrong at night). A wrong first localization that RANSAC accepts starts a wrong track,
+which lasts until its frames fail within the tracked bound (the consistency check, `consistency`, is
+applied to the tracked results afterwards, not to the choice of the prior). It is causal and reads no ground truth; the VO is the stage-1 VO of
 both drives.
 """
 
