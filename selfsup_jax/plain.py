@@ -6,6 +6,7 @@ configs the same way.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from typing import Any
 
@@ -66,3 +67,13 @@ def config_differences(saved: Any, requested: Any, prefix: str = "") -> list[str
         elif (list(a) if isinstance(a, (list, tuple)) else a) != (list(b) if isinstance(b, (list, tuple)) else b):
             out.append(f"{name}: {a!r} (saved) vs {b!r} (requested)")
     return out
+
+
+def dataclass_from_config(cls: type, config: Any, what: str) -> Any:
+    """`cls(**config)` for a frozen settings dataclass, from a mapping / ConfigDict with any subset of its
+    field names (the others keep their defaults); an unknown name is an error naming `what`."""
+    values = dict(config)
+    unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
+    if unknown:
+        raise ValueError(f"{what}: unknown field(s) {unknown}")
+    return cls(**values)

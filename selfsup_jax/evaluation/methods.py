@@ -31,8 +31,7 @@ from selfsup_jax.localization.localize import (
     localize,
     localize_dense,
     pose_from_matches,
-    predicted_pixels,
-    prior_gate,
+    gate_by_prior,
 )
 
 # The trivial "no motion" answer, evaluated on every pair and association next to the methods.
@@ -49,9 +48,7 @@ def _pad_batch(arrays: Sequence[np.ndarray], size: int) -> np.ndarray:
 def _localize_batch(map_f, live_f, map_d, live_d, camera, keys, priors=None, *, settings):
     """`localize` over a batch of (map, live) frames: every argument but camera has a leading (B,),
     each frame with its prior T_map_live (B, 4, 4) when `priors` is given."""
-    if priors is None:
-        one = lambda m, l, md, ld, k: localize(m, l, md, ld, camera, k, settings)
-        return jax.vmap(one)(map_f, live_f, map_d, live_d, keys)
+    # priors=None is an empty pytree: vmap hands each frame None.
     one = lambda m, l, md, ld, k, p: localize(m, l, md, ld, camera, k, settings, p)
     return jax.vmap(one)(map_f, live_f, map_d, live_d, keys, priors)
 
@@ -60,9 +57,6 @@ def _localize_batch(map_f, live_f, map_d, live_d, camera, keys, priors=None, *, 
 def _localize_dense_batch(map_f, live_f, map_d, live_d, camera, keys, priors=None, *, settings, temperature, eps):
     """`localize_dense` over a batch of (map, live) frames (leading (B,) on all but camera), each with
     its prior T_map_live (B, 4, 4) when `priors` is given."""
-    if priors is None:
-        one = lambda m, l, md, ld, k: localize_dense(m, l, md, ld, camera, k, settings, temperature, eps)
-        return jax.vmap(one)(map_f, live_f, map_d, live_d, keys)
     one = lambda m, l, md, ld, k, p: localize_dense(m, l, md, ld, camera, k, settings, temperature, eps, p)
     return jax.vmap(one)(map_f, live_f, map_d, live_d, keys, priors)
 
@@ -75,15 +69,11 @@ def _classical_batch(map_kp, live_kp, matches, map_d, live_d, camera, keys, prio
     def one(map_kp, live_kp, matches, map_d, live_d, key, prior):
         live_pts, live_valid = keypoint_points(live_kp, live_d, camera, settings)
         map_pts, map_valid = keypoint_points(map_kp, map_d, camera, settings)
-        if prior is not None:
-            predicted = predicted_pixels(live_pts, live_valid, live_kp, prior, camera, settings.min_depth)
-            matches = prior_gate(matches, map_kp, predicted, settings.search_radius_px)
+        matches = gate_by_prior(matches, map_kp, live_kp, live_pts, live_valid, prior, camera, settings)
         weights = jnp.ones(live_kp.shape[:1], jnp.float32)
         return pose_from_matches(live_pts, live_valid, map_pts, map_valid, matches, weights, camera, key, settings,
                                  prior)
 
-    if priors is None:
-        return jax.vmap(lambda *a: one(*a, None))(map_kp, live_kp, matches, map_d, live_d, keys)
     return jax.vmap(one)(map_kp, live_kp, matches, map_d, live_d, keys, priors)
 
 

@@ -35,6 +35,7 @@ from selfsup_jax.features import matching, sampling
 from selfsup_jax.geometry import (PoseEstimate, StereoCamera, inverse_depth_weights, points_to_stereo,
                                   ransac_pose, stereo_to_points, transform_points)
 from selfsup_jax.extractor.inference import DenseFeatures, Features
+from selfsup_jax.plain import dataclass_from_config
 
 MATCHERS = ("dense", "sparse")
 
@@ -123,11 +124,7 @@ class LocalizationSettings:
     @classmethod
     def from_config(cls, config: Any) -> "LocalizationSettings":
         """From a mapping / ConfigDict with any subset of the field names (others keep defaults)."""
-        values = dict(config)
-        unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ValueError(f"localization settings: unknown field(s) {unknown}")
-        return cls(**values)
+        return dataclass_from_config(cls, config, "localization settings")
 
 
 def _camera(calibration: Any) -> StereoCamera:
@@ -257,6 +254,22 @@ def prior_gate(matches: jax.Array, map_uv: jax.Array, predicted_uv: jax.Array, r
     return jnp.where((matches >= 0) & (offset <= radius), matches, -1)
 
 
+def gate_by_prior(matches: jax.Array, map_uv: jax.Array, live_uv: jax.Array, live_points: jax.Array,
+                  live_valid: jax.Array, prior: jax.Array | None, calibration: Any,
+                  settings: LocalizationSettings) -> jax.Array:
+    """`prior_gate` of matches between two frames' own keypoints around the live points' projections
+    through `prior` (`predicted_pixels`, radius `settings.search_radius_px`); unchanged without a prior.
+
+    Args:
+      matches: (N,) map index per live keypoint (−1 none); map_uv: (M, 2); live_uv: (N, 2);
+      live_points: (N, 3), live_valid: (N,) — the live keypoints' 3-D points (`keypoint_points`).
+    """
+    if prior is None:
+        return matches
+    predicted = predicted_pixels(live_points, live_valid, live_uv, prior, calibration, settings.min_depth)
+    return prior_gate(matches, map_uv, predicted, settings.search_radius_px)
+
+
 def match_features(
     map_features: Features,
     live_features: Features,
@@ -310,10 +323,8 @@ def localize(
     matches, similarity = match_features(
         map_features, live_features, settings.match_threshold, map_valid, live_valid
     )
-    if prior is not None:
-        predicted = predicted_pixels(live_points, live_valid, live_features.keypoints, prior, calibration,
-                                     settings.min_depth)
-        matches = prior_gate(matches, map_features.keypoints, predicted, settings.search_radius_px)
+    matches = gate_by_prior(matches, map_features.keypoints, live_features.keypoints, live_points, live_valid,
+                            prior, calibration, settings)
     map_scores = map_features.scores[jnp.where(matches >= 0, matches, 0)]
     weights = 0.5 * (similarity + 1.0) * live_features.scores * map_scores
     return pose_from_matches(

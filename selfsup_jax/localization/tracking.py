@@ -32,6 +32,7 @@ import numpy as np
 from selfsup_jax.data.transforms import invert
 from selfsup_jax.geometry import se3
 from selfsup_jax.localization import consistency
+from selfsup_jax.plain import dataclass_from_config
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,11 +63,7 @@ class TrackingSettings:
 
     @classmethod
     def from_config(cls, config: Any) -> "TrackingSettings":
-        values = dict(config)
-        unknown = sorted(set(values) - {f.name for f in dataclasses.fields(cls)})
-        if unknown:
-            raise ValueError(f"tracking settings: unknown field(s) {unknown}")
-        return cls(**values)
+        return dataclass_from_config(cls, config, "tracking settings")
 
     def tracked(self, settings):
         """The `LocalizationSettings` of a tracked frame: this window and bound, the rest unchanged."""
