@@ -8,8 +8,8 @@ import pytest
 
 from selfsup_jax.geometry import StereoCamera
 from selfsup_jax.localization import tracking
-from selfsup_jax.localization.localize import (LocalizationSettings, pose_from_matches, predicted_pixels,
-                                               prior_gate)
+from selfsup_jax.localization.localize import (Correspondences, LocalizationSettings, pose_from_matches,
+                                               predicted_pixels, prior_gate)
 
 CAMERA = StereoCamera(fu=jnp.float32(100.0), fv=jnp.float32(100.0), cu=jnp.float32(63.5), cv=jnp.float32(47.5),
                       baseline=jnp.float32(0.24))
@@ -232,3 +232,136 @@ def test_a_prior_without_a_bound_changes_nothing():
     assert bool(plain.success) and bool(moved.success)
     np.testing.assert_array_equal(np.asarray(moved.inliers), np.asarray(plain.inliers))
     np.testing.assert_allclose(np.asarray(moved.T_ts), np.asarray(plain.T_ts), atol=2e-4)
+
+
+# --- the sliding-window refit -------------------------------------------------------------------------
+
+def _forward_drives(n=12, step=0.5):
+    """Teach and repeat cameras driving along their optical axis (z), the repeat 0.3 m to the side and
+    turned 2°; world = the teach drive's first camera. Returns world poses and exact VO T_{k,0}."""
+    teach = np.stack([_pose((0, 0.004 * k, 0), (0.0, 0.0, k * step)) for k in range(n)])
+    repeat = np.stack([_pose((0, np.radians(2.0) + 0.004 * k, 0), (0.3, 0.02, k * step + 0.1)) for k in range(n)])
+    chain = lambda T_w: np.linalg.inv(T_w) @ T_w[0]  # noqa: E731
+    return teach, repeat, chain(teach), chain(repeat)
+
+
+def _stereo(p):
+    """NumPy stereo projection of CAMERA: (N, 3) → (N, 3) (u, v, d)."""
+    return np.concatenate([_project(p), (100.0 * 0.24 / p[:, 2])[:, None]], 1)
+
+
+def _unstereo(uvd):
+    z = 100.0 * 0.24 / uvd[:, 2]
+    return np.stack([(uvd[:, 0] - 63.5) * z / 100.0, (uvd[:, 1] - 47.5) * z / 100.0, z], 1)
+
+
+def _frame_correspondences(rng, teach_w, repeat_w, n=60, noise_px=0.0):
+    """Correspondences of one live frame with its keyframe: world points 3-15 m ahead of the live camera,
+    in each camera's frame, the map points' stereo coordinates with Gaussian noise (pixels)."""
+    ahead = np.stack([rng.uniform(-3, 3, n), rng.uniform(-0.5, 1.4, n), rng.uniform(3, 15, n)], 1)
+    world = ahead @ repeat_w[:3, :3].T + repeat_w[:3, 3]
+    to = lambda T_w, p: (p - T_w[:3, 3]) @ T_w[:3, :3]  # noqa: E731  world → camera
+    live, map_ = to(repeat_w, world), _unstereo(_stereo(to(teach_w, world)) + noise_px * rng.standard_normal((n, 3)))
+    weights = 1.0 / (live[:, 2] * map_[:, 2])
+    return Correspondences(live.astype(np.float32), map_.astype(np.float32), weights.astype(np.float32),
+                           np.ones(n, bool))
+
+
+def _carry(teach_vo, repeat_vo, k_j, l_j, k_n, l_n):
+    return np.stack([teach_vo[k_n] @ np.linalg.inv(teach_vo[k_j]), repeat_vo[l_n] @ np.linalg.inv(repeat_vo[l_j])])
+
+
+def test_window_refit_minimises_the_stereo_residuals_of_every_frame_where_it_was_observed():
+    rng = np.random.default_rng(0)
+    teach, repeat, teach_vo, repeat_vo = _forward_drives()
+    n, frames = 9, (3, 5, 7)
+    own = _frame_correspondences(rng, teach[n], repeat[n], noise_px=0.5)
+    observed = [(n, own)] + [(j, _frame_correspondences(rng, teach[j], repeat[j], noise_px=0.5)) for j in frames]
+    earlier = [(c, _carry(teach_vo, repeat_vo, j, j, n, n)) for j, c in observed[1:]]
+    truth = np.linalg.inv(teach[n]) @ repeat[n]
+    start = truth @ _pose((0.0, np.radians(0.4), 0.0), (0.03, 0.0, 0.02))
+
+    def cost(T):
+        """Σ ‖(u, v, d) residual‖² of every frame under T carried back with the world poses (NumPy)."""
+        total = 0.0
+        for j, c in observed:
+            back = np.linalg.inv(teach[j]) @ teach[n] @ T @ np.linalg.inv(repeat[n]) @ repeat[j]
+            moved = c.live_points.astype(np.float64) @ back[:3, :3].T + back[:3, 3]
+            total += np.sum(np.square(_stereo(moved) - _stereo(c.map_points.astype(np.float64))))
+        return total
+
+    # A threshold that keeps every correspondence: the refit is then the least-squares pose.
+    T, count = tracking.window_refit(start, own, earlier, CAMERA, threshold_px=1e6)
+    assert count == 4 * 60
+    assert cost(T) < cost(truth) < cost(start)
+    # A stationary point of the NumPy cost: central differences along the 6 pose directions are tiny
+    # against those at the truth.
+    def gradient(T, h=1e-5):
+        g = []
+        for axis in range(6):
+            delta = np.zeros(6)
+            delta[axis] = h
+            step = lambda d: _pose(d[3:], d[:3]) @ T  # noqa: E731
+            g.append((cost(step(delta)) - cost(step(-delta))) / (2 * h))
+        return np.array(g)
+    assert np.linalg.norm(gradient(T)) < 0.02 * np.linalg.norm(gradient(truth))
+    # Padding the window to more frames (one compiled program for every frame) changes nothing.
+    T_padded, _ = tracking.window_refit(start, own, earlier, CAMERA, threshold_px=1e6, size=6)
+    np.testing.assert_allclose(T_padded, T, atol=1e-6)
+
+
+def test_window_refit_drops_an_earlier_frame_that_its_pose_does_not_explain():
+    rng = np.random.default_rng(1)
+    teach, repeat, teach_vo, repeat_vo = _forward_drives()
+    n = 9
+    own = _frame_correspondences(rng, teach[n], repeat[n], noise_px=0.3)
+    good = (_frame_correspondences(rng, teach[6], repeat[6], noise_px=0.3), _carry(teach_vo, repeat_vo, 6, 6, n, n))
+    wrong = _frame_correspondences(rng, teach[7], repeat[7])
+    # A consistent set of wrong matches: frame 7's map points as if its pose were 0.5 m to the side.
+    wrong = wrong._replace(map_points=wrong.map_points + np.float32([0.5, 0.0, 0.0]))
+    wrong = (wrong, _carry(teach_vo, repeat_vo, 7, 7, n, n))
+    truth = np.linalg.inv(teach[n]) @ repeat[n]
+    own_pose = tracking.window_refit(truth, own, [], CAMERA, threshold_px=2.0)[0]
+    T_good, count_good = tracking.window_refit(own_pose, own, [good], CAMERA, threshold_px=2.0)
+    T_both, count_both = tracking.window_refit(own_pose, own, [good, wrong], CAMERA, threshold_px=2.0)
+    np.testing.assert_allclose(T_both, T_good, atol=1e-6)
+    assert count_both == count_good
+    # Had it been kept, the fit would have moved by centimetres.
+    T_kept, _ = tracking.window_refit(own_pose, own, [good, wrong], CAMERA, threshold_px=1e6)
+    assert np.linalg.norm(T_kept[:3, 3] - T_good[:3, 3]) > 0.05
+
+
+def test_track_refits_each_success_with_the_earlier_frames_inliers():
+    """Each frame's own estimate is 0.5° and 5 cm off the truth while the correspondences are exact: the
+    refit with the earlier frames' correspondences, carried by the exact VO, lands on the truth (carried
+    the wrong way they would pull it off); without it the estimates stay off; a failed frame lends
+    nothing (its correspondences here are 5 m off, and would pull frames 4 and 5 off)."""
+    rng = np.random.default_rng(2)
+    teach, repeat, teach_vo, repeat_vo = _forward_drives()
+    live = np.arange(0, 12, 2)
+    keyframes = live.copy()
+    truth = [np.linalg.inv(teach[k]) @ repeat[l] for k, l in zip(keyframes, live)]
+    support = [_frame_correspondences(rng, teach[k], repeat[l]) for k, l in zip(keyframes, live)]
+    support[3] = support[3]._replace(map_points=support[3].map_points + np.float32([5.0, 0.0, 0.0]))
+    off = _pose((0, np.radians(0.5), 0), (0.05, 0.0, 0.0))
+
+    def localize_one(i, prior):
+        return truth[i] @ off, i != 3, 60, support[i]
+
+    def errors(settings):
+        out = tracking.track(localize_one, keyframes, live, teach_vo, repeat_vo, settings, CAMERA)
+        return [np.linalg.norm(out.T_map_live[i][:3, 3] - truth[i][:3, 3]) for i in range(len(live))]
+
+    plain = errors(tracking.TrackingSettings(window=6))
+    np.testing.assert_allclose(plain, np.linalg.norm((truth[0] @ off)[:3, 3] - truth[0][:3, 3]), rtol=1e-3)
+    refit = errors(tracking.TrackingSettings(window=6, refit_frames=2, refit_threshold_px=50.0))
+    # Frame 0 is refit with its own correspondences alone (in (u, v, d), as every success is).
+    assert max(refit[:3] + refit[4:]) < 1e-3
+    with pytest.raises(ValueError, match="camera"):
+        tracking.track(localize_one, keyframes, live, teach_vo, repeat_vo, tracking.TrackingSettings(window=6,
+                       refit_frames=2))
+    with pytest.raises(ValueError, match="inlier correspondences"):
+        tracking.track(lambda i, p: (truth[i], True, 60), keyframes, live, teach_vo, repeat_vo,
+                       tracking.TrackingSettings(window=6, refit_frames=2), CAMERA)
+    with pytest.raises(ValueError, match="refit_frames"):
+        tracking.TrackingSettings(refit_frames=-1)

@@ -92,6 +92,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.tracking.max_rotation_deg = 3.0
     c.tracking.fallback = False
     c.tracking.gain = 1.0                 # < 1: a tracked pose is blended with its prediction (a constant-gain filter)
+    # > 0: each success is refit with the RANSAC inliers of up to this many earlier accepted
+    # localizations within `window`, carried along both drives' VO (a sliding-window refit).
+    c.tracking.refit_frames = 0
+    c.tracking.refit_threshold_px = 2.0   # a carried inlier joins while the refit pose explains it in (u, v, d)
 
     c.classical = ml_collections.ConfigDict()
     c.classical.max_keypoints = 500       # per frame, strongest first (OpenCV's ORB default)

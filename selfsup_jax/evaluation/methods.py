@@ -27,11 +27,12 @@ from selfsup_jax.features import superpoint
 from selfsup_jax.localization import classical
 from selfsup_jax.localization.localize import (
     LocalizationSettings,
-    keypoint_points,
-    localize,
-    localize_dense,
-    pose_from_matches,
+    correspondences,
+    dense_correspondences,
     gate_by_prior,
+    keypoint_points,
+    pose_from_correspondences,
+    sparse_correspondences,
 )
 
 # The trivial "no motion" answer, evaluated on every pair and association next to the methods.
@@ -44,35 +45,44 @@ def _pad_batch(arrays: Sequence[np.ndarray], size: int) -> np.ndarray:
     return np.stack(items)
 
 
+def _with_pose(c, camera, key, settings, prior):
+    """(PoseEstimate, Correspondences) of one frame's correspondences."""
+    return pose_from_correspondences(c, camera, key, settings, prior), c
+
+
 @functools.partial(jax.jit, static_argnames=("settings",))
 def _localize_batch(map_f, live_f, map_d, live_d, camera, keys, priors=None, *, settings):
     """`localize` over a batch of (map, live) frames: every argument but camera has a leading (B,),
-    each frame with its prior T_map_live (B, 4, 4) when `priors` is given."""
+    each frame with its prior T_map_live (B, 4, 4) when `priors` is given. Returns (PoseEstimate,
+    Correspondences), batched."""
     # priors=None is an empty pytree: vmap hands each frame None.
-    one = lambda m, l, md, ld, k, p: localize(m, l, md, ld, camera, k, settings, p)
+    one = lambda m, l, md, ld, k, p: _with_pose(sparse_correspondences(m, l, md, ld, camera, settings, p), camera, k,
+                                                settings, p)
     return jax.vmap(one)(map_f, live_f, map_d, live_d, keys, priors)
 
 
 @functools.partial(jax.jit, static_argnames=("settings", "temperature", "eps"))
 def _localize_dense_batch(map_f, live_f, map_d, live_d, camera, keys, priors=None, *, settings, temperature, eps):
     """`localize_dense` over a batch of (map, live) frames (leading (B,) on all but camera), each with
-    its prior T_map_live (B, 4, 4) when `priors` is given."""
-    one = lambda m, l, md, ld, k, p: localize_dense(m, l, md, ld, camera, k, settings, temperature, eps, p)
+    its prior T_map_live (B, 4, 4) when `priors` is given. Returns (PoseEstimate, Correspondences)."""
+    one = lambda m, l, md, ld, k, p: _with_pose(
+        dense_correspondences(m, l, md, ld, camera, settings, temperature, eps, p), camera, k, settings, p)
     return jax.vmap(one)(map_f, live_f, map_d, live_d, keys, priors)
 
 
 @functools.partial(jax.jit, static_argnames=("settings",))
 def _classical_batch(map_kp, live_kp, matches, map_d, live_d, camera, keys, priors=None, *, settings):
     """Classical matches through the shared pipeline, batched: (B, K, 2) keypoints, (B, K) matches;
-    with `priors` (B, 4, 4), only matches near their predicted map pixel are kept (`prior_gate`)."""
+    with `priors` (B, 4, 4), only matches near their predicted map pixel are kept (`prior_gate`).
+    Returns (PoseEstimate, Correspondences)."""
 
     def one(map_kp, live_kp, matches, map_d, live_d, key, prior):
         live_pts, live_valid = keypoint_points(live_kp, live_d, camera, settings)
         map_pts, map_valid = keypoint_points(map_kp, map_d, camera, settings)
         matches = gate_by_prior(matches, map_kp, live_kp, live_pts, live_valid, prior, camera, settings)
         weights = jnp.ones(live_kp.shape[:1], jnp.float32)
-        return pose_from_matches(live_pts, live_valid, map_pts, map_valid, matches, weights, camera, key, settings,
-                                 prior)
+        c = correspondences(live_pts, live_valid, map_pts, map_valid, matches, weights, settings)
+        return _with_pose(c, camera, key, settings, prior)
 
     return jax.vmap(one)(map_kp, live_kp, matches, map_d, live_d, keys, priors)
 
@@ -112,18 +122,20 @@ class LearnedMethod:
         return out
 
     def localize(self, map_features, live_features, map_disp, live_disp, camera, keys, priors=None, settings=None,
-                 batch_size=None):
+                 batch_size=None, with_correspondences=False):
         """Batched localization, padded to `batch_size` frames (None: the method's); `priors`: optional
-        (4, 4) T_map_live per frame (`localize_dense(prior=...)`); `settings` replaces the method's own."""
+        (4, 4) T_map_live per frame (`localize_dense(prior=...)`); `settings` replaces the method's own.
+        Returns the batched PoseEstimate, with its `localize.Correspondences` when `with_correspondences`."""
         settings = settings or self.settings
         b = batch_size or self.batch_size
         stack = lambda fs: jax.tree_util.tree_map(lambda *xs: _pad_batch(xs, b), *fs)
         args = (stack(map_features), stack(live_features), _pad_batch(map_disp, b), _pad_batch(live_disp, b),
                 camera, _pad_batch(keys, b), None if priors is None else _pad_batch(priors, b).astype(np.float32))
         if self.dense:
-            return jax.device_get(_localize_dense_batch(*args, settings=settings,
-                                                        temperature=self.temperature, eps=self.eps))
-        return jax.device_get(_localize_batch(*args, settings=settings))
+            out = _localize_dense_batch(*args, settings=settings, temperature=self.temperature, eps=self.eps)
+        else:
+            out = _localize_batch(*args, settings=settings)
+        return jax.device_get(out if with_correspondences else out[0])
 
 
 class ClassicalMethod:
@@ -161,14 +173,15 @@ class ClassicalMethod:
                                             min(cache[key].count, k)) for key in keys]
 
     def localize(self, map_features, live_features, map_disp, live_disp, camera, keys, priors=None, settings=None,
-                 batch_size=None):
+                 batch_size=None, with_correspondences=False):
         """As `LearnedMethod.localize`; with `priors`, only matches near their predicted pixel count."""
         matches = [self._match(live, map_) for map_, live in zip(map_features, live_features)]
         b = batch_size or self.batch_size
-        return jax.device_get(_classical_batch(
+        out = jax.device_get(_classical_batch(
             _pad_batch([f.keypoints for f in map_features], b), _pad_batch([f.keypoints for f in live_features], b),
             _pad_batch(matches, b), _pad_batch(map_disp, b), _pad_batch(live_disp, b), camera, _pad_batch(keys, b),
             None if priors is None else _pad_batch(priors, b).astype(np.float32), settings=settings or self.settings))
+        return out if with_correspondences else out[0]
 
 
 class SuperPointMethod(ClassicalMethod):

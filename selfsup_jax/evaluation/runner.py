@@ -24,7 +24,7 @@ from selfsup_jax.evaluation.errors import EvaluationError
 from selfsup_jax.geometry import StereoCamera
 from selfsup_jax.localization import consistency as consistency_lib
 from selfsup_jax.localization import tracking as tracking_lib
-from selfsup_jax.localization.localize import LocalizationSettings
+from selfsup_jax.localization.localize import Correspondences, LocalizationSettings
 from selfsup_jax.plain import json_ready, plain_config
 from selfsup_jax.progress import Progress
 from selfsup_jax.training import checkpoints
@@ -75,16 +75,20 @@ def _track_frames(method, map_features: dict, live_features: list, map_disparity
         k = int(keyframes[i])
         # Without a prior: the keyframe prior and the untracked settings. One frame a call: each
         # frame's prior depends on the one before.
-        est = method.localize([map_features[k]], [live_features[i]], [map_disparity[k]],
-                              [live_disparity[int(live_frames[i])]], camera, [keys[i]],
-                              priors=None if prior is None else [prior],
-                              settings=method.settings if prior is None else tracked_settings, batch_size=1)
+        est, c = method.localize([map_features[k]], [live_features[i]], [map_disparity[k]],
+                                 [live_disparity[int(live_frames[i])]], camera, [keys[i]],
+                                 priors=None if prior is None else [prior],
+                                 settings=method.settings if prior is None else tracked_settings, batch_size=1,
+                                 with_correspondences=True)
         if i not in seen:
             seen.add(i)
             progress.update()
-        return np.asarray(est.T_ts)[0], bool(np.asarray(est.success)[0]), int(np.asarray(est.num_inliers)[0])
+        inliers = np.asarray(est.inliers)[0]
+        support = Correspondences(np.asarray(c.live_points)[0], np.asarray(c.map_points)[0],
+                                  np.where(inliers, np.asarray(c.weights)[0], 0.0), inliers)
+        return np.asarray(est.T_ts)[0], bool(np.asarray(est.success)[0]), int(np.asarray(est.num_inliers)[0]), support
 
-    result = tracking_lib.track(localize_one, keyframes, live_frames, teach_poses, repeat_poses, settings)
+    result = tracking_lib.track(localize_one, keyframes, live_frames, teach_poses, repeat_poses, settings, camera)
     progress.close()
     return result
 

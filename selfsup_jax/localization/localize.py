@@ -25,7 +25,7 @@ Everything is pure and jittable; batch frames with `jax.vmap` (settings are stat
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -161,6 +161,72 @@ def keypoint_points(
     return points, valid & known
 
 
+class Correspondences(NamedTuple):
+    """The 3-D correspondences of one live frame with its map keyframe, as RANSAC and the refit see them.
+
+    live_points: (N, 3) live keypoints' points, live camera frame; map_points: (N, 3) each live
+    keypoint's matched map point, map camera frame (zero where none); weights: (N,) the RANSAC and
+    refit weights (depth weighting applied; 0 where invalid); valid: (N,) bool, a usable correspondence.
+    A pytree: under vmap every field gains the batch axis.
+    """
+
+    live_points: jax.Array
+    map_points: jax.Array
+    weights: jax.Array
+    valid: jax.Array
+
+
+def correspondences(live_points: jax.Array, live_valid: jax.Array, map_points: jax.Array, map_valid: jax.Array,
+                    matches: jax.Array, weights: jax.Array,
+                    settings: LocalizationSettings = LocalizationSettings()) -> Correspondences:
+    """Matched keypoints' 3-D points as `Correspondences`.
+
+    Args:
+      live_points: (N, 3), live_valid: (N,) bool — live keypoints' points (`keypoint_points`).
+      map_points: (M, 3), map_valid: (M,) bool — map keypoints' points.
+      matches: (N,) int, index of each live keypoint's map match, −1 for none.
+      weights: (N,) non-negative correspondence weights; divided by z_live · z_map when
+        `settings.depth_weighting`.
+    """
+    matched = matches >= 0
+    safe = jnp.where(matched, matches, 0)
+    valid = matched & live_valid & map_valid[safe]
+    paired = jnp.where(valid[:, None], map_points[safe], 0.0)
+    if settings.depth_weighting:
+        weights = weights * inverse_depth_weights(live_points, paired, settings.min_depth)
+    return Correspondences(jnp.where(valid[:, None], live_points, 0.0), paired, jnp.where(valid, weights, 0.0), valid)
+
+
+def pose_from_correspondences(c: Correspondences, calibration: Any, key: jax.Array,
+                              settings: LocalizationSettings = LocalizationSettings(),
+                              prior: jax.Array | None = None) -> PoseEstimate:
+    """RANSAC pose `T_map_live` of `Correspondences` (`pose_from_matches`, whose arguments these are)."""
+    live_points = c.live_points
+    if prior is not None:
+        # RANSAC estimates the correction T_map_live · prior⁻¹ from the live points moved by the prior.
+        prior = jnp.asarray(prior, jnp.float32)
+        live_points = jnp.where(c.valid[:, None], transform_points(prior, live_points), 0.0)
+    estimate = ransac_pose(
+        live_points,
+        c.map_points,
+        c.weights,
+        c.valid,
+        key,
+        num_hypotheses=settings.num_hypotheses,
+        chunk_size=settings.chunk_size,
+        threshold=settings.threshold,
+        threshold_space=settings.threshold_space,
+        calib=_camera(calibration),
+        min_inliers=settings.min_inliers,
+        refit=settings.refit,
+        rescore=settings.rescore,
+        guided=settings.guided_sampling,
+        max_translation=settings.max_translation,
+        max_rotation_deg=settings.max_rotation_deg,
+    )
+    return estimate if prior is None else estimate._replace(T_ts=estimate.T_ts @ prior)
+
+
 def pose_from_matches(
     live_points: jax.Array,
     live_valid: jax.Array,
@@ -190,35 +256,8 @@ def pose_from_matches(
       PoseEstimate (T_ts = T_map_live, inliers (N,) over live keypoints). Without three valid
       correspondences: the prior (identity without one), success False.
     """
-    matched = matches >= 0
-    safe = jnp.where(matched, matches, 0)
-    valid = matched & live_valid & map_valid[safe]
-    if settings.depth_weighting:
-        weights = weights * inverse_depth_weights(live_points, map_points[safe], settings.min_depth)
-    if prior is not None:
-        prior = jnp.asarray(prior, jnp.float32)
-        moved = jnp.where(live_valid[:, None], transform_points(prior, live_points), 0.0)
-        correction = pose_from_matches(moved, live_valid, map_points, map_valid, matches, weights, calibration, key,
-                                       dataclasses.replace(settings, depth_weighting=False))
-        return correction._replace(T_ts=correction.T_ts @ prior)
-    return ransac_pose(
-        live_points,
-        map_points[safe],
-        jnp.where(valid, weights, 0.0),
-        valid,
-        key,
-        num_hypotheses=settings.num_hypotheses,
-        chunk_size=settings.chunk_size,
-        threshold=settings.threshold,
-        threshold_space=settings.threshold_space,
-        calib=_camera(calibration),
-        min_inliers=settings.min_inliers,
-        refit=settings.refit,
-        rescore=settings.rescore,
-        guided=settings.guided_sampling,
-        max_translation=settings.max_translation,
-        max_rotation_deg=settings.max_rotation_deg,
-    )
+    c = correspondences(live_points, live_valid, map_points, map_valid, matches, weights, settings)
+    return pose_from_correspondences(c, calibration, key, settings, prior)
 
 
 def predicted_pixels(live_points: jax.Array, live_valid: jax.Array, fallback_uv: jax.Array, prior: jax.Array,
@@ -318,6 +357,15 @@ def localize(
       PoseEstimate with T_ts = T_map_live; success False (never an exception or NaN) when the live
       frame has too few valid points or matches.
     """
+    c = sparse_correspondences(map_features, live_features, map_disparity, live_disparity, calibration, settings, prior)
+    return pose_from_correspondences(c, calibration, key, settings, prior)
+
+
+def sparse_correspondences(map_features: Features, live_features: Features, map_disparity: jax.Array,
+                           live_disparity: jax.Array, calibration: Any,
+                           settings: LocalizationSettings = LocalizationSettings(),
+                           prior: jax.Array | None = None) -> Correspondences:
+    """The `Correspondences` that `localize` (same arguments, less the key) estimates its pose from."""
     live_points, live_valid = keypoint_points(live_features.keypoints, live_disparity, calibration, settings)
     map_points, map_valid = keypoint_points(map_features.keypoints, map_disparity, calibration, settings)
     matches, similarity = match_features(
@@ -327,9 +375,7 @@ def localize(
                             prior, calibration, settings)
     map_scores = map_features.scores[jnp.where(matches >= 0, matches, 0)]
     weights = 0.5 * (similarity + 1.0) * live_features.scores * map_scores
-    return pose_from_matches(
-        live_points, live_valid, map_points, map_valid, matches, weights, calibration, key, settings, prior
-    )
+    return correspondences(live_points, live_valid, map_points, map_valid, matches, weights, settings)
 
 
 def localize_dense(
@@ -365,6 +411,16 @@ def localize_dense(
     Returns:
       PoseEstimate with T_ts = T_map_live and inliers over live keypoints.
     """
+    c = dense_correspondences(map_dense, live_features, map_disparity, live_disparity, calibration, settings,
+                              temperature, eps, prior)
+    return pose_from_correspondences(c, calibration, key, settings, prior)
+
+
+def dense_correspondences(map_dense: DenseFeatures, live_features: Features | DenseFeatures,
+                          map_disparity: jax.Array, live_disparity: jax.Array, calibration: Any,
+                          settings: LocalizationSettings = LocalizationSettings(), temperature: float = 0.01,
+                          eps: float = 1e-6, prior: jax.Array | None = None) -> Correspondences:
+    """The `Correspondences` that `localize_dense` (same arguments, less the key) estimates its pose from."""
     live_dense = live_features if isinstance(live_features, DenseFeatures) else None
     live_features = live_dense.features if live_dense is not None else live_features
     map_disparity = jnp.asarray(map_disparity, jnp.float32)
@@ -391,6 +447,4 @@ def localize_dense(
     matches = jnp.where(matched, jnp.arange(match.uv.shape[0]), -1)
     map_scores = sampling.bilinear_sample(map_dense.score_map, match.uv)
     weights = 0.5 * (match.similarity + 1.0) * live_features.scores * map_scores
-    return pose_from_matches(
-        live_points, live_valid, map_points, map_valid, matches, weights, calibration, key, settings, prior
-    )
+    return correspondences(live_points, live_valid, map_points, map_valid, matches, weights, settings)
