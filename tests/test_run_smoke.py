@@ -87,6 +87,7 @@ def test_main_job_on_a_users_dataset_without_ground_truth(smoke, tmp_path):
     config = run_config.get_config("smoke")
     config.data_dir = str(data)
     config.evaluate.methods, config.evaluate.num_pairs = ("learned",), 1  # the smoke job covers the others
+    config.evaluate.tracking.window = config.evaluate.tracking.refit_frames = 0  # and tracking
     report = pipeline.run_main_job(config, tmp_path / "run")
     assert not (tmp_path / "run" / "world").exists()
     assert json.loads((tmp_path / "run" / "train" / checkpoints.CONFIG_FILE).read_text())["data_dir"] == str(data)

@@ -40,6 +40,12 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # stride below), carried along the VO. Night Δy RMSE 0.237 / 0.079 / 0.122 -> 0.062 / 0.044 / 0.047 m
     # on the same network and frames (BUILD_NOTES, "Tracking"); --config.evaluate.tracking.window=0 turns it off.
     c.evaluate.tracking.window = 4 if smoke else 9
+    # Each success is refit in (u, v, d) with its own RANSAC inliers and those of the last 3 accepted
+    # frames, carried along the same VO: on the network of runs/s25, night Δy RMSE 0.084 / 0.047 / 0.063
+    # -> 0.033 / 0.019 / 0.032 m and Δθ 0.97 / 0.63 / 0.82 -> 0.42 / 0.32 / 0.58°, day Δy 0.023 / 0.020 /
+    # 0.027 -> 0.011 / 0.009 / 0.009 m (BUILD_NOTES, "Sliding-window refit").
+    c.evaluate.tracking.refit_frames = 2 if smoke else 3
+    c.evaluate.tracking.refit_threshold_px = 3.0
     # Extra training runs for the ablations, added to the table: the supervised loss with ground-truth
     # pose (upper reference) and self-supervised training on pairs chosen by ground truth.
     c.ablations = False
