@@ -708,3 +708,12 @@ def test_tracking_uses_stage1_vo_and_records_which_frames_were_tracked(damaged_w
     assert tracked.any()
     # Tracked successes stay on the track (ground truth only scores them here).
     assert np.abs(frames[f"{prefix}/lateral"][tracked & success]).max() < 0.5
+    # The sliding-window refit: named in the notes, still on the track; without tracking, an error.
+    config.tracking.refit_frames = 2
+    report, frames = runner.run_evaluation(config, load_dataset(root), None, stage1_dir=out, cache_root=stage1_cache)
+    assert any(note.startswith("refit:") for note in report["notes"])
+    refit_success = frames[f"{prefix}/success"] & frames[f"{prefix}/tracked"]
+    assert refit_success.any() and np.abs(frames[f"{prefix}/lateral"][refit_success]).max() < 0.5
+    config.tracking.window = 0
+    with pytest.raises(EvaluationError, match="refit_frames"):
+        runner.run_evaluation(config, load_dataset(root), None, stage1_dir=out, cache_root=stage1_cache)

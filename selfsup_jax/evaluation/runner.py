@@ -271,6 +271,8 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
         if window > 0 and not stage1_dir:
             raise EvaluationError(f"config field '{field}' > 0 needs the stage-1 VO of both drives: "
                                   "set 'stage1.dir' to the build_pairs output")
+    if tracking.refit_frames > 0 and tracking.window == 0:
+        raise EvaluationError("config field 'tracking.refit_frames' > 0 needs tracking on ('tracking.window' > 0)")
     if consistency.window > 0 or tracking.window > 0:
         drive_poses = read_drive_poses(pathlib.Path(stage1_dir) / "correspondences.npz")
     if tracking.window > 0:
@@ -279,6 +281,11 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
                      f"{tracking.window} repeat frames, carried along both drives' stage-1 VO, and its pose "
                      f"bounded to {tracking.max_translation:g} m / {tracking.max_rotation_deg:g}° from that "
                      f"prediction (tracking.window)")
+        if tracking.refit_frames > 0:
+            notes.append(f"refit: each success is refit in (u, v, d) with its own RANSAC inliers and those of "
+                         f"up to {tracking.refit_frames} earlier accepted localizations within the window, "
+                         f"carried along the same VO, keeping those within {tracking.refit_threshold_px:g} px "
+                         f"(tracking.refit_frames)")
     if consistency.window > 0:
         notes.append(f"success = RANSAC's success confirmed by an earlier successful localization within "
                      f"{consistency.window} repeat frames, carried along both drives' stage-1 VO, within "
