@@ -285,9 +285,15 @@ def test_dense_search_around_a_pose_prior(views):
     # The batched evaluation path with a prior per frame gives the single-frame answer.
     batch = lambda x: jax.tree_util.tree_map(lambda a: jnp.asarray(a)[None], x)  # noqa: E731
     cam = StereoCamera(*(jnp.float32(getattr(CALIB, f)) for f in StereoCamera._fields))
-    batched, _ = _localize_dense_batch(batch(map_dense), batch(live), *(d[None] for d in disparities), cam,
+    batched, batched_correspondences = _localize_dense_batch(batch(map_dense), batch(live), *(d[None] for d in disparities), cam,
                                        jax.random.PRNGKey(0)[None], jnp.asarray(near, jnp.float32)[None],
                                        settings=tight, temperature=TEMPERATURES[0], eps=1e-6)
     single = localize_dense(map_dense, live, *disparities, cam, jax.random.PRNGKey(0), tight, TEMPERATURES[0],
                             prior=jnp.asarray(near, jnp.float32))
     np.testing.assert_allclose(np.asarray(batched.T_ts)[0], np.asarray(single.T_ts), atol=1e-4)
+    # ... and hands the tracker the correspondences that single frame's pose came from.
+    from selfsup_jax.localization.localize import dense_correspondences
+    own = dense_correspondences(map_dense, live, *disparities, cam, tight, TEMPERATURES[0],
+                                prior=jnp.asarray(near, jnp.float32))
+    for got, want in zip(batched_correspondences, own):
+        np.testing.assert_allclose(np.asarray(got)[0], np.asarray(want), atol=1e-5)

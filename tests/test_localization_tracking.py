@@ -365,3 +365,27 @@ def test_track_refits_each_success_with_the_earlier_frames_inliers():
                        tracking.TrackingSettings(window=6, refit_frames=2), CAMERA)
     with pytest.raises(ValueError, match="refit_frames"):
         tracking.TrackingSettings(refit_frames=-1)
+
+
+def test_a_refit_beyond_the_tracked_bound_is_not_taken():
+    rng = np.random.default_rng(3)
+    teach, repeat, teach_vo, repeat_vo = _forward_drives()
+    # In `track`: a refit beyond the tracked bound around the prior keeps the frame's own estimate.
+    # Frame 0's correspondences (and estimate) are those of a pose 0.4 m off, so frame 1's prior is
+    # 0.4 m off; frame 1's estimate is 5 cm off and its correspondences exact, so its refit (frame 0's
+    # are not explained) lands on the truth, 0.4 m from the prior.
+    live, keyframes = np.array([0, 2]), np.array([0, 2])
+    poses = [np.linalg.inv(teach[k]) @ repeat[l] for k, l in zip(keyframes, live)]
+    support = [_frame_correspondences(rng, teach[k], repeat[l]) for k, l in zip(keyframes, live)]
+    support[0] = support[0]._replace(map_points=support[0].map_points + np.float32([0.4, 0.0, 0.0]))
+    estimates = [_pose((0, 0, 0), (0.4, 0.0, 0.0)) @ poses[0], poses[1] @ _pose((0, 0, 0), (0.05, 0.0, 0.0))]
+
+    def localize_one(i, prior):
+        return estimates[i], True, 60, support[i]
+
+    def frame_1(bound):
+        settings = tracking.TrackingSettings(window=6, refit_frames=2, refit_threshold_px=2.0, max_translation=bound)
+        return tracking.track(localize_one, keyframes, live, teach_vo, repeat_vo, settings, CAMERA).T_map_live[1]
+
+    np.testing.assert_allclose(frame_1(0.5)[:3, 3], poses[1][:3, 3], atol=1e-3)  # within the bound: the refit
+    np.testing.assert_allclose(frame_1(0.35), estimates[1], atol=1e-9)  # beyond it: the frame's own estimate

@@ -166,7 +166,8 @@ class Correspondences(NamedTuple):
 
     live_points: (N, 3) live keypoints' points, live camera frame; map_points: (N, 3) each live
     keypoint's matched map point, map camera frame (zero where none); weights: (N,) the RANSAC and
-    refit weights (depth weighting applied; 0 where invalid); valid: (N,) bool, a usable correspondence.
+    weighted-SVD refit weights (depth weighting applied; 0 where invalid; the tracker's (u, v, d) refit
+    counts every correspondence of positive weight alike); valid: (N,) bool, a usable correspondence.
     A pytree: under vmap every field gains the batch axis.
     """
 

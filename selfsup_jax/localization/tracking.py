@@ -55,7 +55,8 @@ class TrackingSettings:
     accepted localizations of the previous `window` repeat frames, carried along both drives' VO
     (`window_refit`; 0 = each frame alone). refit_threshold_px: a carried correspondence joins that
     refit only while the pose, carried back to its own frame, explains it within this many pixels in
-    (u, v, d) (the localization's RANSAC threshold)."""
+    (u, v, d), the units of the localization's RANSAC threshold. A refit that leaves the tracked bound
+    around the prior is not taken (the frame keeps its own estimate)."""
 
     window: int = 0
     search_radius_px: float = 12.0
@@ -130,7 +131,8 @@ def window_refit(T_est: np.ndarray, support: Correspondences, earlier: Sequence[
     frame's: at night, where one frame's points sit on the headlit patch in front of the car and its
     heading trades against its sideways position, the window separates the two. A correspondence
     joins the fit only while the pose explains it within `threshold_px`: starting from `T_est`, twice
-    (select, fit, select, fit), so an earlier frame that disagrees drops out.
+    (select, fit, select, fit), so an earlier frame that disagrees drops out. Correspondences with a
+    weight of 0 are left out; the others count alike.
 
     Args:
       T_est: (4, 4) the frame's own estimate T_{K_n L_n}.
@@ -140,7 +142,7 @@ def window_refit(T_est: np.ndarray, support: Correspondences, earlier: Sequence[
       camera: stereo intrinsics; threshold_px: pixels in (u, v, d).
       size: pad the window to this many frames, so that one program serves every frame (None: as given).
     Returns:
-      (T_{K_n L_n} (4, 4), correspondences in the final fit).
+      (T_{K_n L_n} (4, 4), how many of the window's correspondences it explains).
     """
     frames = [(support, np.stack([np.eye(4), np.eye(4)]))] + list(earlier)
     size = max(size or 0, len(frames))
@@ -237,8 +239,10 @@ def track(localize_one: LocalizeOne, teach_frames: np.ndarray, live_frames: np.n
             earlier = [(c, _carrying(teach_poses, repeat_poses, (teach_frames[j], live_frames[j]),
                                      (teach_frames[i], live_frames[i])))
                        for j, c in accepted if live_frames[i] - live_frames[j] <= settings.window]
-            T_i, _ = window_refit(T_i, support, earlier, camera, settings.refit_threshold_px,
-                                  size=settings.refit_frames + 1)
+            T_refit, _ = window_refit(T_i, support, earlier, camera, settings.refit_threshold_px,
+                                      size=settings.refit_frames + 1)
+            if not tracked[i] or _within(T_refit @ invert(np.asarray(prior, np.float64)), settings):
+                T_i = T_refit
         if tracked[i] and ok and settings.gain < 1.0:
             T_i = blend(prior, T_i, settings.gain)
         T[i], success[i], inliers[i] = np.asarray(T_i, np.float64), bool(ok), int(count)
@@ -247,6 +251,13 @@ def track(localize_one: LocalizeOne, teach_frames: np.ndarray, live_frames: np.n
             if settings.refit_frames:
                 accepted = (accepted + [(i, support)])[-settings.refit_frames:]
     return Track(T, success, inliers, attempted, tracked)
+
+
+def _within(D: np.ndarray, settings: TrackingSettings) -> bool:
+    """Whether the correction D = T_map_live · prior⁻¹ is within the tracked bound (as RANSAC measures
+    it, `localize.pose_from_correspondences`: D's translation and its rotation angle)."""
+    angle = np.degrees(np.arccos(np.clip(0.5 * (np.trace(D[:3, :3]) - 1.0), -1.0, 1.0)))
+    return bool(np.linalg.norm(D[:3, 3]) <= settings.max_translation and angle <= settings.max_rotation_deg)
 
 
 def _result(out: tuple, settings: TrackingSettings) -> tuple:
