@@ -37,7 +37,7 @@ import numpy as np
 
 from selfsup_jax.data.transforms import invert
 from selfsup_jax.geometry import StereoCamera, points_to_stereo, se3
-from selfsup_jax.localization import consistency
+from selfsup_jax.localization import consistency, metrics
 from selfsup_jax.localization.localize import Correspondences
 from selfsup_jax.plain import dataclass_from_config
 
@@ -68,13 +68,10 @@ class TrackingSettings:
     refit_threshold_px: float = 2.0
 
     def __post_init__(self):
-        if self.window < 0:
-            raise ValueError(f"tracking setting 'window' must be >= 0 (0 = off), got {self.window}")
-        if self.refit_frames < 0:
-            raise ValueError(f"tracking setting 'refit_frames' must be >= 0 (0 = off), got {self.refit_frames}")
-        if not self.refit_threshold_px > 0:
-            raise ValueError(f"tracking setting 'refit_threshold_px' must be > 0, got {self.refit_threshold_px!r}")
-        for name in ("search_radius_px", "max_translation", "max_rotation_deg"):
+        for name in ("window", "refit_frames"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"tracking setting '{name}' must be >= 0 (0 = off), got {getattr(self, name)}")
+        for name in ("search_radius_px", "max_translation", "max_rotation_deg", "refit_threshold_px"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"tracking setting '{name}' must be > 0, got {getattr(self, name)!r}")
         if not 0.0 < self.gain <= 1.0:
@@ -146,7 +143,8 @@ def window_refit(T_est: np.ndarray, support: Correspondences, earlier: Sequence[
     """
     frames = [(support, np.stack([np.eye(4), np.eye(4)]))] + list(earlier)
     size = max(size or 0, len(frames))
-    frames += [(jax.tree_util.tree_map(np.zeros_like, support), np.stack([np.eye(4), np.eye(4)]))] * (size - len(frames))
+    padding = (jax.tree_util.tree_map(np.zeros_like, support), np.stack([np.eye(4), np.eye(4)]))
+    frames += [padding] * (size - len(frames))
     stacked = jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *[f for f, _ in frames])
     carry = np.stack([t for _, t in frames]).astype(np.float32)
     T, count = _window_refit(jnp.asarray(T_est, jnp.float32), stacked, carry, StereoCamera.from_calibration(camera)
@@ -227,21 +225,25 @@ def track(localize_one: LocalizeOne, teach_frames: np.ndarray, live_frames: np.n
     last = None  # index of the last accepted localization
     accepted = []  # (index, inlier correspondences) of the latest accepted localizations, for the refit
     for i in range(n):
+        here = (teach_frames[i], live_frames[i])
         recent = last is not None and settings.window > 0 and live_frames[i] - live_frames[last] <= settings.window
         prior = consistency.carried(T[last], teach_poses, repeat_poses, (teach_frames[last], live_frames[last]),
-                                    (teach_frames[i], live_frames[i])) if recent else None
+                                    here) if recent else None
         T_i, ok, count, support = _result(localize_one(i, prior), settings)
         tracked[i] = attempted[i] = prior is not None
         if prior is not None and not ok and settings.fallback:
             T_i, ok, count, support = _result(localize_one(i, None), settings)
             tracked[i] = False
         if ok and settings.refit_frames:
-            earlier = [(c, _carrying(teach_poses, repeat_poses, (teach_frames[j], live_frames[j]),
-                                     (teach_frames[i], live_frames[i])))
+            earlier = [(c, _carrying(teach_poses, repeat_poses, (teach_frames[j], live_frames[j]), here))
                        for j, c in accepted if live_frames[i] - live_frames[j] <= settings.window]
             T_refit, _ = window_refit(T_i, support, earlier, camera, settings.refit_threshold_px,
                                       size=settings.refit_frames + 1)
-            if not tracked[i] or _within(T_refit @ invert(np.asarray(prior, np.float64)), settings):
+            # Kept only within the tracked bound around the prior, measured as RANSAC measures it: the
+            # correction T_refit · prior⁻¹ (`localize.pose_from_correspondences`).
+            correction = T_refit @ invert(np.asarray(prior, np.float64)) if tracked[i] else np.eye(4)
+            dt, dr = metrics.pose_errors(correction, np.eye(4))
+            if dt <= settings.max_translation and dr <= settings.max_rotation_deg:
                 T_i = T_refit
         if tracked[i] and ok and settings.gain < 1.0:
             T_i = blend(prior, T_i, settings.gain)
@@ -251,13 +253,6 @@ def track(localize_one: LocalizeOne, teach_frames: np.ndarray, live_frames: np.n
             if settings.refit_frames:
                 accepted = (accepted + [(i, support)])[-settings.refit_frames:]
     return Track(T, success, inliers, attempted, tracked)
-
-
-def _within(D: np.ndarray, settings: TrackingSettings) -> bool:
-    """Whether the correction D = T_map_live · prior⁻¹ is within the tracked bound (as RANSAC measures
-    it, `localize.pose_from_correspondences`: D's translation and its rotation angle)."""
-    angle = np.degrees(np.arccos(np.clip(0.5 * (np.trace(D[:3, :3]) - 1.0), -1.0, 1.0)))
-    return bool(np.linalg.norm(D[:3, 3]) <= settings.max_translation and angle <= settings.max_rotation_deg)
 
 
 def _result(out: tuple, settings: TrackingSettings) -> tuple:
