@@ -33,10 +33,14 @@ def test_two_devices_give_the_single_device_loss_and_update():
     a = np.concatenate([np.ravel(x) for x in jax.tree.leaves(state1.params)])
     b = np.concatenate([np.ravel(x) for x in jax.tree.leaves(state2.params)])
     # Adam normalises each coordinate's step to about lr, so where a gradient coordinate is near zero
-    # float32 rounding differences between the partitioned sums can change that step noticeably.
-    # Nearly every coordinate must still agree tightly, and none may differ by more than two steps.
-    assert np.isclose(a, b, rtol=1e-4, atol=1e-6).mean() > 0.99
-    assert float(np.abs(a - b).max()) <= 2 * 3e-3  # 2 x the learning rate of training_data's config
+    # float32 rounding differences between the partitioned sums can change that step noticeably (how
+    # many such coordinates there are depends on the CPU's vector width and XLA's optimisations: 0.2 %
+    # beyond lr / 100 with JAX_DISABLE_MOST_OPTIMIZATIONS on an AVX2 machine, 0.01 % without). Nearly
+    # every coordinate must still agree within a hundredth of a step, and none by more than two steps;
+    # a step that used only its device's half of the batch moves most coordinates by about lr.
+    lr = 3e-3  # training_data's config
+    assert np.mean(np.abs(a - b) <= lr / 100) > 0.995
+    assert float(np.abs(a - b).max()) <= 2 * lr
     moved = max(float(np.abs(a - b).max()) for a, b in
                 zip(jax.tree.leaves(state1.params), jax.tree.leaves(compiled_step(1)[2].params)))
     assert moved > 1e-4  # the comparison is between updated parameters, not two copies of the init

@@ -79,7 +79,10 @@ def get_config(arg=None):
     # of the matches (54 % of the day validation pairs, median error 2.5 cm, all within 0.1 m; BUILD_NOTES),
     # else against the E-step: the network learns from real geometry from the first step.
     config.train.classical_teacher = "sift"
-    # Half of the neighbouring-frame pairs (VO pose) get one image re-lit towards night from its own
-    # disparity: cross-lighting pairs with a known pose, the night bootstrap that needs no E-step.
-    config.train.relight_fraction = 0.5
+    # Every neighbouring-frame pair (VO pose) gets one image re-lit towards night from its own disparity:
+    # cross-lighting pairs with a known pose, the night bootstrap that needs no E-step. All of them rather
+    # than half: on the same world and pairs, 12:00->22:00 Δθ RMSE 0.36 -> 0.30° (heading bias +0.20 ->
+    # +0.17°, spread 0.30 -> 0.25°), success 83 -> 91 %, day unchanged (BUILD_NOTES, "Night: where the
+    # learned matches' bias sits").
+    config.train.relight_fraction = 1.0
     return config

@@ -36,9 +36,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.train.model.image_width = c.world.camera.width
     c.evaluate = evaluate_config.get_config("tiny" if smoke else None)
     # Teach & repeat tracking along both drives' stage-1 VO, which the job always has: each repeat frame is
-    # searched around the last accepted localization of the previous 9 frames (3 evaluated frames at the
-    # stride below), carried along the VO. Night Δy RMSE 0.237 / 0.079 / 0.122 -> 0.062 / 0.044 / 0.047 m
-    # on the same network and frames (BUILD_NOTES, "Tracking"); --config.evaluate.tracking.window=0 turns it off.
+    # searched around the last accepted localization of the previous 9 repeat frames, carried along the
+    # VO. Night Δy RMSE 0.237 / 0.079 / 0.122 -> 0.062 / 0.044 / 0.047 m on the same network and frames
+    # (BUILD_NOTES, "Tracking"); --config.evaluate.tracking.window=0 turns it off.
     c.evaluate.tracking.window = 4 if smoke else 9
     # Each success is refit in (u, v, d) with its own RANSAC inliers and those of the last 3 accepted
     # frames, carried along the same VO: on the network of runs/s25, night Δy RMSE 0.084 / 0.047 / 0.063
@@ -58,8 +58,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         # The CPU config's 800 steps. 1050 (the time stage 1 freed) raised the validation and night inliers
         # by a fifth but made every day pair less precise (Δy 0.037 / 0.019 / 0.035 -> 0.054 / 0.023 /
         # 0.042 m, same run and data; BUILD_NOTES, "Night"), so the job is shorter instead.
-        # Every third repeat frame (100 per pair) keeps the whole job within about 45 minutes on 2 cores
-        # (--config.evaluate.frame_stride=1 evaluates all of them).
+        # Every third repeat frame (100 per pair) keeps the whole job within about 30 minutes on 2 cores.
+        # Every frame (--config.evaluate.frame_stride=1 --config.evaluate.tracking.refit_frames=8, the
+        # same 9-frame window) doubles the evaluation's time and gave the same night figures within
+        # their noise on runs/s27's network (BUILD_NOTES, "Night: where the learned matches' bias sits").
         c.evaluate.frame_stride = 3
         # The classical methods at the learned keypoint budget too, when that budget is the smaller one
         # (one keypoint per cell: 512 at 128x256 with 8x8 cells, above the classical 500, so not by default).
