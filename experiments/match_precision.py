@@ -117,6 +117,7 @@ def main(argv):
     camera = geometry.StereoCamera.from_calibration(calib)
     height, width = calib.image_shape
     settings = LocalizationSettings(depth_edge_px=1.0)
+    radius = _RADIUS.value
     errors, signed, depths, nearest, similarity = [], [], [], [], []
     for k in np.linspace(5, len(repeat) - 6, _FRAMES.value).astype(int).tolist():
         m = int(keyframes[k])
@@ -138,7 +139,6 @@ def main(argv):
             depth_map = render_depth(world, T_world_teach[m], calib)
             pixel = np.clip(np.round(truth).astype(int), 0, [width - 1, height - 1])
             seen &= np.abs(depth_map[pixel[:, 1], pixel[:, 0]] - z_map) < 0.05 * np.abs(z_map)
-        radius = _RADIUS.value
         match = matching.dense_match(f_live.features.descriptors, f_map.descriptor_maps,
                                      float(model.matching_temperature), 2, 2, trg_valid=jnp.asarray(known),
                                      src_uv=jnp.asarray(truth, jnp.float32) if radius > 0 else None,
