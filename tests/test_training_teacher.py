@@ -194,6 +194,46 @@ def test_teacher_loss_terms_against_numpy():
     assert float(losses.teacher_loss(corr, off, settings, camera, spread)[0]) == 0.0
 
 
+def test_offset_term_is_the_squared_mean_error_of_the_close_matches():
+    """Against NumPy: the mean (u, v) error of the masked matches within the radius, its square, and the
+    gradient 2 mean / n on each of those matches (none on the others), in closed form."""
+    rng = np.random.default_rng(5)
+    target = rng.uniform(0, 100, (40, 2)).astype(np.float32)
+    error = rng.normal(scale=0.8, size=(40, 2)).astype(np.float32) + np.float32([0.4, -0.6])  # planted offset
+    error[:6] = [[9.0, -7.0]] * 6  # outliers beyond the radius
+    mask = np.ones(40, bool)
+    mask[6:10] = False
+    match = target + error
+    near = mask & ((error ** 2).sum(1) < 9.0)
+    mean = error[near].mean(0)
+    value, got_mean = losses.offset_term(jnp.asarray(match), jnp.asarray(target), jnp.asarray(mask), 3.0)
+    np.testing.assert_allclose(got_mean, mean, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(value, (mean ** 2).sum(), rtol=1e-5)
+    assert 0.3 < float(value) < 0.8  # the plant (0.4² + 0.6²), not the outliers' 9² + 7²
+    grad = np.asarray(jax.grad(lambda m: losses.offset_term(m, jnp.asarray(target), jnp.asarray(mask), 3.0)[0])(
+        jnp.asarray(match)))
+    np.testing.assert_allclose(grad[near], np.broadcast_to(2 * mean / near.sum(), (near.sum(), 2)), rtol=1e-4)
+    np.testing.assert_array_equal(grad[~near], 0.0)
+    # No match close enough: 0, not NaN.
+    value, _ = losses.offset_term(jnp.asarray(match), jnp.asarray(target), jnp.zeros(40, bool), 3.0)
+    assert float(value) == 0.0
+    # In the teacher loss it is added with its weight (the keypoint term unchanged).
+    camera = _camera()
+    p_src = np.array([[0.0, 0.0, 5.0], [0.5, 0.2, 4.0], [-0.3, 0.1, 6.0]], np.float32)
+    uvd = np.asarray(geometry.points_to_stereo(jnp.asarray(p_src), camera))
+    offsets = np.array([[0.5, 0.0], [3.0, 4.0], [20.0, 0.0]], np.float32)
+    corr = _corr(p_src, uvd[:, :2] + offsets)
+    teacher = losses.Teacher(jnp.eye(4), jnp.asarray([True, True, True]), jnp.bool_(True), jnp.bool_(True))
+    settings = losses.LossSettings(loss_space="image", loss_cap=10.0, offset_weight=2.0, offset_radius=6.0)
+    loss, terms = losses.teacher_loss(corr, teacher, settings, camera)
+    expected = ((offsets[:2].mean(0)) ** 2).sum()  # the 20 px match is beyond 6 px
+    np.testing.assert_allclose(terms["offset"], expected, rtol=1e-5)
+    np.testing.assert_allclose([terms["offset_du"], terms["offset_dv"]], offsets[:2].mean(0), rtol=1e-5)
+    np.testing.assert_allclose(loss, terms["keypoint"] + 2.0 * expected, rtol=1e-5)
+    with pytest.raises(ValueError, match="offset_radius"):
+        losses.LossSettings(offset_weight=1.0, offset_radius=0.0)
+
+
 def test_rescored_inliers_are_those_of_the_returned_pose():
     rng = np.random.default_rng(3)
     n = 200
@@ -248,7 +288,8 @@ def test_train_step_with_every_lever_learns_without_nan(tmp_path):
     vo[:, 0, 3] = -step_m
     odometry = {e.name: vo for e in dataset}
     config = tiny_config(temporal_fraction=0.5, spread_weight=1.0, score_weight=1.0, rescore=True,
-                         min_inlier_ratio=0.05, depth_weighting=True, loss_space="image", loss_cap=10.0)
+                         min_inlier_ratio=0.05, depth_weighting=True, loss_space="image", loss_cap=10.0,
+                         offset_weight=10.0)
     config.model.match_valid_only = True
     config.model.match_search_radius = 12.0  # windows centred on the VO prior's projections
     config.model.image_height, config.model.image_width = 64, 128

@@ -92,6 +92,8 @@ def get_config(arg=None):
     config.train.spread_cap = 10.0  # pixels
     config.train.score_weight = 0.0  # weight of the score head's cross-entropy (hit = match within score_threshold)
     config.train.score_threshold = 2.0  # pixels
+    config.train.offset_weight = 0.0  # weight of |mean (q - t)|^2 over a pair's matches within offset_radius of t
+    config.train.offset_radius = 3.0  # pixels
     config.train.visibility_threshold = 1.0  # prior pairs: |projected - target disparity| <= this (px) to count
     config.train.min_depth = 0.1  # valid depth range of 3-D points (m)
     config.train.max_depth = 400.0

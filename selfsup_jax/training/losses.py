@@ -71,6 +71,11 @@ class LossSettings:
       score_weight: weight of a binary cross-entropy that trains the source score to predict whether
         the soft match lands within `score_threshold` pixels of t_i (0 = off: the score head gets no
         gradient, as in the paper's default).
+      offset_weight: weight of the offset term ‖mean_i (q̂_i − t_i)‖², the squared mean (u, v) error in
+        pixels of the pair's matches within `offset_radius` pixels of the teacher's projection t_i. The
+        keypoint loss weighs a consistent offset shared by every match (a network that places night
+        points half a pixel off their day position) no more than one match's scatter, which is many
+        times larger; this term penalises the shared part on its own (0 = off).
       match_valid_only: the soft assignment only takes target pixels with a valid disparity (a match
         without depth is no use to the E-step).
       match_search_radius: with r > 0, each source point's soft assignment only takes target grid points
@@ -111,6 +116,8 @@ class LossSettings:
     spread_cap: float = 10.0
     score_weight: float = 0.0
     score_threshold: float = 2.0
+    offset_weight: float = 0.0
+    offset_radius: float = 3.0
     match_valid_only: bool = False
     match_search_radius: float = 0.0
     visibility_threshold: float = 1.0
@@ -119,7 +126,8 @@ class LossSettings:
     def uses_teacher(self) -> bool:
         """Whether the self-supervised loss needs `make_teacher` / `teacher_loss` (any lever beyond the
         paper's keypoint loss is on)."""
-        return self.spread_weight > 0 or self.score_weight > 0 or self.min_inlier_ratio > 0
+        return (self.spread_weight > 0 or self.score_weight > 0 or self.offset_weight > 0
+                or self.min_inlier_ratio > 0)
 
     def __post_init__(self):
         if self.loss not in LOSSES:
@@ -132,18 +140,20 @@ class LossSettings:
         for name in ("match_temperature", "ransac_threshold", "supervised_inlier_threshold"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"loss setting '{name}' must be positive, got {getattr(self, name)}")
+        if not self.offset_radius > 0:
+            raise ValueError(f"config field 'train.offset_radius' must be positive, got {self.offset_radius}")
         if self.loss_space not in LOSS_SPACES:
             raise ValueError(f"config field 'train.loss_space' must be one of {LOSS_SPACES}, "
                              f"got {self.loss_space!r}")
         if not 0 <= self.min_inlier_ratio <= 1:
             raise ValueError(f"config field 'train.min_inlier_ratio' must be in [0, 1], got {self.min_inlier_ratio}")
-        for name in ("spread_weight", "score_weight", "spread_cap", "match_search_radius"):
+        for name in ("spread_weight", "score_weight", "spread_cap", "match_search_radius", "offset_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"config field 'train.{name}' must be >= 0, got {getattr(self, name)}")
         if self.uses_teacher and (self.svd_gradient or self.weighted_loss):
             raise ValueError("config fields 'train.svd_gradient' / 'train.weighted_loss' are ablations of the "
                              "paper's keypoint loss; they cannot be combined with train.spread_weight, "
-                             "train.score_weight or train.min_inlier_ratio (the teacher loss)")
+                             "train.score_weight, train.offset_weight or train.min_inlier_ratio (the teacher loss)")
         if self.loss_cap < 0:
             raise ValueError(f"config field 'train.loss_cap' must be >= 0 (0 = off), got {self.loss_cap}")
 
@@ -363,7 +373,10 @@ def teacher_loss(corr: Correspondences, teacher: Teacher, settings: LossSettings
     spread: settings.spread_weight × mean over the mask of the given (N,) expected capped squared
       distances (`matching.soft_assign_maps` with targets t_i);
     score: settings.score_weight × mean binary cross-entropy of the source score against
-      1[‖t_i − q̂_i‖ < score_threshold] over the mask.
+      1[‖t_i − q̂_i‖ < score_threshold] over the mask;
+    offset: settings.offset_weight × ‖mean (q̂_i − t_i)‖² over the masked points whose (u, v) error is
+      below settings.offset_radius pixels (`offset_term`); offset_du / offset_dv: that mean (logged,
+      not in the loss).
 
     Returns:
       (loss () float32, 0 where the pair does not count; dict of the terms).
@@ -397,8 +410,33 @@ def teacher_loss(corr: Correspondences, teacher: Teacher, settings: LossSettings
         terms["score"] = jnp.sum(jnp.where(mask, bce, 0.0)) / denom
         terms["score_hit_rate"] = jnp.sum(mask & hit) / denom
         loss = loss + settings.score_weight * terms["score"]
+    if settings.offset_weight > 0:
+        t_uv, front_uv = _project(geometry.transform_points(teacher.T_ts, corr.p_src), camera, "image")
+        terms["offset"], mean = offset_term(corr.uv_trg, t_uv, teacher.mask & front_uv, settings.offset_radius)
+        terms["offset_du"], terms["offset_dv"] = jax.lax.stop_gradient(mean[0]), jax.lax.stop_gradient(mean[1])
+        loss = loss + settings.offset_weight * terms["offset"]
     terms = {k: jnp.where(teacher.counts, v, 0.0) for k, v in terms.items()}
     return jnp.where(teacher.counts, loss, 0.0), terms
+
+
+def offset_term(uv_match: jax.Array, uv_target: jax.Array, mask: jax.Array,
+                radius: float) -> tuple[jax.Array, jax.Array]:
+    """‖mean_i (uv_match_i − uv_target_i)‖² over the masked points within `radius` pixels of their target.
+
+    Which points take part is decided without gradient; the mean is differentiable in both arguments.
+    Outliers (matches beyond the radius) would make the mean the outliers' mean, so they are left out.
+
+    Args:
+      uv_match: (N, 2) soft-assigned target points q̂_i; uv_target: (N, 2) the teacher's projections t_i;
+      mask: (N,) bool; radius: pixels.
+    Returns:
+      (the term () float32 in pixels², the mean (2,) (du, dv) itself); both 0 when no point qualifies.
+    """
+    residual = uv_match - uv_target
+    near = mask & (jnp.sum(jnp.square(jax.lax.stop_gradient(residual)), -1) < radius * radius)
+    count = jnp.sum(near)
+    mean = jnp.sum(jnp.where(near[:, None], residual, 0.0), 0) / jnp.maximum(count, 1).astype(residual.dtype)
+    return jnp.where(count > 0, jnp.sum(jnp.square(mean)), 0.0), mean
 
 
 def _project(points: jax.Array, camera, space: str) -> tuple[jax.Array, jax.Array]:
@@ -524,6 +562,8 @@ def settings_from_config(config: Any) -> LossSettings:
         spread_cap=float(train.get("spread_cap", 10.0)),
         score_weight=float(train.get("score_weight", 0.0)),
         score_threshold=float(train.get("score_threshold", 2.0)),
+        offset_weight=float(train.get("offset_weight", 0.0)),
+        offset_radius=float(train.get("offset_radius", 3.0)),
         match_valid_only=bool(model.get("match_valid_only", False)),
         match_search_radius=float(model.get("match_search_radius", 0.0)),
         visibility_threshold=float(train.get("visibility_threshold", 1.0)),
