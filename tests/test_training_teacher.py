@@ -68,6 +68,16 @@ def test_loader_attaches_the_vo_prior_to_temporal_pairs_only(tmp_path):
                for j in range(3)]
     assert [sum(c) for c in changed] == [1, 0, 1], changed
     np.testing.assert_array_equal(a.source_disparity, batch.source_disparity)
+    # Only the drives named bright enough are re-lit: exp_00's pair stays as recorded, exp_01's is the
+    # same night as above.
+    gated = data_lib.PairLoader(dataset, read_pairs(tmp_path / "world" / "pairs_train.csv"),
+                                DisparityCache(tmp_path / "cache"), odometry=read, relight=NightRelight(),
+                                relight_fraction=1.0, seed=3, relit_drives={"exp_01"})
+    g = gated.load_rows(rows)
+    assert gated.relit_side(rows[0]) is None and gated.relit_side(rows[2]) == relit.relit_side(rows[2])
+    for side in ("source_image", "target_image"):
+        np.testing.assert_array_equal(getattr(g, side)[:2], getattr(batch, side)[:2])
+        np.testing.assert_array_equal(getattr(g, side)[2], getattr(a, side)[2])
 
     # A classical teacher answers for the cross-drive pair only; a refused answer leaves no prior.
     class Teacher:
@@ -98,6 +108,15 @@ def test_loader_attaches_the_vo_prior_to_temporal_pairs_only(tmp_path):
     for j, (s, ks, t, kt) in enumerate(rows):
         T_world_s, T_world_t = dataset[s].ground_truth()[ks], dataset[t].ground_truth()[kt]
         np.testing.assert_allclose(o.T_ts_prior[j], np.linalg.solve(T_world_t, T_world_s), atol=1e-5)
+
+
+def test_relight_candidates_are_the_drives_bright_enough():
+    brightness = {"noon": 115.0, "dusk": 58.0, "dawn": 57.0, "night": 36.0}
+    assert data_lib.relight_candidates(brightness, 0.5) == {"noon", "dusk"}  # 57.5 is the line
+    assert data_lib.relight_candidates(brightness, 0.0) == set(brightness)
+    assert data_lib.relight_candidates(brightness, 1.0) == {"noon"}
+    with pytest.raises(ValueError, match="relight_min_brightness"):
+        data_lib.relight_candidates(brightness, 1.5)
 
 
 def _camera():

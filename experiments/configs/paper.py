@@ -84,6 +84,8 @@ def get_config(arg=None):
     # Share of pairs within one drive (VO pose) that have one image re-lit towards night from its own
     # stereo depth (training/relight.py): cross-lighting pairs with a known pose (0 = none).
     config.train.relight_fraction = 0.0
+    # Only drives whose mean brightness is at least this share of the brightest drive's are re-lit (0 = all).
+    config.train.relight_min_brightness = 0.0
     # Ablation (reads ground truth): every pair trains against its ground-truth pose through the
     # self-supervised loss, in place of the VO / classical / E-step teachers: the ceiling of any bootstrap.
     config.train.ground_truth_teacher = False

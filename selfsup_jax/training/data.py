@@ -217,6 +217,15 @@ def intrinsics_of(calibration) -> list[float]:
     return [float(getattr(calibration, n)) for n in _INTRINSICS]
 
 
+def relight_candidates(brightness: dict[str, float], min_share: float) -> set[str]:
+    """Drives bright enough to be re-lit towards night: mean brightness (`data.experience.mean_brightness`,
+    no pose or label) at least `min_share` of the brightest drive's (0 = every drive)."""
+    if not 0.0 <= min_share <= 1.0:
+        raise ValueError(f"config field 'train.relight_min_brightness' must be in [0, 1], got {min_share}")
+    top = max(brightness.values(), default=0.0)
+    return {name for name, b in brightness.items() if b >= min_share * top}
+
+
 class PairLoader:
     """Loads manifest rows as host `Batch`es (NumPy arrays).
 
@@ -235,6 +244,9 @@ class PairLoader:
         within one drive that has its VO prior is re-lit towards night with probability
         `relight_fraction` (the draw and the night are functions of (seed, pair): a pair drawn again gets
         the same night; temporal pairs are drawn at random, so each night is seen about once).
+      relit_drives: optional set of drive names whose pairs may be re-lit (None = every drive): the
+        re-lighting takes its image for albedo × daylight, so a drive that is already dark (a night
+        drive) keeps its own pairs as they are (`relight_candidates`).
       ground_truth_teacher: every pair carries its ground-truth pose as T_ts_prior (prior_valid), in
         place of the VO / classical / E-step teachers: the ablation that shows what the self-supervised
         loss reaches with perfect targets (reads ground truth; never the default).
@@ -243,7 +255,8 @@ class PairLoader:
     def __init__(self, dataset: Dataset, pairs: Pairs, cache: DisparityCache,
                  with_ground_truth: bool = False, source: str = "pairs",
                  odometry: dict[str, np.ndarray] | None = None, teacher=None, relight=None,
-                 relight_fraction: float = 0.0, seed: int = 0, ground_truth_teacher: bool = False):
+                 relight_fraction: float = 0.0, seed: int = 0, ground_truth_teacher: bool = False,
+                 relit_drives: set[str] | None = None):
         pairs.validate(dataset, source)
         self.dataset, self.pairs, self.cache = dataset, pairs, cache
         # T_{k,0} of every frame of each drive, chained once from the VO.
@@ -259,6 +272,7 @@ class PairLoader:
         self.source = source
         self.teacher = teacher
         self.relight, self.relight_fraction, self.seed = relight, float(relight_fraction), int(seed)
+        self.relit_drives = None if relit_drives is None else set(relit_drives)
         if relight is not None and self.drive_poses is None:
             raise ValueError(f"{source}: re-lit pairs need the stage-1 VO (odometry) for their pose")
         shapes = {dataset[str(n)].calibration.image_shape
@@ -274,7 +288,8 @@ class PairLoader:
         """(side re-lit or None, the generator that draws its night): a function of (seed, row)."""
         rng = np.random.default_rng([self.seed, zlib.crc32(repr(tuple(row)).encode())])
         if self.relight is None or self.relight_fraction <= 0 or row[0] != row[2] or self.drive_poses is None \
-                or row[0] not in self.drive_poses or not rng.random() < self.relight_fraction:
+                or row[0] not in self.drive_poses or not rng.random() < self.relight_fraction \
+                or (self.relit_drives is not None and row[0] not in self.relit_drives):
             return None, rng
         return ("source" if rng.random() < 0.5 else "target"), rng
 

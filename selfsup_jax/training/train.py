@@ -39,6 +39,7 @@ import numpy as np
 
 from selfsup_jax import atomic, geometry, locking
 from selfsup_jax.data import load_dataset
+from selfsup_jax.data.experience import mean_brightness
 from selfsup_jax.data.disparity import DisparityCache
 from selfsup_jax.data.pairs import TRAIN_FILE, VAL_FILE, read_pairs
 from selfsup_jax.place_recognition.pipeline import REPORT_FILE
@@ -318,6 +319,13 @@ def _open_data(config: ml_collections.ConfigDict, settings: losses.LossSettings)
     if float(train_cfg.get("relight_fraction", 0.0)) > 0 and odometry is None:
         print("warning: train.relight_fraction is ignored: re-lit pairs need the VO pose of temporal pairs "
               "(train.temporal_target='vo', temporal_fraction > 0, the self-supervised loss)", file=sys.stderr)
+    # A drive that is already dark is not re-lit again (its own temporal pairs stay as recorded).
+    min_share = float(train_cfg.get("relight_min_brightness", 0.0))
+    relit_drives = data_lib.relight_candidates(mean_brightness(dataset), min_share) \
+        if relight_fraction > 0 and min_share > 0 else None
+    if relit_drives is not None:
+        print(f"re-lit drives: {len(relit_drives)} of {len(dataset)} (not re-lit: "
+              f"{sorted(set(dataset.names) - relit_drives)})", flush=True)
     if supervised and str(train_cfg.get("classical_teacher", "")):
         print("warning: train.classical_teacher is ignored by the supervised loss", file=sys.stderr)
     train_loader = data_lib.PairLoader(dataset, read_pairs(pairs_dir / TRAIN_FILE), cache,
@@ -325,7 +333,7 @@ def _open_data(config: ml_collections.ConfigDict, settings: losses.LossSettings)
                                        odometry=odometry, teacher=teacher,
                                        relight=relight.NightRelight() if relight_fraction > 0 else None,
                                        relight_fraction=relight_fraction, seed=int(train_cfg.seed),
-                                       ground_truth_teacher=ground_truth_teacher)
+                                       ground_truth_teacher=ground_truth_teacher, relit_drives=relit_drives)
     val_loader = data_lib.PairLoader(dataset, read_pairs(pairs_dir / VAL_FILE), cache, with_ground_truth=supervised,
                                      source=str(pairs_dir / VAL_FILE))
     # An unset model.image_height / image_width (0) is the training images' size; config.json records it.
