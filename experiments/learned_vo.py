@@ -5,9 +5,10 @@
         --stage1=runs/X/pairs --cache_dir=runs/X/cache [--experience=exp11_2200] [--max_frames=0]
 
 Each frame k + 1 is localized against frame k through the teach & repeat pipeline of the evaluation
-(dense matching of the learned features, RANSAC, the evaluation config's `localization` settings): the
-first step with the keyframe prior (no motion), every later one with the tracked settings (window and
-bound of `tracking`) around the previous step's motion (constant velocity). A step whose RANSAC fails
+(dense matching of the learned features, RANSAC, the evaluation config's `localization` settings):
+until a first success with the keyframe prior (no motion) or straight drives of 0.5, 1 or 2 m ahead,
+then with the tracked settings (window and bound of `tracking`) around the previous step's motion
+(constant velocity). A step whose RANSAC fails
 repeats the previous motion, as stage 1's VO does. Both VOs are scored against ground truth with
 `odometry_drift` (segment translation drift %, rotation drift °/m; stage 1's goals 2 % and 0.05 °/m)
 and the per-step errors; ground truth only scores, it never enters a pose.
@@ -22,6 +23,7 @@ import numpy as np
 from absl import app, flags
 
 from experiments.configs import evaluate as evaluate_config
+from selfsup_jax import cli
 from selfsup_jax.data import load_dataset
 from selfsup_jax.data.disparity import DisparityCache
 from selfsup_jax.evaluation.learned_vo import learned_odometry
@@ -51,6 +53,11 @@ def _row(name: str, vo: np.ndarray, T_world_cam: np.ndarray, failures: int) -> s
 
 def main(argv):
     del argv
+    with cli.user_errors():  # damaged or missing data as one line naming the file, exit status 1
+        _run()
+
+
+def _run():
     dataset = load_dataset(_DATA.value)
     experience = dataset[_EXPERIENCE.value]
     if not experience.has_ground_truth:
@@ -69,7 +76,7 @@ def main(argv):
         disparities.append(cache.get(left, right, calibration=experience.calibration))
     camera = StereoCamera.from_calibration(experience.calibration)
     start = time.perf_counter()
-    vo, ok = learned_odometry(method, images, disparities, camera, tracking)
+    vo, ok = learned_odometry(method, images, disparities, camera, tracking, T_sv=experience.calibration.T_sv)
     seconds = time.perf_counter() - start
     T_world_cam = experience.ground_truth()[:n]
     print(f"{experience.name}: {n} frames, learned VO {seconds:.1f} s ({(n - 1) / seconds:.1f} steps/s)")

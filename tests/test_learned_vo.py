@@ -1,4 +1,4 @@
-"""`evaluation.learned_vo`: the learned-feature VO's chaining, priors and failure handling (a stub
+"""`evaluation.learned_vo`: the learned-feature VO's chaining, priors, start and failure handling (a stub
 localizer with known answers stands in for the network)."""
 
 import numpy as np
@@ -6,6 +6,10 @@ import numpy as np
 from selfsup_jax.evaluation.learned_vo import learned_odometry
 from selfsup_jax.localization.localize import LocalizationSettings
 from selfsup_jax.localization.tracking import TrackingSettings
+
+# T_sv of a camera looking along the vehicle's x axis: its rotation's columns are the vehicle's x (ahead),
+# y (left) and z (up) axes in the camera frame (z ahead, x right, y down).
+T_SV = np.array([[0.0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]])
 
 
 def _step(k):
@@ -18,17 +22,18 @@ def _step(k):
 
 
 class _Estimate:
-    def __init__(self, T, ok):
-        self.T_ts, self.success = np.asarray(T)[None], np.asarray([ok])
+    def __init__(self, T, ok, inliers):
+        self.T_ts, self.success, self.num_inliers = np.asarray(T)[None], np.asarray([ok]), np.asarray([inliers])
 
 
 class _Stub:
-    """Answers step k (map frame k, live frame k + 1) with _step(k), failing at the steps in `fails`;
-    records the prior and the settings of every call."""
+    """Answers step k (map frame k, live frame k + 1) with _step(k), failing at the steps in `fails`.
+    Without a prior it fails at the steps in `needs_prior`; with a prior its inliers grow with how
+    close the prior's forward translation is to 1 m. Records every call's step, prior and settings."""
 
-    def __init__(self, fails=()):
+    def __init__(self, fails=(), needs_prior=()):
         self.settings = LocalizationSettings(search_radius_px=32.0)
-        self.fails, self.calls = set(fails), []
+        self.fails, self.needs_prior, self.calls = set(fails), set(needs_prior), []
 
     def features(self, images, keys):
         assert [k for _, k in keys] == list(range(len(images)))
@@ -38,8 +43,11 @@ class _Stub:
                  batch_size=None):
         k = map_features[0].features
         assert live_features[0] == k + 1 and map_disp[0] == k and live_disp[0] == k + 1
-        self.calls.append((k, None if priors is None else priors[0], settings))
-        return _Estimate(_step(k), k not in self.fails)
+        prior = None if priors is None else priors[0]
+        self.calls.append((k, prior, settings))
+        ok = k not in self.fails and not (prior is None and k in self.needs_prior)
+        inliers = 50 if prior is None else int(100 - 50 * abs(prior[2, 3] - 1.0))
+        return _Estimate(_step(k) if ok else np.eye(4), ok, inliers)
 
 
 def test_learned_odometry_inverts_each_step_and_carries_the_previous_motion():
@@ -49,10 +57,29 @@ def test_learned_odometry_inverts_each_step_and_carries_the_previous_motion():
     for k in (0, 1, 2, 4, 5):  # vo[k] = T_{k+1,k} = T_{k,k+1}⁻¹
         np.testing.assert_allclose(vo[k], np.linalg.inv(_step(k)), atol=1e-12)
     np.testing.assert_allclose(vo[3], vo[2], atol=1e-12)  # a failed step repeats the previous motion
-    # The first step has no prior and the untracked settings; every later one the last motion and the
-    # tracked window.
+    # The first step has no prior and the untracked settings (no T_sv: no straight-drive starts); every
+    # later one the last successful motion and the tracked window.
+    assert [c[0] for c in stub.calls] == [0, 1, 2, 3, 4, 5]
     assert stub.calls[0][1] is None and stub.calls[0][2].search_radius_px == 32.0
     for k in range(1, 6):
-        expected = _step(2) if k == 4 else _step(k - 1)  # after the failure, the repeated motion
+        expected = _step(2) if k == 4 else _step(k - 1)  # after the failure, the last successful motion
         np.testing.assert_allclose(stub.calls[k][1], expected, atol=1e-12)
         assert stub.calls[k][2].search_radius_px == 8.0
+
+
+def test_learned_odometry_starts_from_straight_drives_until_a_first_success():
+    """Steps 0 and 1 fail without a prior (as at night, where the keyframe window cannot reach a 1 m
+    step): each tries the straight drives of 0.5, 1 and 2 m too and keeps the best-supported success;
+    once a step has succeeded, only its motion is tried."""
+    stub = _Stub(needs_prior={0, 1, 2}, fails={0})
+    vo, ok = learned_odometry(stub, list(range(5)), list(range(5)), camera=None,
+                              tracking=TrackingSettings(window=1), T_sv=T_SV)
+    assert ok.tolist() == [False, True, True, True]
+    np.testing.assert_allclose(vo[0], np.eye(4))  # nothing succeeded yet: no motion
+    np.testing.assert_allclose(vo[1], np.linalg.inv(_step(1)), atol=1e-12)
+    first_two = [c for c in stub.calls if c[0] in (0, 1)]
+    assert len(first_two) == 8  # keyframe prior + three straight drives, for each of steps 0 and 1
+    drives = [c[1][2, 3] for c in first_two if c[1] is not None]
+    np.testing.assert_allclose(drives, [0.5, 1.0, 2.0] * 2)  # T_{k,k+1} of a drive d ahead: +d along z
+    assert [c[0] for c in stub.calls[8:]] == [2, 3]
+    np.testing.assert_allclose(stub.calls[8][1], _step(1), atol=1e-12)
