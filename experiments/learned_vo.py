@@ -6,10 +6,10 @@
 
 Each frame k + 1 is localized against frame k through the teach & repeat pipeline of the evaluation
 (dense matching of the learned features, RANSAC, the evaluation config's `localization` settings):
-until a first success with the keyframe prior (no motion) or straight drives of 0.5, 1 or 2 m ahead,
-then with the tracked settings (window and bound of `tracking`) around the previous step's motion
-(constant velocity). A step whose RANSAC fails
-repeats the previous motion, as stage 1's VO does. Both VOs are scored against ground truth with
+with the tracked settings (window and bound of `tracking`) around the previous step's motion
+(constant velocity), and before a first success or after a failed step also with the keyframe prior
+(no motion) and straight drives of 0.5, 1 or 2 m ahead. A step whose RANSAC fails repeats the
+previous motion, as stage 1's VO does. Both VOs are scored against ground truth with
 `odometry_drift` (segment translation drift %, rotation drift °/m; stage 1's goals 2 % and 0.05 °/m)
 and the per-step errors; ground truth only scores, it never enters a pose.
 """
@@ -44,11 +44,11 @@ _MAX_FRAMES = flags.DEFINE_integer("max_frames", 0, "Use the first this many fra
 _CHECKPOINT = flags.DEFINE_enum("checkpoint", "best", ["best", "latest"], "Checkpoint of the work directory.")
 
 
-def _row(name: str, vo: np.ndarray, T_world_cam: np.ndarray, failures: int) -> str:
+def _row(name: str, vo: np.ndarray, T_world_cam: np.ndarray, failures: int | None) -> str:
     drift, steps = odometry_drift(vo, T_world_cam), per_frame_errors(vo, T_world_cam)
     return (f"| {name} | {drift['segment_translation_drift_pct']:.2f} | {drift['segment_rotation_drift_deg_per_m']:.4f} "
             f"| {drift['end_translation_drift_pct']:.2f} | {np.median(steps['rotation_deg']):.3f} "
-            f"| {np.percentile(steps['rotation_deg'], 90):.3f} | {failures} |")
+            f"| {np.percentile(steps['rotation_deg'], 90):.3f} | {'–' if failures is None else failures} |")
 
 
 def main(argv):
@@ -59,6 +59,9 @@ def main(argv):
 
 def _run():
     dataset = load_dataset(_DATA.value)
+    if _EXPERIENCE.value not in dataset.names:
+        raise SystemExit(f"error: --experience={_EXPERIENCE.value}: not in {_DATA.value} "
+                         f"(its experiences: {', '.join(dataset.names)})")
     experience = dataset[_EXPERIENCE.value]
     if not experience.has_ground_truth:
         raise SystemExit(f"experience '{experience.name}' has no ground truth to score the VO against")
@@ -85,8 +88,8 @@ def _run():
     print(_row("learned (dense, constant-velocity prior)", vo, T_world_cam, int((~ok).sum())))
     if _STAGE1.value:
         stage1 = read_odometry(pathlib.Path(_STAGE1.value) / "correspondences.npz").get(experience.name)
-        if stage1 is not None:
-            print(_row("stage 1 (classical + direct)", stage1[: n - 1], T_world_cam, 0))
+        if stage1 is not None and len(stage1) >= n - 1:
+            print(_row("stage 1 (classical + direct)", stage1[: n - 1], T_world_cam, None))
 
 
 if __name__ == "__main__":

@@ -36,35 +36,44 @@ class _Stub:
         self.fails, self.needs_prior, self.calls = set(fails), set(needs_prior), []
 
     def features(self, images, keys):
-        assert [k for _, k in keys] == list(range(len(images)))
-        return [type("Dense", (), {"features": k})() for k in range(len(images))]
+        assert [k for _, k in keys] == list(images)  # the stub's images are the frame numbers
+        self.extracted = getattr(self, "extracted", []) + list(images)
+        return list(images)
 
     def localize(self, map_features, live_features, map_disp, live_disp, camera, keys, priors=None, settings=None,
                  batch_size=None):
-        k = map_features[0].features
+        k = map_features[0]
         assert live_features[0] == k + 1 and map_disp[0] == k and live_disp[0] == k + 1
         prior = None if priors is None else priors[0]
         self.calls.append((k, prior, settings))
         ok = k not in self.fails and not (prior is None and k in self.needs_prior)
         inliers = 50 if prior is None else int(100 - 50 * abs(prior[2, 3] - 1.0))
-        return _Estimate(_step(k) if ok else np.eye(4), ok, inliers)
+        T = _step(k)
+        if prior is not None and k in self.needs_prior:
+            T[2, 3] = prior[2, 3]  # the answer follows the start it was searched around
+        return _Estimate(T if ok else np.eye(4), ok, inliers)
 
 
 def test_learned_odometry_inverts_each_step_and_carries_the_previous_motion():
     stub, tracking = _Stub(fails={3}), TrackingSettings(window=1, search_radius_px=8.0)
+    stub.batch_size = 3
     vo, ok = learned_odometry(stub, list(range(7)), list(range(7)), camera=None, tracking=tracking)
+    assert stub.extracted == list(range(7))  # each frame's features extracted once, a batch at a time
     assert vo.shape == (6, 4, 4) and ok.tolist() == [True, True, True, False, True, True]
     for k in (0, 1, 2, 4, 5):  # vo[k] = T_{k+1,k} = T_{k,k+1}⁻¹
         np.testing.assert_allclose(vo[k], np.linalg.inv(_step(k)), atol=1e-12)
     np.testing.assert_allclose(vo[3], vo[2], atol=1e-12)  # a failed step repeats the previous motion
     # The first step has no prior and the untracked settings (no T_sv: no straight-drive starts); every
-    # later one the last successful motion and the tracked window.
-    assert [c[0] for c in stub.calls] == [0, 1, 2, 3, 4, 5]
+    # later one the last successful motion and the tracked window; the step after the failure tries the
+    # keyframe prior too.
+    assert [c[0] for c in stub.calls] == [0, 1, 2, 3, 4, 4, 5]
     assert stub.calls[0][1] is None and stub.calls[0][2].search_radius_px == 32.0
-    for k in range(1, 6):
-        expected = _step(2) if k == 4 else _step(k - 1)  # after the failure, the last successful motion
-        np.testing.assert_allclose(stub.calls[k][1], expected, atol=1e-12)
-        assert stub.calls[k][2].search_radius_px == 8.0
+    for call, expected in zip(stub.calls[1:], [_step(0), _step(1), _step(2), _step(2), None, _step(4)]):
+        if expected is None:
+            assert call[1] is None and call[2].search_radius_px == 32.0
+        else:
+            np.testing.assert_allclose(call[1], expected, atol=1e-12)
+            assert call[2].search_radius_px == 8.0
 
 
 def test_learned_odometry_starts_from_straight_drives_until_a_first_success():
@@ -76,7 +85,9 @@ def test_learned_odometry_starts_from_straight_drives_until_a_first_success():
                               tracking=TrackingSettings(window=1), T_sv=T_SV)
     assert ok.tolist() == [False, True, True, True]
     np.testing.assert_allclose(vo[0], np.eye(4))  # nothing succeeded yet: no motion
+    # Step 1 keeps the best-supported start, the 1 m drive (the stub answers with its start's z).
     np.testing.assert_allclose(vo[1], np.linalg.inv(_step(1)), atol=1e-12)
+    assert stub.calls[4][1] is None and [c[1][2, 3] for c in stub.calls[5:8]] == [0.5, 1.0, 2.0]
     first_two = [c for c in stub.calls if c[0] in (0, 1)]
     assert len(first_two) == 8  # keyframe prior + three straight drives, for each of steps 0 and 1
     drives = [c[1][2, 3] for c in first_two if c[1] is not None]

@@ -374,8 +374,9 @@ def teacher_loss(corr: Correspondences, teacher: Teacher, settings: LossSettings
       distances (`matching.soft_assign_maps` with targets t_i);
     score: settings.score_weight × mean binary cross-entropy of the source score against
       1[‖t_i − q̂_i‖ < score_threshold] over the mask;
-    offset: settings.offset_weight × ‖mean (q̂_i − t_i)‖² over the masked points whose (u, v) error is
-      below settings.offset_radius pixels (`offset_term`); offset_du / offset_dv: that mean (logged,
+    offset: settings.offset_weight × ‖mean (q̂_i − t_i)‖² over the teacher's points (its mask, in
+      front of the target camera) whose (u, v) error is below settings.offset_radius pixels
+      (`offset_term`); offset_du / offset_dv: that mean (logged,
       not in the loss).
 
     Returns:

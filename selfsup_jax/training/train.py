@@ -321,6 +321,8 @@ def _open_data(config: ml_collections.ConfigDict, settings: losses.LossSettings)
               "(train.temporal_target='vo', temporal_fraction > 0, the self-supervised loss)", file=sys.stderr)
     # A drive that is already dark is not re-lit again (its own temporal pairs stay as recorded).
     min_share = float(train_cfg.get("relight_min_brightness", 0.0))
+    if not 0.0 <= min_share <= 1.0:
+        raise ValueError(f"config field 'train.relight_min_brightness' must be in [0, 1], got {min_share}")
     relit_drives = data_lib.relight_candidates(mean_brightness(dataset), min_share) \
         if relight_fraction > 0 and min_share > 0 else None
     if relit_drives is not None:
