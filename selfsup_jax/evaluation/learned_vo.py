@@ -3,7 +3,8 @@
 Each frame k + 1 is localized against frame k (`LearnedMethod.localize`: dense matching, RANSAC):
 with the tracked settings around the previous step's motion (constant velocity), and, before a first
 success or after a failure, also with the keyframe prior and a few straight drives ahead. A step
-whose RANSAC fails repeats the previous motion, as stage 1's VO does. Used by `experiments.learned_vo` to compare with stage 1's classical VO.
+whose RANSAC fails repeats the previous motion, as stage 1's VO does. Used by `experiments.learned_vo`
+to compare with stage 1's classical VO.
 """
 
 from __future__ import annotations

@@ -383,8 +383,12 @@ def teacher_loss(corr: Correspondences, teacher: Teacher, settings: LossSettings
       (loss () float32, 0 where the pair does not count; dict of the terms).
     """
     mask = teacher.mask
+    # The teacher's projections t_i in the target image: the image-space keypoint term and the offset
+    # term both measure against them.
+    projected = _project(geometry.transform_points(teacher.T_ts, corr.p_src), camera, "image") \
+        if settings.loss_space == "image" or settings.offset_weight > 0 else None
     if settings.loss_space == "image":
-        t, front = _project(geometry.transform_points(teacher.T_ts, corr.p_src), camera, "image")
+        t, front = projected
         mask = mask & front
         denom = jnp.maximum(jnp.sum(mask), 1).astype(jnp.float32)
         error = jnp.sum(jnp.square(t - corr.uv_trg), axis=-1)
@@ -412,7 +416,7 @@ def teacher_loss(corr: Correspondences, teacher: Teacher, settings: LossSettings
         terms["score_hit_rate"] = jnp.sum(mask & hit) / denom
         loss = loss + settings.score_weight * terms["score"]
     if settings.offset_weight > 0:
-        t_uv, front_uv = _project(geometry.transform_points(teacher.T_ts, corr.p_src), camera, "image")
+        t_uv, front_uv = projected
         terms["offset"], mean = offset_term(corr.uv_trg, t_uv, teacher.mask & front_uv, settings.offset_radius)
         terms["offset_du"], terms["offset_dv"] = jax.lax.stop_gradient(mean[0]), jax.lax.stop_gradient(mean[1])
         loss = loss + settings.offset_weight * terms["offset"]
