@@ -22,8 +22,6 @@ ground-truth poses and depths: it measures, it never feeds training or matching.
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -33,6 +31,7 @@ from selfsup_jax import geometry
 from selfsup_jax.data import load_dataset
 from selfsup_jax.data.disparity import DisparityCache
 from selfsup_jax.evaluation import associations
+from selfsup_jax.evaluation.offsets import DEPTH_BINS, BiasRow, signed_bias  # noqa: F401 (re-exported)
 from selfsup_jax.extractor import inference
 from selfsup_jax.features import matching
 from selfsup_jax.localization.localize import LocalizationSettings, keypoint_points
@@ -49,48 +48,6 @@ _RADIUS = flags.DEFINE_float("search_radius", 0.0, "Search window around the tru
                              "norm; 0 = whole image).")
 _EXACT = flags.DEFINE_bool("exact_depth", False, "Live 3-D points and visibility from the renderer's depth "
                            "(generated worlds only).")
-
-# Depth bins of the signed-error table (metres).
-DEPTH_BINS = (0.0, 5.0, 10.0, 15.0, 30.0, np.inf)
-
-
-class BiasRow(NamedTuple):
-    """Signed match errors in one depth bin: matches in the bin, those within `within` px, their mean
-    du and dv (pixels, match − truth; NaN when none) and the bin's median |error|."""
-
-    lo: float
-    hi: float
-    count: int
-    within: int
-    mean_du: float
-    mean_dv: float
-    median_error: float
-
-
-def signed_bias(errors_uv: np.ndarray, depth: np.ndarray, bins=DEPTH_BINS, within: float = 3.0) -> list[BiasRow]:
-    """The signed mean error of the matches within `within` px of the truth, by depth bin.
-
-    Args:
-      errors_uv: (N, 2) match − true projection, pixels.
-      depth: (N,) the live points' depths, metres.
-      bins: increasing bin edges; bin i is [bins[i], bins[i + 1]).
-      within: the matches that enter the means (a RANSAC inlier's scale; the far tail of wrong
-        matches would swamp a bias of a fraction of a pixel).
-    """
-    errors_uv = np.asarray(errors_uv, np.float64).reshape(-1, 2)
-    depth = np.asarray(depth, np.float64).reshape(-1)
-    if len(errors_uv) != len(depth):
-        raise ValueError(f"signed_bias: {len(errors_uv)} errors but {len(depth)} depths")
-    norm = np.linalg.norm(errors_uv, axis=1)
-    rows = []
-    for lo, hi in zip(bins[:-1], bins[1:]):
-        in_bin = (depth >= lo) & (depth < hi)
-        close = in_bin & (norm < within)
-        mean = errors_uv[close].mean(axis=0) if close.any() else np.full(2, np.nan)
-        rows.append(BiasRow(float(lo), float(hi), int(in_bin.sum()), int(close.sum()), float(mean[0]),
-                            float(mean[1]), float(np.median(norm[in_bin])) if in_bin.any() else float("nan")))
-    return rows
-
 
 def true_projections(points_live: np.ndarray, T_map_live: np.ndarray, camera) -> tuple[np.ndarray, np.ndarray]:
     """(N, 2) pixels of live-camera points in the map camera, and (N,) their map-camera depths."""

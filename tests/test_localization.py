@@ -308,3 +308,19 @@ def test_akaze_is_found_in_the_main_module_or_in_contribs_xfeatures2d(monkeypatc
     assert not classical.available("akaze")
     with pytest.raises(RuntimeError, match="xfeatures2d"):
         classical.make_detector("akaze", 100)
+
+
+def test_match_information_is_normalised_by_the_frame_median_and_clipped():
+    from selfsup_jax.localization.localize import match_information
+
+    rng = np.random.default_rng(3)
+    rotation = lambda a: np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])  # noqa: E731
+    values = np.array([[1.0, 1.0], [2.0, 2.0], [3.0, 1.0], [100.0, 0.0], [4.0, 4.0], [7.0, 7.0]])
+    frames = np.stack([rotation(a) for a in rng.uniform(0, np.pi, len(values))])
+    sharp = np.einsum("nij,nj,nkj->nik", frames, values, frames)
+    valid = np.array([True, True, True, True, True, False])
+    info = np.asarray(match_information(jnp.asarray(sharp, jnp.float32), jnp.asarray(valid)))
+    # NumPy reference: the median over the valid matches of the mean eigenvalue is 2 (1, 2, 2, 50, 4).
+    expected = np.einsum("nij,nj,nkj->nik", frames, np.clip(values / 2.0, 0.1, 10.0), frames)
+    np.testing.assert_allclose(info[:5], expected[:5], atol=1e-5)
+    np.testing.assert_allclose(info[5], np.eye(2), atol=1e-6)

@@ -389,3 +389,51 @@ def test_a_refit_beyond_the_tracked_bound_is_not_taken():
 
     np.testing.assert_allclose(frame_1(0.5)[:3, 3], poses[1][:3, 3], atol=1e-3)  # within the bound: the refit
     np.testing.assert_allclose(frame_1(0.35), estimates[1], atol=1e-9)  # beyond it: the frame's own estimate
+
+
+def test_window_refit_weighs_each_residual_by_its_information():
+    """With per-correspondence (u, v) information Λ the refit is a stationary point of the NumPy cost
+    Σ r_uvᵀ Λ r_uv + r_d², not of the unweighted one."""
+    rng = np.random.default_rng(4)
+    teach, repeat, teach_vo, repeat_vo = _forward_drives()
+    n = 9
+
+    def informed(c):
+        # Random information: strong along one random direction, weak along the other.
+        a = rng.uniform(0, np.pi, len(c.valid))
+        e = np.stack([np.cos(a), np.sin(a)], -1)
+        f = np.stack([-np.sin(a), np.cos(a)], -1)
+        info = (rng.uniform(2, 8, (len(a), 1, 1)) * e[:, :, None] * e[:, None, :]
+                + rng.uniform(0.05, 0.3, (len(a), 1, 1)) * f[:, :, None] * f[:, None, :])
+        return c._replace(information=info.astype(np.float32))
+
+    observed = [(j, informed(_frame_correspondences(rng, teach[j], repeat[j], noise_px=0.7))) for j in (n, 4, 6)]
+    earlier = [(c, _carry(teach_vo, repeat_vo, j, j, n, n)) for j, c in observed[1:]]
+    truth = np.linalg.inv(teach[n]) @ repeat[n]
+    start = truth @ _pose((0.0, np.radians(0.4), 0.0), (0.03, 0.0, 0.02))
+
+    def cost(T, weighted=True):
+        total = 0.0
+        for j, c in observed:
+            back = np.linalg.inv(teach[j]) @ teach[n] @ T @ np.linalg.inv(repeat[n]) @ repeat[j]
+            moved = c.live_points.astype(np.float64) @ back[:3, :3].T + back[:3, 3]
+            r = _stereo(moved) - _stereo(c.map_points.astype(np.float64))
+            info = c.information.astype(np.float64) if weighted else np.eye(2)
+            total += np.einsum("ni,nij,nj->", r[:, :2], info * np.ones((len(r), 1, 1)), r[:, :2]) + np.sum(r[:, 2] ** 2)
+        return total
+
+    def gradient(T, weighted, h=1e-5):
+        g = []
+        for axis in range(6):
+            delta = np.zeros(6)
+            delta[axis] = h
+            step = lambda d: _pose(d[3:], d[:3]) @ T  # noqa: E731
+            g.append((cost(step(delta), weighted) - cost(step(-delta), weighted)) / (2 * h))
+        return np.array(g)
+
+    T, _ = tracking.window_refit(start, observed[0][1], earlier, CAMERA, threshold_px=1e6)
+    plain, _ = tracking.window_refit(start, observed[0][1]._replace(information=None),
+                                     [(c._replace(information=None), t) for c, t in earlier], CAMERA, threshold_px=1e6)
+    assert cost(T) < cost(plain) and cost(plain, False) < cost(T, False)
+    assert np.linalg.norm(gradient(T, True)) < 0.02 * np.linalg.norm(gradient(truth, True))
+    assert np.linalg.norm(gradient(plain, True)) > 0.1 * np.linalg.norm(gradient(truth, True))

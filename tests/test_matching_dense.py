@@ -155,3 +155,46 @@ def test_localization_settings_refuse_negative_windows():
     for name in ("search_radius_px", "dense_temperature", "cycle_check_px"):
         with pytest.raises(ValueError, match=name):
             LocalizationSettings(**{name: -1.0})
+
+
+def _window_offsets(radius=2):
+    r = np.arange(-radius, radius + 1, dtype=np.float32)
+    du, dv = np.meshgrid(r, r, indexing="xy")
+    return np.stack([du.ravel(), dv.ravel()], -1)
+
+
+def test_window_sharpness_recovers_the_curvature_of_a_quadratic_surface():
+    offsets = _window_offsets()
+    rng = np.random.default_rng(11)
+    A = rng.normal(size=(3, 2, 2))
+    curvature = np.einsum("nij,nkj->nik", A, A) + 0.05 * np.eye(2)  # positive definite
+    # An indefinite one: its negative direction is set to 0 (NumPy's eigen-decomposition as reference).
+    indefinite = np.array([[0.3, 0.1], [0.1, -0.2]])
+    curvature = np.concatenate([curvature, indefinite[None]])
+    peak = rng.normal(size=(4, 2)) * 0.4
+    x = offsets[None] - peak[:, None]
+    sim = 0.9 - 0.5 * np.einsum("nki,nij,nkj->nk", x, curvature, x)
+    ok = np.ones(sim.shape, bool)
+    ok[1, [0, 7, 13]] = False  # a partly masked window fits the same surface
+    got = np.asarray(matching.window_sharpness(jnp.asarray(sim, jnp.float32), jnp.asarray(ok), jnp.asarray(offsets)))
+    np.testing.assert_allclose(got[:3], curvature[:3], atol=2e-4)
+    values, vectors = np.linalg.eigh(indefinite)
+    np.testing.assert_allclose(got[3], vectors @ np.diag(np.maximum(values, 0)) @ vectors.T, atol=2e-4)
+    # Fewer than six usable pixels: no curvature.
+    few = np.zeros(sim.shape, bool)
+    few[:, :5] = True
+    none = matching.window_sharpness(jnp.asarray(sim, jnp.float32), jnp.asarray(few), jnp.asarray(offsets))
+    np.testing.assert_array_equal(np.asarray(none), 0.0)
+
+
+def test_dense_match_sharpness_is_low_along_an_edge():
+    # Descriptors that vary with u only (a vertical edge pattern): a match is located in u, not in v.
+    height, width = 16, 24
+    u = np.arange(width, dtype=np.float32)
+    channels = np.stack([np.cos(0.7 * u + k) for k in range(8)], -1)
+    maps = (jnp.asarray(np.broadcast_to(channels[None], (height, width, 8)).copy()),)
+    src = descriptors.sample_descriptors(maps, jnp.asarray([[10.0, 8.0]]))
+    match = matching.dense_match(src, maps, temperature=1e-3, coarse_stride=1, radius=2,
+                                 src_uv=jnp.asarray([[10.0, 8.0]]), search_radius=3.0)
+    s = np.asarray(match.sharpness[0])
+    assert s[0, 0] > 0.05 and abs(s[1, 1]) < 1e-4 and abs(s[0, 1]) < 1e-4

@@ -100,6 +100,30 @@ def test_loader_attaches_the_vo_prior_to_temporal_pairs_only(tmp_path):
                                    atol=1e-6)
         np.testing.assert_allclose(t.T_ts_prior[0], batch.T_ts_prior[0], atol=1e-6)
 
+    # Cross-drive re-lighting: the pair the teacher answered for has one image re-lit, and the teacher
+    # saw the images as recorded; a refused pair and a drive not named stay as recorded; the temporal
+    # pairs are the same nights as with temporal re-lighting alone.
+    for accept, drives in ((True, None), (False, None), (True, set())):
+        teacher = Teacher(accept)
+        seen = []
+        teacher.pose = (lambda f: lambda row, a, b, *rest: (seen.append((a.copy(), b.copy())), f(row, a, b, *rest))[1])(
+            teacher.pose)
+        cross = data_lib.PairLoader(dataset, read_pairs(tmp_path / "world" / "pairs_train.csv"),
+                                    DisparityCache(tmp_path / "cache"), odometry=read, teacher=teacher,
+                                    relight=NightRelight(), relight_fraction=1.0, seed=3, relight_cross_fraction=1.0,
+                                    relit_drives=drives)
+        c = cross.load_rows(rows)
+        np.testing.assert_allclose(seen[0][0] / 255.0, batch.source_image[1], atol=1e-6)
+        np.testing.assert_allclose(seen[0][1] / 255.0, batch.target_image[1], atol=1e-6)
+        changed = [not np.array_equal(getattr(c, s)[1], getattr(batch, s)[1]) for s in ("source_image", "target_image")]
+        assert sum(changed) == (1 if accept and drives is None else 0), (accept, drives, changed)
+        if drives is None:
+            for side in ("source_image", "target_image"):
+                np.testing.assert_array_equal(getattr(c, side)[[0, 2]], getattr(a, side)[[0, 2]])
+    with pytest.raises(ValueError, match="relight_cross_fraction"):
+        data_lib.PairLoader(dataset, read_pairs(tmp_path / "world" / "pairs_train.csv"), DisparityCache(tmp_path / "cache"),
+                            odometry=read, relight_cross_fraction=1.5)
+
     # The ground-truth-teacher ablation: every pair, within a drive or across, carries its true pose.
     oracle = data_lib.PairLoader(dataset, read_pairs(tmp_path / "world" / "pairs_train.csv"),
                                  DisparityCache(tmp_path / "cache"), odometry=read, ground_truth_teacher=True)

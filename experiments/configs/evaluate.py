@@ -67,6 +67,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # 48 px gave Δy RMSE 0.23 / 0.17 / 0.15 / 0.15 m on 10:00 -> 07:00 (whole image: 0.68 m).
     c.localization.search_radius_px = 32.0
     c.localization.dense_temperature = 0.0  # dense: tau of the sub-pixel window (0 = the model's matching temperature)
+    # dense: weigh each match in the tracked window refit by the curvature of its ZNCC window
+    c.localization.match_information = False
 
     # Temporal consistency along both drives' stage-1 VO (`localization.consistency`): a successful
     # localization counts only where one of the previous `window` repeat frames' successful

@@ -85,7 +85,8 @@ def _track_frames(method, map_features: dict, live_features: list, map_disparity
             progress.update()
         inliers = np.asarray(est.inliers)[0]
         support = Correspondences(np.asarray(c.live_points)[0], np.asarray(c.map_points)[0],
-                                  np.where(inliers, np.asarray(c.weights)[0], 0.0), inliers)
+                                  np.where(inliers, np.asarray(c.weights)[0], 0.0), inliers,
+                                  None if c.information is None else np.asarray(c.information)[0])
         return np.asarray(est.T_ts)[0], bool(np.asarray(est.success)[0]), int(np.asarray(est.num_inliers)[0]), support
 
     result = tracking_lib.track(localize_one, keyframes, live_frames, teach_poses, repeat_poses, settings, camera)

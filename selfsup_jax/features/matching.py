@@ -308,11 +308,17 @@ class DenseMatch:
       uv: (N, 2) float32 sub-pixel target points (u, v), the soft-argmax inside the window.
       similarity: (N,) float32 ZNCC of the source descriptor with the target descriptor at uv.
       valid: (N,) bool, the search found a valid target point (False when every candidate was masked).
+      sharpness: (N, 2, 2) float32 curvature of the ZNCC surface around the match, per px²: minus the
+        Hessian of the least-squares quadratic fitted to the similarities of the full-resolution
+        window, its negative eigenvalues set to 0 (`window_sharpness`). Large along directions in which
+        the match is well located, near 0 along an edge or on a flat patch; 0 with fewer than six
+        window pixels.
     """
 
     uv: jnp.ndarray
     similarity: jnp.ndarray
     valid: jnp.ndarray
+    sharpness: jnp.ndarray
 
 
 def dense_match(
@@ -407,7 +413,32 @@ def dense_match(
     final = descriptors_lib.sample_descriptors(trg_descriptor_maps, uv, eps)
     valid = found & any_ok
     similarity = jnp.where(valid, zncc(src, final), -1.0)
-    return DenseMatch(uv=uv, similarity=similarity, valid=valid)
+    sharpness = window_sharpness(sim, pixel_ok, window)
+    return DenseMatch(uv=uv, similarity=similarity, valid=valid, sharpness=sharpness)
+
+
+def window_sharpness(similarity: jnp.ndarray, ok: jnp.ndarray, offsets: jnp.ndarray) -> jnp.ndarray:
+    """Curvature of similarity windows: −Hessian of a least-squares quadratic, made positive semi-definite.
+
+    s(x, y) ≈ a + b x + c y + ½ (h_uu x² + 2 h_uv x y + h_vv y²) is fitted to each window's usable
+    pixels; the result is −[[h_uu, h_uv], [h_uv, h_vv]] with its negative eigenvalues set to 0.
+
+    Args:
+      similarity: (N, K) window similarities; ok: (N, K) bool, usable pixels; offsets: (K, 2) (x, y)
+        pixel offsets of the window.
+    Returns:
+      (N, 2, 2) float32; 0 for windows with fewer than six usable pixels.
+    """
+    x, y = offsets[:, 0], offsets[:, 1]
+    design = jnp.stack([jnp.ones_like(x), x, y, 0.5 * x * x, x * y, 0.5 * y * y], axis=-1)  # (K, 6)
+    w = ok.astype(jnp.float32)
+    normal = jnp.einsum("nk,ki,kj->nij", w, design, design) + 1e-6 * jnp.eye(6)
+    rhs = jnp.einsum("nk,ki,nk->ni", w, design, jnp.where(ok, similarity, 0.0))
+    coef = jnp.linalg.solve(normal, rhs[..., None])[..., 0]
+    hessian = jnp.stack([jnp.stack([coef[:, 3], coef[:, 4]], -1), jnp.stack([coef[:, 4], coef[:, 5]], -1)], -2)
+    values, vectors = jnp.linalg.eigh(-hessian)
+    sharp = jnp.einsum("nij,nj,nkj->nik", vectors, jnp.maximum(values, 0.0), vectors)
+    return jnp.where((jnp.sum(w, axis=-1) >= 6)[:, None, None], sharp, 0.0)
 
 
 def mutual_nearest_neighbours(

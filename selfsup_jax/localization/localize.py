@@ -85,6 +85,11 @@ class LocalizationSettings:
     dense_temperature: tau of the full-resolution soft-argmax window of dense matching (0 = the
       model's matching temperature). A tau much smaller than the ZNCC steps between neighbouring
       pixels makes the window an argmax, whose matches sit on whole pixels.
+    match_information: dense matching: each correspondence carries the curvature of its ZNCC window
+      (`matching.DenseMatch.sharpness`) as the information matrix of its map point's (u, v), scaled by
+      the frame's median so that a typical match counts as one identity (`match_information`). The
+      tracker's window refit then weighs each residual by it: a match along an edge or a roof line
+      counts along the edge for little. RANSAC does not use it.
     """
 
     match_threshold: float = 0.0
@@ -104,6 +109,7 @@ class LocalizationSettings:
     cycle_check_px: float = 0.0
     search_radius_px: float = 0.0
     dense_temperature: float = 0.0
+    match_information: bool = False
     rescore: bool = False
     guided_sampling: float = 0.0
     max_translation: float = 0.0
@@ -167,7 +173,9 @@ class Correspondences(NamedTuple):
     live_points: (N, 3) live keypoints' points, live camera frame; map_points: (N, 3) each live
     keypoint's matched map point, map camera frame (zero where none); weights: (N,) the RANSAC and
     weighted-SVD refit weights (depth weighting applied; 0 where invalid; the tracker's (u, v, d) refit
-    counts every correspondence of positive weight alike); valid: (N,) bool, a usable correspondence.
+    counts every correspondence of positive weight alike); valid: (N,) bool, a usable correspondence;
+    information: optional (N, 2, 2) information matrix of each map point's image position (u, v), in
+    units of one identity per correspondence (`match_information`); None: the identity for each.
     A pytree: under vmap every field gains the batch axis.
     """
 
@@ -175,6 +183,7 @@ class Correspondences(NamedTuple):
     map_points: jax.Array
     weights: jax.Array
     valid: jax.Array
+    information: jax.Array | None = None
 
 
 def correspondences(live_points: jax.Array, live_valid: jax.Array, map_points: jax.Array, map_valid: jax.Array,
@@ -448,4 +457,27 @@ def dense_correspondences(map_dense: DenseFeatures, live_features: Features | De
     matches = jnp.where(matched, jnp.arange(match.uv.shape[0]), -1)
     map_scores = sampling.bilinear_sample(map_dense.score_map, match.uv)
     weights = 0.5 * (match.similarity + 1.0) * live_features.scores * map_scores
-    return correspondences(live_points, live_valid, map_points, map_valid, matches, weights, settings)
+    c = correspondences(live_points, live_valid, map_points, map_valid, matches, weights, settings)
+    if settings.match_information:
+        c = c._replace(information=match_information(match.sharpness, c.valid))
+    return c
+
+
+# Bounds of a normalised information matrix's eigenvalues (multiples of the frame's median match).
+import os
+_INFORMATION_RANGE = tuple(float(x) for x in os.environ.get('INFO_RANGE', '0.1,10').split(','))
+
+
+def match_information(sharpness: jax.Array, valid: jax.Array) -> jax.Array:
+    """(N, 2, 2) information matrices of one frame's matches from their window curvatures.
+
+    Each (N, 2, 2) curvature is divided by the median over the valid matches of its mean eigenvalue,
+    so that a typical match weighs as the identity, and its eigenvalues are clipped to
+    `_INFORMATION_RANGE`; invalid matches get the identity.
+    """
+    values, vectors = jnp.linalg.eigh(sharpness)
+    level = jnp.nanmedian(jnp.where(valid, jnp.mean(values, axis=-1), jnp.nan))
+    level = jnp.where(jnp.isfinite(level) & (level > 0), level, 1.0)
+    values = jnp.clip(values / level, *_INFORMATION_RANGE)
+    info = jnp.einsum("nij,nj,nkj->nik", vectors, values, vectors)
+    return jnp.where(valid[:, None, None], info, jnp.eye(2))

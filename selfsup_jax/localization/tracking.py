@@ -171,13 +171,24 @@ def _window_refit(T_est, c: Correspondences, carry, camera, threshold):
         uvd = points_to_stereo(jnp.where(ahead[..., None], moved, jnp.array([0.0, 0.0, 1.0])), camera)
         return uvd - reference, ahead
 
+    def whitened(r):
+        """Residuals scaled by the square root of each correspondence's (u, v) information."""
+        if root is None:
+            return r
+        return jnp.concatenate([jnp.einsum("wnij,wnj->wni", root, r[..., :2]), r[..., 2:]], axis=-1)
+
+    root = None
+    if c.information is not None:
+        values, vectors = jnp.linalg.eigh(c.information)
+        root = jnp.einsum("wnij,wnj,wnkj->wnik", vectors, jnp.sqrt(jnp.maximum(values, 0.0)), vectors)
+
     def explained(T):
         r, ahead = residuals(T)
         return selected & ahead & (jnp.sum(jnp.square(r), axis=-1) < threshold ** 2)
 
     def step(T, keep):
         # Gauss-Newton on T = exp(ξ) T, with the 6 columns of the Jacobian by forward differentiation.
-        r = lambda xi: residuals(se3.exp(xi) @ T)[0]  # noqa: E731
+        r = lambda xi: whitened(residuals(se3.exp(xi) @ T)[0])  # noqa: E731
         J = jax.jacfwd(r)(jnp.zeros(6, T.dtype))  # (W, N, 3, 6)
         m = keep.astype(T.dtype)[..., None, None]
         H = jnp.einsum("wnki,wnkj->ij", m * J, J) + 1e-6 * jnp.eye(6, dtype=T.dtype)

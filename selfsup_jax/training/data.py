@@ -244,6 +244,11 @@ class PairLoader:
         within one drive that has its VO prior is re-lit towards night with probability
         `relight_fraction` (the draw and the night are functions of (seed, pair): a pair drawn again gets
         the same night; temporal pairs are drawn at random, so each night is seen about once).
+      relight_cross_fraction: with `relight` and `teacher`, the same for a pair across two drives that
+        the classical teacher answered for: one image re-lit with this probability (a drive not in
+        `relit_drives` keeps its image). Such a pair joins a change of daylight (the sun's shading and
+        shadows of two hours) with the change to night, as a day ↔ night pair does; the teacher's pose
+        comes from the images as recorded.
       relit_drives: optional set of drive names whose pairs may be re-lit (None = every drive): the
         re-lighting takes its image for albedo × daylight, so a drive that is already dark (a night
         drive) keeps its own pairs as they are (`relight_candidates`).
@@ -256,7 +261,7 @@ class PairLoader:
                  with_ground_truth: bool = False, source: str = "pairs",
                  odometry: dict[str, np.ndarray] | None = None, teacher=None, relight=None,
                  relight_fraction: float = 0.0, seed: int = 0, ground_truth_teacher: bool = False,
-                 relit_drives: set[str] | None = None):
+                 relit_drives: set[str] | None = None, relight_cross_fraction: float = 0.0):
         pairs.validate(dataset, source)
         self.dataset, self.pairs, self.cache = dataset, pairs, cache
         # T_{k,0} of every frame of each drive, chained once from the VO.
@@ -273,6 +278,9 @@ class PairLoader:
         self.teacher = teacher
         self.relight, self.relight_fraction, self.seed = relight, float(relight_fraction), int(seed)
         self.relit_drives = None if relit_drives is None else set(relit_drives)
+        self.relight_cross_fraction = float(relight_cross_fraction)
+        if not 0.0 <= self.relight_cross_fraction <= 1.0:
+            raise ValueError(f"{source}: relight_cross_fraction must be in [0, 1], got {relight_cross_fraction}")
         if relight is not None and self.drive_poses is None:
             raise ValueError(f"{source}: re-lit pairs need the stage-1 VO (odometry) for their pose")
         shapes = {dataset[str(n)].calibration.image_shape
@@ -287,11 +295,21 @@ class PairLoader:
     def _relight_draw(self, row: Row):
         """(side re-lit or None, the generator that draws its night): a function of (seed, row)."""
         rng = np.random.default_rng([self.seed, zlib.crc32(repr(tuple(row)).encode())])
-        if self.relight is None or self.relight_fraction <= 0 or row[0] != row[2] or self.drive_poses is None \
-                or row[0] not in self.drive_poses or not rng.random() < self.relight_fraction \
-                or (self.relit_drives is not None and row[0] not in self.relit_drives):
+        if self.relight is None:
             return None, rng
-        return ("source" if rng.random() < 0.5 else "target"), rng
+        if row[0] == row[2]:
+            if self.relight_fraction <= 0 or self.drive_poses is None or row[0] not in self.drive_poses \
+                    or not rng.random() < self.relight_fraction \
+                    or (self.relit_drives is not None and row[0] not in self.relit_drives):
+                return None, rng
+            return ("source" if rng.random() < 0.5 else "target"), rng
+        # A pair across two drives: only with the classical teacher (its pose), and only a drive that
+        # may be re-lit.
+        if self.teacher is None or self.relight_cross_fraction <= 0 or not rng.random() < self.relight_cross_fraction:
+            return None, rng
+        side = "source" if rng.random() < 0.5 else "target"
+        drive = row[0] if side == "source" else row[2]
+        return (None if self.relit_drives is not None and drive not in self.relit_drives else side), rng
 
     def relit_side(self, row: Row) -> str | None:
         """'source' or 'target' where `load_rows` re-lights that image of the pair, else None."""
@@ -331,12 +349,6 @@ class PairLoader:
             for j, (s, ks, t, kt) in enumerate(rows):
                 if s == t and s in self.drive_poses:
                     prior[j], valid[j] = odometry_pose(self.drive_poses[s], ks, kt), True
-        if self.relight is not None and self.relight_fraction > 0:
-            for j, (row, camera) in enumerate(zip(rows, cameras)):
-                side, rng = self._relight_draw(row)
-                if valid[j] and side is not None:
-                    fields[f"{side}_image"][j] = self.relight(fields[f"{side}_image"][j],
-                                                              fields[f"{side}_disparity"][j], *camera, rng=rng)
         if self.teacher is not None:
             for j, (row, (src, trg), camera) in enumerate(zip(rows, frames, cameras)):
                 if row[0] != row[2]:
@@ -344,6 +356,13 @@ class PairLoader:
                                                geometry.StereoCamera(*np.asarray(camera, np.float32)))
                     if answer.accepted:
                         prior[j], valid[j] = answer.T_ts, True
+        # Re-lit only where the pair has its VO or classical pose (the teacher saw the recorded images).
+        if self.relight is not None and (self.relight_fraction > 0 or self.relight_cross_fraction > 0):
+            for j, (row, camera) in enumerate(zip(rows, cameras)):
+                side, rng = self._relight_draw(row)
+                if valid[j] and side is not None:
+                    fields[f"{side}_image"][j] = self.relight(fields[f"{side}_image"][j],
+                                                              fields[f"{side}_disparity"][j], *camera, rng=rng)
         if self.ground_truth_teacher:
             prior, valid = relative_ground_truth(self.dataset, rows), np.ones(len(rows), bool)
         return make_batch(

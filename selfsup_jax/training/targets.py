@@ -5,6 +5,7 @@ M-step target (`losses.make_teacher`) is one of
   vo          a pair within one drive: its stage-1 VO pose;
   vo_relit    the same, with one image re-lit towards night (`relight.NightRelight`);
   classical   a pair across two drives that the classical stereo teacher answered for;
+  classical_relit  the same, with one image re-lit towards night (`train.relight_cross_fraction`);
   estep       any other pair: the learned E-step's pose, in the loss only when it is well supported
               (RANSAC success and `min_inlier_ratio`).
 `target_report` takes a fixed sample of training pairs (the batches of the first steps, as
@@ -21,7 +22,7 @@ import numpy as np
 from selfsup_jax.localization import metrics
 from selfsup_jax.training import data as data_lib
 
-SOURCES = ("vo", "vo_relit", "classical", "estep")
+SOURCES = ("vo", "vo_relit", "classical", "classical_relit", "estep")
 # A target within this distance of the true pose is counted as right.
 RIGHT_WITHIN_M = 0.1
 
@@ -39,7 +40,8 @@ def pair_sources(loader: data_lib.PairLoader, rows: Sequence[data_lib.Row], prio
         if has_prior and row[0] == row[2]:
             out.append("vo_relit" if loader.relit_side(row) is not None else "vo")
         else:
-            out.append("classical" if has_prior else "estep")
+            relit = has_prior and loader.relit_side(row) is not None
+            out.append(("classical_relit" if relit else "classical") if has_prior else "estep")
     return out
 
 

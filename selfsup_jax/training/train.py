@@ -323,8 +323,16 @@ def _open_data(config: ml_collections.ConfigDict, settings: losses.LossSettings)
     min_share = float(train_cfg.get("relight_min_brightness", 0.0))
     if not 0.0 <= min_share <= 1.0:
         raise ValueError(f"config field 'train.relight_min_brightness' must be in [0, 1], got {min_share}")
+    # Cross-drive pairs with a classical pose may have one image re-lit as well.
+    relight_cross = float(train_cfg.get("relight_cross_fraction", 0.0)) if teacher is not None else 0.0
+    if float(train_cfg.get("relight_cross_fraction", 0.0)) > 0 and teacher is None:
+        print("warning: train.relight_cross_fraction is ignored: it re-lights pairs with a classical pose "
+              "(train.classical_teacher, the self-supervised loss)", file=sys.stderr)
+    if not 0.0 <= relight_cross <= 1.0:
+        raise ValueError(f"config field 'train.relight_cross_fraction' must be in [0, 1], got {relight_cross}")
+    relit = relight_fraction > 0 or (relight_cross > 0 and odometry is not None)
     relit_drives = data_lib.relight_candidates(mean_brightness(dataset), min_share) \
-        if relight_fraction > 0 and min_share > 0 else None
+        if relit and min_share > 0 else None
     if relit_drives is not None:
         print(f"re-lit drives: {len(relit_drives)} of {len(dataset)} (not re-lit: "
               f"{sorted(set(dataset.names) - relit_drives)})", flush=True)
@@ -333,9 +341,10 @@ def _open_data(config: ml_collections.ConfigDict, settings: losses.LossSettings)
     train_loader = data_lib.PairLoader(dataset, read_pairs(pairs_dir / TRAIN_FILE), cache,
                                        with_ground_truth=supervised, source=str(pairs_dir / TRAIN_FILE),
                                        odometry=odometry, teacher=teacher,
-                                       relight=relight.NightRelight() if relight_fraction > 0 else None,
+                                       relight=relight.NightRelight() if relit else None,
                                        relight_fraction=relight_fraction, seed=int(train_cfg.seed),
-                                       ground_truth_teacher=ground_truth_teacher, relit_drives=relit_drives)
+                                       ground_truth_teacher=ground_truth_teacher, relit_drives=relit_drives,
+                                       relight_cross_fraction=relight_cross if odometry is not None else 0.0)
     val_loader = data_lib.PairLoader(dataset, read_pairs(pairs_dir / VAL_FILE), cache, with_ground_truth=supervised,
                                      source=str(pairs_dir / VAL_FILE))
     # An unset model.image_height / image_width (0) is the training images' size; config.json records it.
