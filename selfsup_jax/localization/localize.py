@@ -464,8 +464,7 @@ def dense_correspondences(map_dense: DenseFeatures, live_features: Features | De
 
 
 # Bounds of a normalised information matrix's eigenvalues (multiples of the frame's median match).
-import os
-_INFORMATION_RANGE = tuple(float(x) for x in os.environ.get('INFO_RANGE', '0.1,10').split(','))
+_INFORMATION_RANGE = (0.1, 10.0)
 
 
 def match_information(sharpness: jax.Array, valid: jax.Array) -> jax.Array:
