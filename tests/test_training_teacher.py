@@ -139,8 +139,18 @@ def test_relight_candidates_are_the_drives_bright_enough():
     assert data_lib.relight_candidates(brightness, 0.5) == {"noon", "dusk"}  # 57.5 is the line
     assert data_lib.relight_candidates(brightness, 0.0) == set(brightness)
     assert data_lib.relight_candidates(brightness, 1.0) == {"noon"}
-    with pytest.raises(ValueError, match="relight_min_brightness"):
+    with pytest.raises(ValueError, match="min_share"):
         data_lib.relight_candidates(brightness, 1.5)
+
+
+def test_the_re_lighting_shares_are_checked_by_their_config_field():
+    from selfsup_jax.training.train import _share
+
+    assert _share({"relight_fraction": 0.25}, "relight_fraction") == 0.25 and _share({}, "relight_fraction") == 0.0
+    for name in ("relight_fraction", "relight_cross_fraction", "relight_min_brightness"):
+        for bad in (-0.1, 1.5, float("nan")):
+            with pytest.raises(ValueError, match=f"'train.{name}' must be in"):
+                _share({name: bad}, name)
 
 
 def _camera():

@@ -221,7 +221,7 @@ def relight_candidates(brightness: dict[str, float], min_share: float) -> set[st
     """Drives bright enough to be re-lit towards night: mean brightness (`data.experience.mean_brightness`,
     no pose or label) at least `min_share` of the brightest drive's (0 = every drive)."""
     if not 0.0 <= min_share <= 1.0:
-        raise ValueError(f"config field 'train.relight_min_brightness' must be in [0, 1], got {min_share}")
+        raise ValueError(f"relight_candidates: min_share must be in [0, 1], got {min_share}")
     top = max(brightness.values(), default=0.0)
     return {name for name, b in brightness.items() if b >= min_share * top}
 
@@ -281,8 +281,8 @@ class PairLoader:
         self.relight_cross_fraction = float(relight_cross_fraction)
         if not 0.0 <= self.relight_cross_fraction <= 1.0:
             raise ValueError(f"{source}: relight_cross_fraction must be in [0, 1], got {relight_cross_fraction}")
-        if relight is not None and self.drive_poses is None:
-            raise ValueError(f"{source}: re-lit pairs need the stage-1 VO (odometry) for their pose")
+        if relight is not None and self.relight_fraction > 0 and self.drive_poses is None:
+            raise ValueError(f"{source}: re-lit temporal pairs need the stage-1 VO (odometry) for their pose")
         shapes = {dataset[str(n)].calibration.image_shape
                   for n in set(pairs.source_experience.tolist()) | set(pairs.target_experience.tolist())}
         if len(shapes) != 1:

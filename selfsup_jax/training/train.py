@@ -116,6 +116,14 @@ class MetricsLog:
                                     "are kept") from e
 
 
+def _share(train_cfg, name: str) -> float:
+    """Config field train.<name>, a share in [0, 1] (0 when absent)."""
+    value = float(train_cfg.get(name, 0.0))
+    if not 0.0 <= value <= 1.0:
+        raise ValueError(f"config field 'train.{name}' must be in [0, 1], got {value}")
+    return value
+
+
 def _check_resumable(workdir: pathlib.Path, config: ml_collections.ConfigDict) -> None:
     """A work directory holds one model: refuse to resume it with a different network or loss."""
     path = workdir / checkpoints.CONFIG_FILE
@@ -315,22 +323,18 @@ def _open_data(config: ml_collections.ConfigDict, settings: losses.LossSettings)
     teacher = None if (supervised or ground_truth_teacher) \
         else classical_teacher.from_config(train_cfg, seed=int(train_cfg.seed))
     # Pairs within one drive with a VO pose may have one image re-lit towards night.
-    relight_fraction = float(train_cfg.get("relight_fraction", 0.0)) if odometry is not None else 0.0
-    if float(train_cfg.get("relight_fraction", 0.0)) > 0 and odometry is None:
+    relight_fraction = _share(train_cfg, "relight_fraction") if odometry is not None else 0.0
+    if _share(train_cfg, "relight_fraction") > 0 and odometry is None:
         print("warning: train.relight_fraction is ignored: re-lit pairs need the VO pose of temporal pairs "
               "(train.temporal_target='vo', temporal_fraction > 0, the self-supervised loss)", file=sys.stderr)
-    # A drive that is already dark is not re-lit again (its own temporal pairs stay as recorded).
-    min_share = float(train_cfg.get("relight_min_brightness", 0.0))
-    if not 0.0 <= min_share <= 1.0:
-        raise ValueError(f"config field 'train.relight_min_brightness' must be in [0, 1], got {min_share}")
     # Cross-drive pairs with a classical pose may have one image re-lit as well.
-    relight_cross = float(train_cfg.get("relight_cross_fraction", 0.0)) if teacher is not None else 0.0
-    if float(train_cfg.get("relight_cross_fraction", 0.0)) > 0 and teacher is None:
+    relight_cross = _share(train_cfg, "relight_cross_fraction") if teacher is not None else 0.0
+    if _share(train_cfg, "relight_cross_fraction") > 0 and teacher is None:
         print("warning: train.relight_cross_fraction is ignored: it re-lights pairs with a classical pose "
               "(train.classical_teacher, the self-supervised loss)", file=sys.stderr)
-    if not 0.0 <= relight_cross <= 1.0:
-        raise ValueError(f"config field 'train.relight_cross_fraction' must be in [0, 1], got {relight_cross}")
-    relit = relight_fraction > 0 or (relight_cross > 0 and odometry is not None)
+    relit = relight_fraction > 0 or relight_cross > 0
+    # A drive that is already dark is not re-lit again (its own pairs stay as recorded).
+    min_share = _share(train_cfg, "relight_min_brightness")
     relit_drives = data_lib.relight_candidates(mean_brightness(dataset), min_share) \
         if relit and min_share > 0 else None
     if relit_drives is not None:
@@ -344,7 +348,7 @@ def _open_data(config: ml_collections.ConfigDict, settings: losses.LossSettings)
                                        relight=relight.NightRelight() if relit else None,
                                        relight_fraction=relight_fraction, seed=int(train_cfg.seed),
                                        ground_truth_teacher=ground_truth_teacher, relit_drives=relit_drives,
-                                       relight_cross_fraction=relight_cross if odometry is not None else 0.0)
+                                       relight_cross_fraction=relight_cross)
     val_loader = data_lib.PairLoader(dataset, read_pairs(pairs_dir / VAL_FILE), cache, with_ground_truth=supervised,
                                      source=str(pairs_dir / VAL_FILE))
     # An unset model.image_height / image_width (0) is the training images' size; config.json records it.
