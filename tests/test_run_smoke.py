@@ -17,7 +17,7 @@ import pytest
 
 from experiments.configs import run as run_config
 from selfsup_jax import pipeline
-from selfsup_jax.training import checkpoints
+from selfsup_jax.training import checkpoints, targets
 
 
 @pytest.fixture(scope="module")
@@ -47,7 +47,7 @@ def test_main_job_smoke(smoke, capsys):
     monitored = [r for r in records if r["split"] == "targets"]
     assert [r["step"] for r in monitored] == val_steps
     assert monitored[0]["num_pairs"] == config.train.train.num_target_pairs
-    assert sum(monitored[0][f"{k}_share"] for k in ("vo", "vo_relit", "classical", "estep")) == pytest.approx(1.0)
+    assert sum(monitored[0][f"{k}_share"] for k in targets.SOURCES) == pytest.approx(1.0)
     for name in ("report.md", "report.json", "frames.npz"):
         assert (workdir / "eval" / name).is_file()
     assert list((workdir / "eval").glob("inliers_*.png"))
@@ -105,6 +105,26 @@ def test_main_job_on_a_users_dataset_without_ground_truth(smoke, tmp_path):
     config.data_dir = str(tmp_path / "nothing")
     with pytest.raises(pipeline.StageError, match=r"nothing/dataset.json: not found"):
         pipeline.run_main_job(config, tmp_path / "run2")
+
+
+def test_the_information_weighted_refit_runs_the_tracked_evaluation_and_is_named(smoke):
+    """`localization.match_information` on the smoke job's network, data and stage 1: the evaluation
+    names the weighting in its notes, and its tracked learned successes stay on the track."""
+    from selfsup_jax.data import load_dataset
+    from selfsup_jax.evaluation import runner
+
+    workdir, _ = smoke
+    config = run_config.get_config("smoke").evaluate
+    config.methods, config.num_pairs, config.plots = ("learned",), 1, False
+    config.localization.match_information = True
+    trained = checkpoints.load_learned(workdir / "train", "best")
+    report, frames = runner.run_evaluation(config, load_dataset(workdir / "world"),
+                                           {"learned": (trained.params, trained.config.model)},
+                                           stage1_dir=workdir / "pairs", cache_root=workdir / "cache")
+    assert any(note.startswith("refit weights:") for note in report["notes"])
+    prefix = next(k for k in frames if k.startswith("ground_truth/") and k.endswith("/learned/success"))[:-len("/success")]
+    tracked = frames[f"{prefix}/success"] & frames[f"{prefix}/tracked"]
+    assert np.abs(frames[f"{prefix}/lateral"][tracked]).max(initial=0.0) < 0.5
 
 
 def test_stage_with_missing_input_is_a_clear_error(tmp_path):

@@ -287,6 +287,10 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
                          f"up to {tracking.refit_frames} earlier accepted localizations within the window, "
                          f"carried along the same VO, keeping those within {tracking.refit_threshold_px:g} px "
                          f"(tracking.refit_frames)")
+            if settings.match_information and settings.matcher == "dense":
+                notes.append("refit weights: each learned match's (u, v) residual is weighted by the curvature of "
+                             "its ZNCC window, scaled by the frame's median match (localization.match_information; "
+                             "classical matches count alike)")
     if consistency.window > 0:
         notes.append(f"success = RANSAC's success confirmed by an earlier successful localization within "
                      f"{consistency.window} repeat frames, carried along both drives' stage-1 VO, within "
