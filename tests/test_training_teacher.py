@@ -120,6 +120,24 @@ def test_loader_attaches_the_vo_prior_to_temporal_pairs_only(tmp_path):
         if drives is None:
             for side in ("source_image", "target_image"):
                 np.testing.assert_array_equal(getattr(c, side)[[0, 2]], getattr(a, side)[[0, 2]])
+    # Same-frame re-lit pairs: each re-lit temporal pair becomes its re-lit frame against itself as
+    # recorded, with the identity pose; the night is the one the pair would have had anyway.
+    same = data_lib.PairLoader(dataset, read_pairs(tmp_path / "world" / "pairs_train.csv"),
+                               DisparityCache(tmp_path / "cache"), odometry=read, relight=NightRelight(),
+                               relight_fraction=1.0, seed=3, relight_self_fraction=1.0)
+    s_batch = same.load_rows(rows)
+    for j in (0, 2):
+        side = relit.relit_side(rows[j])
+        other = "target" if side == "source" else "source"
+        frame = rows[j][1] if side == "source" else rows[j][3]
+        assert same.effective_row(rows[j]) == (rows[j][0], frame, rows[j][2], frame)
+        recorded = data_lib.PairLoader(dataset, read_pairs(tmp_path / "world" / "pairs_train.csv"),
+                                       DisparityCache(tmp_path / "cache")).load_rows([(rows[j][0], frame, rows[j][0], frame)])
+        np.testing.assert_array_equal(getattr(s_batch, f"{other}_image")[j], recorded.source_image[0])
+        np.testing.assert_array_equal(getattr(s_batch, f"{side}_image")[j], getattr(a, f"{side}_image")[j])
+        np.testing.assert_allclose(s_batch.T_ts_prior[j], np.eye(4), atol=1e-6)
+    assert same.effective_row(rows[1]) == rows[1]  # a cross-drive pair stays as it is
+    np.testing.assert_array_equal(s_batch.source_image[1], batch.source_image[1])
     with pytest.raises(ValueError, match="relight_cross_fraction"):
         data_lib.PairLoader(dataset, read_pairs(tmp_path / "world" / "pairs_train.csv"), DisparityCache(tmp_path / "cache"),
                             odometry=read, relight_cross_fraction=1.5)

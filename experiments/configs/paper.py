@@ -87,6 +87,9 @@ def get_config(arg=None):
     # Share of pairs across two drives with a classical pose that have one image re-lit the same way:
     # a change of daylight and the change to night in one pair, as a day <-> night pair has (0 = none).
     config.train.relight_cross_fraction = 0.0
+    # Share of those re-lit pairs within one drive that pair the re-lit frame with itself as recorded:
+    # the identity pose exactly, only the light changes (0 = none).
+    config.train.relight_self_fraction = 0.0
     # Only drives whose mean brightness is at least this share of the brightest drive's are re-lit (0 = all).
     config.train.relight_min_brightness = 0.0
     # Ablation (reads ground truth): every pair trains against its ground-truth pose through the

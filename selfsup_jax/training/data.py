@@ -249,6 +249,10 @@ class PairLoader:
         `relit_drives` keeps its image). Such a pair joins a change of daylight (the sun's shading and
         shadows of two hours) with the change to night, as a day ↔ night pair does; the teacher's pose
         comes from the images as recorded.
+      relight_self_fraction: share of the re-lit pairs within one drive whose other image is replaced
+        by the re-lit image's own frame as recorded: the same frame by day and at night, whose pose
+        is the identity exactly (no VO, no stereo depth in the target). Only the light differs, so any
+        shift that the light puts into the matches is an error of the loss (`effective_row`).
       relit_drives: optional set of drive names whose pairs may be re-lit (None = every drive): the
         re-lighting takes its image for albedo × daylight, so a drive that is already dark (a night
         drive) keeps its own pairs as they are (`relight_candidates`).
@@ -261,7 +265,8 @@ class PairLoader:
                  with_ground_truth: bool = False, source: str = "pairs",
                  odometry: dict[str, np.ndarray] | None = None, teacher=None, relight=None,
                  relight_fraction: float = 0.0, seed: int = 0, ground_truth_teacher: bool = False,
-                 relit_drives: set[str] | None = None, relight_cross_fraction: float = 0.0):
+                 relit_drives: set[str] | None = None, relight_cross_fraction: float = 0.0,
+                 relight_self_fraction: float = 0.0):
         pairs.validate(dataset, source)
         self.dataset, self.pairs, self.cache = dataset, pairs, cache
         # T_{k,0} of every frame of each drive, chained once from the VO.
@@ -279,8 +284,10 @@ class PairLoader:
         self.relight, self.relight_fraction, self.seed = relight, float(relight_fraction), int(seed)
         self.relit_drives = None if relit_drives is None else set(relit_drives)
         self.relight_cross_fraction = float(relight_cross_fraction)
-        if not 0.0 <= self.relight_cross_fraction <= 1.0:
-            raise ValueError(f"{source}: relight_cross_fraction must be in [0, 1], got {relight_cross_fraction}")
+        self.relight_self_fraction = float(relight_self_fraction)
+        for name in ("relight_cross_fraction", "relight_self_fraction"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"{source}: {name} must be in [0, 1], got {getattr(self, name)}")
         if relight is not None and self.relight_fraction > 0 and self.drive_poses is None:
             raise ValueError(f"{source}: re-lit temporal pairs need the stage-1 VO (odometry) for their pose")
         shapes = {dataset[str(n)].calibration.image_shape
@@ -315,6 +322,20 @@ class PairLoader:
         """'source' or 'target' where `load_rows` re-lights that image of the pair, else None."""
         return self._relight_draw(row)[0]
 
+    def effective_row(self, row: Row) -> Row:
+        """The frames `load_rows` loads for `row`: the row itself, or for a re-lit pair within one drive
+        drawn as a same-frame pair (`relight_self_fraction`), the re-lit side's frame on both sides."""
+        if self.relight_self_fraction <= 0 or row[0] != row[2]:
+            return tuple(row)
+        side = self.relit_side(row)
+        if side is None:
+            return tuple(row)
+        rng = np.random.default_rng([self.seed, zlib.crc32(repr(tuple(row)).encode()), 2])
+        if not rng.random() < self.relight_self_fraction:
+            return tuple(row)
+        frame = row[1] if side == "source" else row[3]
+        return (row[0], frame, row[2], frame)
+
     def frame(self, name: str, k: int):
         """(left image, NaN-marked disparity, calibration) of one frame."""
         experience = self.dataset[name]
@@ -330,6 +351,8 @@ class PairLoader:
         """Host batch of (source experience, source frame, target experience, target frame) pairs."""
         fields = {k: [] for k in ("source_image", "target_image", "source_disparity", "target_disparity")}
         cameras, frames = [], []
+        # The draws (re-lighting, the night) follow the rows as given; the frames, the effective rows.
+        drawn, rows = list(rows), [self.effective_row(r) for r in rows]
         for src_name, src_frame, trg_name, trg_frame in rows:
             src = self.frame(src_name, src_frame)
             trg = self.frame(trg_name, trg_frame)
@@ -358,7 +381,7 @@ class PairLoader:
                         prior[j], valid[j] = answer.T_ts, True
         # Re-lit only where the pair has its VO or classical pose (the teacher saw the recorded images).
         if self.relight is not None and (self.relight_fraction > 0 or self.relight_cross_fraction > 0):
-            for j, (row, camera) in enumerate(zip(rows, cameras)):
+            for j, (row, camera) in enumerate(zip(drawn, cameras)):
                 side, rng = self._relight_draw(row)
                 if valid[j] and side is not None:
                     fields[f"{side}_image"][j] = self.relight(fields[f"{side}_image"][j],

@@ -4,6 +4,7 @@ Monitoring only: the figures read ground truth; nothing here feeds the training 
 M-step target (`losses.make_teacher`) is one of
   vo          a pair within one drive: its stage-1 VO pose;
   vo_relit    the same, with one image re-lit towards night (`relight.NightRelight`);
+  relit_self  one frame against itself re-lit, the identity pose (`train.relight_self_fraction`);
   classical   a pair across two drives that the classical stereo teacher answered for;
   classical_relit  the same, with one image re-lit towards night (`train.relight_cross_fraction`);
   estep       any other pair: the learned E-step's pose, in the loss only when it is well supported
@@ -22,7 +23,7 @@ import numpy as np
 from selfsup_jax.localization import metrics
 from selfsup_jax.training import data as data_lib
 
-SOURCES = ("vo", "vo_relit", "classical", "classical_relit", "estep")
+SOURCES = ("vo", "vo_relit", "relit_self", "classical", "classical_relit", "estep")
 # A target within this distance of the true pose is counted as right.
 RIGHT_WITHIN_M = 0.1
 
@@ -38,7 +39,8 @@ def pair_sources(loader: data_lib.PairLoader, rows: Sequence[data_lib.Row], prio
     for j, row in enumerate(rows):
         has_prior = prior_valid is not None and bool(prior_valid[j])
         if has_prior and row[0] == row[2]:
-            out.append("vo_relit" if loader.relit_side(row) is not None else "vo")
+            relit = loader.relit_side(row) is not None
+            out.append(("relit_self" if loader.effective_row(row) != tuple(row) else "vo_relit") if relit else "vo")
         else:
             relit = has_prior and loader.relit_side(row) is not None
             out.append(("classical_relit" if relit else "classical") if has_prior else "estep")

@@ -332,6 +332,7 @@ def _open_data(config: ml_collections.ConfigDict, settings: losses.LossSettings)
     if _share(train_cfg, "relight_cross_fraction") > 0 and teacher is None:
         print("warning: train.relight_cross_fraction is ignored: it re-lights pairs with a classical pose "
               "(train.classical_teacher, the self-supervised loss)", file=sys.stderr)
+    relight_self = _share(train_cfg, "relight_self_fraction") if relight_fraction > 0 else 0.0
     relit = relight_fraction > 0 or relight_cross > 0
     # A drive that is already dark is not re-lit again (its own pairs stay as recorded).
     min_share = _share(train_cfg, "relight_min_brightness")
@@ -348,7 +349,7 @@ def _open_data(config: ml_collections.ConfigDict, settings: losses.LossSettings)
                                        relight=relight.NightRelight() if relit else None,
                                        relight_fraction=relight_fraction, seed=int(train_cfg.seed),
                                        ground_truth_teacher=ground_truth_teacher, relit_drives=relit_drives,
-                                       relight_cross_fraction=relight_cross)
+                                       relight_cross_fraction=relight_cross, relight_self_fraction=relight_self)
     val_loader = data_lib.PairLoader(dataset, read_pairs(pairs_dir / VAL_FILE), cache, with_ground_truth=supervised,
                                      source=str(pairs_dir / VAL_FILE))
     # An unset model.image_height / image_width (0) is the training images' size; config.json records it.
@@ -397,7 +398,9 @@ class _Monitor:
                                                             *temporal, data.excluded, data.curriculum)]
         target_names = {n for r in self.target_rows for n in (r[0], r[2])}
         self.with_target_gt = bool(self.target_rows) and all(dataset[n].has_ground_truth for n in target_names)
-        self.target_gt = data_lib.relative_ground_truth(dataset, self.target_rows) if self.with_target_gt else None
+        # The frames each monitored pair loads (a same-frame re-lit pair is one frame against itself).
+        self.target_gt = data_lib.relative_ground_truth(
+            dataset, [data.train_loader.effective_row(r) for r in self.target_rows]) if self.with_target_gt else None
         self.target_night = np.array([r[0] in data.night or r[2] in data.night for r in self.target_rows], bool)
         self.target_key = jax.random.fold_in(root_key, _TARGET_KEY_FOLD)
 
