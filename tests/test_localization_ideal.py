@@ -296,4 +296,7 @@ def test_dense_search_around_a_pose_prior(views):
     own = dense_correspondences(map_dense, live, *disparities, cam, tight, TEMPERATURES[0],
                                 prior=jnp.asarray(near, jnp.float32))
     for got, want in zip(batched_correspondences, own):
+        if want is None:  # the optional information matrices (off)
+            assert got is None
+            continue
         np.testing.assert_allclose(np.asarray(got)[0], np.asarray(want), atol=1e-5)

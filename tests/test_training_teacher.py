@@ -135,7 +135,7 @@ def test_loader_attaches_the_vo_prior_to_temporal_pairs_only(tmp_path):
                                        DisparityCache(tmp_path / "cache")).load_rows([(rows[j][0], frame, rows[j][0], frame)])
         np.testing.assert_array_equal(getattr(s_batch, f"{other}_image")[j], recorded.source_image[0])
         np.testing.assert_array_equal(getattr(s_batch, f"{side}_image")[j], getattr(a, f"{side}_image")[j])
-        np.testing.assert_allclose(s_batch.T_ts_prior[j], np.eye(4), atol=1e-6)
+        np.testing.assert_array_equal(s_batch.T_ts_prior[j], np.eye(4))
     assert same.effective_row(rows[1]) == rows[1]  # a cross-drive pair stays as it is
     np.testing.assert_array_equal(s_batch.source_image[1], batch.source_image[1])
     with pytest.raises(ValueError, match="relight_cross_fraction"):

@@ -173,7 +173,11 @@ def odometry_pose(poses: np.ndarray, source: int, target: int) -> np.ndarray:
 
     Args:
       poses: (N, 4, 4) T_{k,0} of the drive (`odometry.chain_odometry` of its VO).
+    One frame against itself is the identity exactly (the rigid inverse of a long chain, whose rotation
+    has drifted from orthonormal by ~1e-5, would leave millimetres).
     """
+    if source == target:
+        return np.eye(4)
     return poses[target] @ invert(poses[source])
 
 
