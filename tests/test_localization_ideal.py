@@ -300,3 +300,15 @@ def test_dense_search_around_a_pose_prior(views):
             assert got is None
             continue
         np.testing.assert_allclose(np.asarray(got)[0], np.asarray(want), atol=1e-5)
+    # With the match information on, the batched path carries the same (u, v) information matrices,
+    # symmetric and positive definite, where the single frame has them.
+    informed = dataclasses.replace(tight, match_information=True)
+    _, batched_info = _localize_dense_batch(batch(map_dense), batch(live), *(d[None] for d in disparities), cam,
+                                            jax.random.PRNGKey(0)[None], jnp.asarray(near, jnp.float32)[None],
+                                            settings=informed, temperature=TEMPERATURES[0], eps=1e-6)
+    own_info = dense_correspondences(map_dense, live, *disparities, cam, informed, TEMPERATURES[0],
+                                     prior=jnp.asarray(near, jnp.float32)).information
+    got_info = np.asarray(batched_info.information)[0]
+    np.testing.assert_allclose(got_info, np.asarray(own_info), atol=1e-4)
+    np.testing.assert_allclose(got_info, np.swapaxes(got_info, -1, -2), atol=1e-5)
+    assert np.all(np.linalg.eigvalsh(got_info) >= 0.1 - 1e-4)
