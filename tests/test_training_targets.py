@@ -63,6 +63,18 @@ def test_target_report_names_each_pairs_target(tmp_path):
     assert 0 < sum(relit[:8]) < 8 and not any(relit[8:])
     kinds = targets.pair_sources(loader, rows, a.prior_valid)
     assert kinds == ["vo_relit" if r else "vo" for r in relit[:8]] + ["classical", "estep"]
+    # With every re-lit temporal pair a same-frame pair and every taught cross-drive pair re-lit, the
+    # kinds say so, observed on the images: a same-frame pair's two images are one frame.
+    both = data_lib.PairLoader(dataset, pairs, cache, odometry=odometry, teacher=Teacher(), relight=NightRelight(),
+                               relight_fraction=0.5, seed=1, relight_self_fraction=1.0, relight_cross_fraction=1.0)
+    c = both.load_rows(rows)
+    kinds = targets.pair_sources(both, rows, c.prior_valid)
+    relit_cross = not (np.array_equal(c.source_image[8], b.source_image[8])
+                       and np.array_equal(c.target_image[8], b.target_image[8]))
+    assert kinds[:8] == ["relit_self" if r else "vo" for r in relit[:8]]
+    assert relit_cross and kinds[8:] == ["classical_relit", "estep"]
+    for j in np.flatnonzero(relit[:8]):
+        assert both.effective_row(rows[j])[1] == both.effective_row(rows[j])[3]
 
     def estimate(batch):  # the E-step: 0.3 m off, succeeds with 20 of 100 valid points
         n = batch.size
