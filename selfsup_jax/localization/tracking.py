@@ -129,7 +129,9 @@ def window_refit(T_est: np.ndarray, support: Correspondences, earlier: Sequence[
     heading trades against its sideways position, the window separates the two. A correspondence
     joins the fit only while the pose explains it within `threshold_px`: starting from `T_est`, twice
     (select, fit, select, fit), so an earlier frame that disagrees drops out. Correspondences with a
-    weight of 0 are left out; the others count alike.
+    weight of 0 are left out; the others count alike, unless the correspondences carry (u, v)
+    information matrices (`Correspondences.information`, `localization.match_information`): then each
+    (u, v) residual r counts as rᵀ Λ r (the selection still measures plain pixels).
 
     Args:
       T_est: (4, 4) the frame's own estimate T_{K_n L_n}.

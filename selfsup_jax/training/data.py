@@ -171,10 +171,11 @@ def read_drive_poses(path: str | pathlib.Path) -> dict[str, np.ndarray]:
 def odometry_pose(poses: np.ndarray, source: int, target: int) -> np.ndarray:
     """(4, 4) T_ts of frames `source` → `target` of one drive, T_{t,0} · T_{s,0}⁻¹.
 
-    Args:
-      poses: (N, 4, 4) T_{k,0} of the drive (`odometry.chain_odometry` of its VO).
     One frame against itself is the identity exactly (the rigid inverse of a long chain, whose rotation
     has drifted from orthonormal by ~1e-5, would leave millimetres).
+
+    Args:
+      poses: (N, 4, 4) T_{k,0} of the drive (`odometry.chain_odometry` of its VO).
     """
     if source == target:
         return np.eye(4)
