@@ -30,8 +30,8 @@ import jax
 import numpy as np
 from absl import app, flags
 
-from selfsup_jax.evaluation.offsets import learned_offsets, sift_offsets, signed_bias
 from selfsup_jax.data import load_dataset
+from selfsup_jax.evaluation.offsets import learned_offsets, sift_offsets, signed_bias
 
 _DATA = flags.DEFINE_string("data", None, "Generated dataset folder.", required=True)
 _MAP = flags.DEFINE_string("map", None, "Experience whose conditions light the map render.", required=True)
@@ -96,6 +96,7 @@ def main(argv):
             name = "sky" if row.lo >= SKY else f"[{row.lo:.0f}, {row.hi:.0f})" if row.hi < SKY else f"[{row.lo:.0f}, inf)"
             print(f"  {name:12s}  {row.count:7d}  {row.within:11d}  {row.mean_du:+7.3f}  {row.mean_dv:+7.3f}  "
                   f"{row.median_error:6.2f}")
+
 
 if __name__ == "__main__":
     app.run(main)

@@ -195,6 +195,6 @@ def test_dense_match_sharpness_is_low_along_an_edge():
     maps = (jnp.asarray(np.broadcast_to(channels[None], (height, width, 8)).copy()),)
     src = descriptors.sample_descriptors(maps, jnp.asarray([[10.0, 8.0]]))
     match = matching.dense_match(src, maps, temperature=1e-3, coarse_stride=1, radius=2,
-                                 src_uv=jnp.asarray([[10.0, 8.0]]), search_radius=3.0)
+                                 src_uv=jnp.asarray([[10.0, 8.0]]), search_radius=3.0, with_sharpness=True)
     s = np.asarray(match.sharpness[0])
     assert s[0, 0] > 0.05 and abs(s[1, 1]) < 1e-4 and abs(s[0, 1]) < 1e-4

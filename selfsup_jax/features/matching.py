@@ -312,13 +312,13 @@ class DenseMatch:
         Hessian of the least-squares quadratic fitted to the similarities of the full-resolution
         window, its negative eigenvalues set to 0 (`window_sharpness`). Large along directions in which
         the match is well located, near 0 along an edge or on a flat patch; 0 with fewer than six
-        window pixels.
+        window pixels. None unless `dense_match(with_sharpness=True)`.
     """
 
     uv: jnp.ndarray
     similarity: jnp.ndarray
     valid: jnp.ndarray
-    sharpness: jnp.ndarray
+    sharpness: jnp.ndarray | None = None
 
 
 def dense_match(
@@ -332,6 +332,7 @@ def dense_match(
     trg_valid: jnp.ndarray | None = None,
     src_uv: jnp.ndarray | None = None,
     search_radius: float = 0.0,
+    with_sharpness: bool = False,
 ) -> DenseMatch:
     """Each source descriptor against every target pixel: coarse argmax, then a windowed soft-argmax.
 
@@ -354,6 +355,7 @@ def dense_match(
         points within search_radius pixels (max norm) of src_uv[i], (N, 2) (u, v): a prior window,
         e.g. the source keypoint's own position when the two frames are known to be close. 0 = the
         whole image.
+      with_sharpness: also fit each window's curvature (`DenseMatch.sharpness`).
 
     Returns:
       DenseMatch.
@@ -413,7 +415,7 @@ def dense_match(
     final = descriptors_lib.sample_descriptors(trg_descriptor_maps, uv, eps)
     valid = found & any_ok
     similarity = jnp.where(valid, zncc(src, final), -1.0)
-    sharpness = window_sharpness(sim, pixel_ok, window)
+    sharpness = window_sharpness(sim, pixel_ok, window) if with_sharpness else None
     return DenseMatch(uv=uv, similarity=similarity, valid=valid, sharpness=sharpness)
 
 

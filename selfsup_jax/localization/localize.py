@@ -440,7 +440,8 @@ def dense_correspondences(map_dense: DenseFeatures, live_features: Features | De
         live_points, live_valid, live_features.keypoints, prior, calibration, settings.min_depth)
     match = matching.dense_match(live_features.descriptors, map_dense.descriptor_maps, temperature,
                                  settings.dense_stride, settings.dense_radius, eps=eps, trg_valid=known,
-                                 src_uv=centres, search_radius=settings.search_radius_px)
+                                 src_uv=centres, search_radius=settings.search_radius_px,
+                                 with_sharpness=settings.match_information)
     if settings.cycle_check_px > 0:
         if live_dense is None:
             raise ValueError("localize_dense: cycle_check_px needs the live frame's DenseFeatures")

@@ -323,16 +323,23 @@ def _open_data(config: ml_collections.ConfigDict, settings: losses.LossSettings)
     teacher = None if (supervised or ground_truth_teacher) \
         else classical_teacher.from_config(train_cfg, seed=int(train_cfg.seed))
     # Pairs within one drive with a VO pose may have one image re-lit towards night.
-    relight_fraction = _share(train_cfg, "relight_fraction") if odometry is not None else 0.0
-    if _share(train_cfg, "relight_fraction") > 0 and odometry is None:
+    relight_fraction = _share(train_cfg, "relight_fraction")
+    if relight_fraction > 0 and odometry is None:
         print("warning: train.relight_fraction is ignored: re-lit pairs need the VO pose of temporal pairs "
               "(train.temporal_target='vo', temporal_fraction > 0, the self-supervised loss)", file=sys.stderr)
+        relight_fraction = 0.0
     # Cross-drive pairs with a classical pose may have one image re-lit as well.
-    relight_cross = _share(train_cfg, "relight_cross_fraction") if teacher is not None else 0.0
-    if _share(train_cfg, "relight_cross_fraction") > 0 and teacher is None:
+    relight_cross = _share(train_cfg, "relight_cross_fraction")
+    if relight_cross > 0 and teacher is None:
         print("warning: train.relight_cross_fraction is ignored: it re-lights pairs with a classical pose "
               "(train.classical_teacher, the self-supervised loss)", file=sys.stderr)
-    relight_self = _share(train_cfg, "relight_self_fraction") if relight_fraction > 0 else 0.0
+        relight_cross = 0.0
+    # Some of the re-lit temporal pairs may be one frame against itself.
+    relight_self = _share(train_cfg, "relight_self_fraction")
+    if relight_self > 0 and relight_fraction == 0:
+        print("warning: train.relight_self_fraction is ignored: it takes its pairs from the re-lit temporal "
+              "pairs (train.relight_fraction > 0)", file=sys.stderr)
+        relight_self = 0.0
     relit = relight_fraction > 0 or relight_cross > 0
     # A drive that is already dark is not re-lit again (its own pairs stay as recorded).
     min_share = _share(train_cfg, "relight_min_brightness")
