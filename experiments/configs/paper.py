@@ -90,6 +90,10 @@ def get_config(arg=None):
     # Share of those re-lit pairs within one drive that pair the re-lit frame with itself as recorded:
     # the identity pose exactly, only the light changes (0 = none).
     config.train.relight_self_fraction = 0.0
+    # Bounds (pitch, yaw, roll) in degrees of a random rotation of a same-frame pair's target view about
+    # the camera centre (the homography K R K^-1, pose (R, 0) exactly): the true match of a pixel is then
+    # not the pixel itself ((0, 0, 0) = unrotated).
+    config.train.relight_self_rotation_deg = (0.0, 0.0, 0.0)
     # Only drives whose mean brightness is at least this share of the brightest drive's are re-lit (0 = all).
     config.train.relight_min_brightness = 0.0
     # Ablation (reads ground truth): every pair trains against its ground-truth pose through the

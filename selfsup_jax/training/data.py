@@ -25,6 +25,7 @@ from selfsup_jax.data.disparity import DisparityCache
 from selfsup_jax.data.pairs import Pairs
 from selfsup_jax.data.transforms import invert
 from selfsup_jax.odometry.trajectory import chain_odometry
+from selfsup_jax.training import relight as relight_lib
 from selfsup_jax.training.curriculum import Curriculum
 from selfsup_jax.training.step import Batch
 
@@ -258,6 +259,10 @@ class PairLoader:
         by the re-lit image's own frame as recorded: the same frame by day and at night, whose pose
         is the identity exactly (no VO, no stereo depth in the target). Only the light differs, so any
         shift that the light puts into the matches is an error of the loss (`effective_row`).
+      self_rotation_deg: (pitch, yaw, roll) bounds in degrees about the camera's x, y, z axes; a
+        same-frame pair's target is then the frame as the rig would see it rotated by a rotation drawn
+        uniformly within them (`view_rotation`, `relight.rotate_view`), whose pose (R, 0) is exact, so
+        the true match of a pixel is not the pixel itself ((0, 0, 0) = the frame unrotated).
       relit_drives: optional set of drive names whose pairs may be re-lit (None = every drive): the
         re-lighting takes its image for albedo × daylight, so a drive that is already dark (a night
         drive) keeps its own pairs as they are (`relight_candidates`).
@@ -271,7 +276,7 @@ class PairLoader:
                  odometry: dict[str, np.ndarray] | None = None, teacher=None, relight=None,
                  relight_fraction: float = 0.0, seed: int = 0, ground_truth_teacher: bool = False,
                  relit_drives: set[str] | None = None, relight_cross_fraction: float = 0.0,
-                 relight_self_fraction: float = 0.0):
+                 relight_self_fraction: float = 0.0, self_rotation_deg=(0.0, 0.0, 0.0)):
         pairs.validate(dataset, source)
         self.dataset, self.pairs, self.cache = dataset, pairs, cache
         # T_{k,0} of every frame of each drive, chained once from the VO.
@@ -293,6 +298,11 @@ class PairLoader:
         for name in ("relight_cross_fraction", "relight_self_fraction"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"{source}: {name} must be in [0, 1], got {getattr(self, name)}")
+        bounds = np.asarray(self_rotation_deg, np.float64)
+        if bounds.shape != (3,) or not np.all(np.isfinite(bounds)) or np.any(bounds < 0) or np.any(bounds > 30):
+            raise ValueError(f"{source}: self_rotation_deg must be three bounds in [0, 30] degrees (pitch, yaw, "
+                             f"roll), got {self_rotation_deg!r}")
+        self.self_rotation_deg = bounds
         if relight is not None and self.relight_fraction > 0 and self.drive_poses is None:
             raise ValueError(f"{source}: re-lit temporal pairs need the stage-1 VO (odometry) for their pose")
         shapes = {dataset[str(n)].calibration.image_shape
@@ -340,6 +350,34 @@ class PairLoader:
             return tuple(row)
         frame = row[1] if side == "source" else row[3]
         return (row[0], frame, row[2], frame)
+
+    def view_rotation(self, row: Row) -> np.ndarray | None:
+        """(3, 3) rotation R by which `load_rows` rotates the target view of `row`, a same-frame pair
+        (`self_rotation_deg`), or None: its pose T_ts is then (R, 0). A function of (seed, row)."""
+        if not np.any(self.self_rotation_deg > 0):
+            return None
+        effective = self.effective_row(row)
+        if effective == tuple(row) or effective[1] != effective[3]:
+            return None
+        rng = np.random.default_rng([self.seed, zlib.crc32(repr(tuple(row)).encode()), 3])
+        angles = np.radians(self.self_rotation_deg) * rng.uniform(-1.0, 1.0, 3)
+        return relight_lib.rotation_matrix(angles)
+
+    def view_pose(self, row: Row) -> np.ndarray:
+        """(4, 4) pose of the target as loaded relative to the target frame as recorded: (R, 0) for a
+        rotated same-frame pair (`view_rotation`), else the identity. Ground truth of what a pair loads
+        is this pose times the recorded frames' relative pose (monitoring)."""
+        T = np.eye(4)
+        R = self.view_rotation(row)
+        if R is not None:
+            T[:3, :3] = R
+        return T
+
+    def ground_truth(self, rows: Sequence[Row]) -> np.ndarray:
+        """(B, 4, 4) ground-truth T_ts of what `load_rows` loads for `rows` (the effective frames, a
+        rotated target view included): evaluation and the ground-truth ablations only."""
+        gt = relative_ground_truth(self.dataset, [self.effective_row(r) for r in rows])
+        return np.stack([self.view_pose(r) @ T for r, T in zip(rows, gt)])
 
     def frame(self, name: str, k: int):
         """(left image, NaN-marked disparity, calibration) of one frame."""
@@ -391,11 +429,18 @@ class PairLoader:
                 if valid[j] and side is not None:
                     fields[f"{side}_image"][j] = self.relight(fields[f"{side}_image"][j],
                                                               fields[f"{side}_disparity"][j], *camera, rng=rng)
+        # A same-frame pair's target seen through a rotated rig: its pose becomes (R, 0) exactly.
+        for j, (row, camera) in enumerate(zip(drawn, cameras)):
+            R = self.view_rotation(row)
+            if R is not None:
+                fields["target_image"][j], fields["target_disparity"][j] = relight_lib.rotate_view(
+                    fields["target_image"][j], fields["target_disparity"][j], R, *camera)
+                prior[j] = self.view_pose(row) @ prior[j]
         if self.ground_truth_teacher:
-            prior, valid = relative_ground_truth(self.dataset, rows), np.ones(len(rows), bool)
+            prior, valid = self.ground_truth(drawn), np.ones(len(rows), bool)
         return make_batch(
             **{k: np.stack(v) for k, v in fields.items()}, intrinsics=np.asarray(cameras),
-            T_ts_gt=relative_ground_truth(self.dataset, rows) if self.with_ground_truth else None,
+            T_ts_gt=self.ground_truth(drawn) if self.with_ground_truth else None,
             T_ts_prior=prior, prior_valid=valid,
         )
 

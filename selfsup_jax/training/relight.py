@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import cv2
 import numpy as np
 
 # sRGB-decoded value of each 8-bit code.
@@ -108,3 +109,61 @@ class NightRelight:
                     + (_uniform(rng, self.read_noise, log=True) * gain) ** 2)
         signal = signal + np.sqrt(variance) * rng.standard_normal(signal.shape).astype(np.float32)
         return np.round(_srgb_encode(signal) * 255.0).astype(np.uint8)
+
+
+def rotation_matrix(rotation_vector) -> np.ndarray:
+    """(3, 3) rotation of an axis-angle vector (radians), Rodrigues' formula."""
+    w = np.asarray(rotation_vector, np.float64)
+    theta = float(np.linalg.norm(w))
+    if theta < 1e-12:
+        return np.eye(3)
+    k = w / theta
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(theta) * K + (1.0 - math.cos(theta)) * (K @ K)
+
+
+def rotate_view(image: np.ndarray, disparity: np.ndarray, R: np.ndarray, fu: float, fv: float, cu: float,
+                cv: float, baseline: float) -> tuple[np.ndarray, np.ndarray]:
+    """The frame as the stereo rig would record it rotated by R about its left camera centre.
+
+    A pure rotation moves no point relative to the camera centre, so the new view is the homography
+    H = K R K⁻¹ of the old one and the pose of the new camera is T_new,old = (R, 0) exactly: a point
+    p of the old camera frame is R p in the new one. Each new pixel x samples the old image at H⁻¹ x
+    (bilinear); its disparity is fu · b / z' with z' the depth of R p, p back-projected from the old
+    disparity sampled there (bilinear where all four pixels are known, NaN otherwise). Pixels whose
+    source lies outside the old image are black with NaN disparity.
+
+    Args:
+      image: (H, W, 3) uint8; disparity: (H, W) float pixels, NaN or <= 0 unknown.
+      R: (3, 3) rotation; fu, fv, cu, cv, baseline: the rig's intrinsics.
+    Returns: (image (H, W, 3) uint8, disparity (H, W) float32, NaN unknown).
+    """
+    image = np.asarray(image)
+    disparity = np.asarray(disparity, np.float32)
+    if image.ndim != 3 or image.shape[:2] != disparity.shape:
+        raise ValueError(f"rotate_view: image {image.shape} and disparity {disparity.shape} do not match")
+    height, width = disparity.shape
+    K = np.array([[fu, 0.0, cu], [0.0, fv, cv], [0.0, 0.0, 1.0]])
+    H_inv = K @ np.asarray(R, np.float64).T @ np.linalg.inv(K)  # new pixel -> old pixel
+    v, u = np.mgrid[:height, :width].astype(np.float64)
+    x = np.stack([u, v, np.ones_like(u)], axis=-1) @ H_inv.T
+    map_u = (x[..., 0] / x[..., 2]).astype(np.float32)
+    map_v = (x[..., 1] / x[..., 2]).astype(np.float32)
+    warped = cv2.remap(image, map_u, map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    known = np.isfinite(disparity) & (disparity > 0)
+    # Bilinear disparity only where all four neighbours are known (no mixing across a depth edge or
+    # into the unknown): sample the disparity with unknown set to 0 and the known mask, keep mask == 1.
+    d = cv2.remap(np.where(known, disparity, 0.0).astype(np.float32), map_u, map_v, cv2.INTER_LINEAR,
+                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    k = cv2.remap(known.astype(np.float32), map_u, map_v, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                  borderValue=0)
+    inside = (map_u >= 0) & (map_u <= width - 1) & (map_v >= 0) & (map_v <= height - 1)
+    warped[~inside] = 0  # not the half-blended border that bilinear sampling leaves
+    ok = inside & (k > 1.0 - 1e-4) & (d > 0)
+    # Old-frame point of each new pixel: depth z = fu b / d along the old ray through H⁻¹ x.
+    z = np.where(ok, fu * baseline / np.where(ok, d, 1.0), 1.0)
+    p = np.stack([(map_u - cu) / fu * z, (map_v - cv) / fv * z, z], axis=-1)
+    z_new = p @ np.asarray(R, np.float64)[2]
+    ok &= z_new > 1e-3
+    new_disparity = np.where(ok, fu * baseline / np.where(ok, z_new, 1.0), np.nan).astype(np.float32)
+    return warped, new_disparity

@@ -340,6 +340,15 @@ def _open_data(config: ml_collections.ConfigDict, settings: losses.LossSettings)
         print("warning: train.relight_self_fraction is ignored: it takes its pairs from the re-lit temporal "
               "pairs (train.relight_fraction > 0)", file=sys.stderr)
         relight_self = 0.0
+    # A same-frame pair's target may be seen through a rotated rig (a pose (R, 0) that is exact).
+    self_rotation = tuple(float(x) for x in train_cfg.get("relight_self_rotation_deg", (0.0, 0.0, 0.0)))
+    if len(self_rotation) != 3 or not all(0.0 <= x <= 30.0 for x in self_rotation):
+        raise ValueError("config field 'train.relight_self_rotation_deg' must be three bounds in [0, 30] degrees "
+                         f"(pitch, yaw, roll), got {self_rotation}")
+    if any(self_rotation) and relight_self == 0:
+        print("warning: train.relight_self_rotation_deg is ignored: it rotates same-frame pairs "
+              "(train.relight_self_fraction > 0)", file=sys.stderr)
+        self_rotation = (0.0, 0.0, 0.0)
     relit = relight_fraction > 0 or relight_cross > 0
     # A drive that is already dark is not re-lit again (its own pairs stay as recorded).
     min_share = _share(train_cfg, "relight_min_brightness")
@@ -356,7 +365,8 @@ def _open_data(config: ml_collections.ConfigDict, settings: losses.LossSettings)
                                        relight=relight.NightRelight() if relit else None,
                                        relight_fraction=relight_fraction, seed=int(train_cfg.seed),
                                        ground_truth_teacher=ground_truth_teacher, relit_drives=relit_drives,
-                                       relight_cross_fraction=relight_cross, relight_self_fraction=relight_self)
+                                       relight_cross_fraction=relight_cross, relight_self_fraction=relight_self,
+                                       self_rotation_deg=self_rotation)
     val_loader = data_lib.PairLoader(dataset, read_pairs(pairs_dir / VAL_FILE), cache, with_ground_truth=supervised,
                                      source=str(pairs_dir / VAL_FILE))
     # An unset model.image_height / image_width (0) is the training images' size; config.json records it.
@@ -405,9 +415,9 @@ class _Monitor:
                                                             *temporal, data.excluded, data.curriculum)]
         target_names = {n for r in self.target_rows for n in (r[0], r[2])}
         self.with_target_gt = bool(self.target_rows) and all(dataset[n].has_ground_truth for n in target_names)
-        # The frames each monitored pair loads (a same-frame re-lit pair is one frame against itself).
-        self.target_gt = data_lib.relative_ground_truth(
-            dataset, [data.train_loader.effective_row(r) for r in self.target_rows]) if self.with_target_gt else None
+        # What each monitored pair loads (a same-frame re-lit pair is one frame against itself, its
+        # target view perhaps rotated).
+        self.target_gt = data.train_loader.ground_truth(self.target_rows) if self.with_target_gt else None
         self.target_night = np.array([r[0] in data.night or r[2] in data.night for r in self.target_rows], bool)
         self.target_key = jax.random.fold_in(root_key, _TARGET_KEY_FOLD)
 
