@@ -169,6 +169,13 @@ def test_the_re_lighting_shares_are_checked_by_their_config_field():
         for bad in (-0.1, 1.5, float("nan")):
             with pytest.raises(ValueError, match=f"'train.{name}' must be in"):
                 _share({name: bad}, name)
+    from selfsup_jax.training.train import _rotation_bounds
+
+    assert _rotation_bounds({}, "relight_self_rotation_deg") == (0.0, 0.0, 0.0)
+    assert _rotation_bounds({"r": (1, 4.5, 0)}, "r") == (1.0, 4.5, 0.0)
+    for bad in ((1.0, 2.0), (-1.0, 0.0, 0.0), (0.0, 31.0, 0.0), (0.0, float("nan"), 0.0), 3.0, ("a", 0, 0)):
+        with pytest.raises(ValueError, match="'train.r' must be three bounds"):
+            _rotation_bounds({"r": bad}, "r")
 
 
 def _camera():

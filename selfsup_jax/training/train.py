@@ -124,6 +124,19 @@ def _share(train_cfg, name: str) -> float:
     return value
 
 
+def _rotation_bounds(train_cfg, name: str) -> tuple[float, float, float]:
+    """Config field train.<name>: (pitch, yaw, roll) bounds in [0, 30] degrees ((0, 0, 0) when absent)."""
+    value = train_cfg.get(name, (0.0, 0.0, 0.0))
+    try:
+        bounds = tuple(float(x) for x in value)
+    except (TypeError, ValueError):
+        bounds = ()
+    if len(bounds) != 3 or not all(0.0 <= x <= 30.0 for x in bounds):
+        raise ValueError(f"config field 'train.{name}' must be three bounds in [0, 30] degrees (pitch, yaw, roll), "
+                         f"got {value!r}")
+    return bounds
+
+
 def _check_resumable(workdir: pathlib.Path, config: ml_collections.ConfigDict) -> None:
     """A work directory holds one model: refuse to resume it with a different network or loss."""
     path = workdir / checkpoints.CONFIG_FILE
@@ -341,10 +354,7 @@ def _open_data(config: ml_collections.ConfigDict, settings: losses.LossSettings)
               "pairs (train.relight_fraction > 0)", file=sys.stderr)
         relight_self = 0.0
     # A same-frame pair's target may be seen through a rotated rig (a pose (R, 0) that is exact).
-    self_rotation = tuple(float(x) for x in train_cfg.get("relight_self_rotation_deg", (0.0, 0.0, 0.0)))
-    if len(self_rotation) != 3 or not all(0.0 <= x <= 30.0 for x in self_rotation):
-        raise ValueError("config field 'train.relight_self_rotation_deg' must be three bounds in [0, 30] degrees "
-                         f"(pitch, yaw, roll), got {self_rotation}")
+    self_rotation = _rotation_bounds(train_cfg, "relight_self_rotation_deg")
     if any(self_rotation) and relight_self == 0:
         print("warning: train.relight_self_rotation_deg is ignored: it rotates same-frame pairs "
               "(train.relight_self_fraction > 0)", file=sys.stderr)
