@@ -123,6 +123,30 @@ def test_settings_reject_bad_values():
         state_lib.create_optimizer(config.train)
 
 
+def test_learning_rate_decays_linearly_over_the_final_share_of_steps():
+    # Adam on a constant gradient moves each step by its learning rate exactly (m / sqrt(v) = 1 after
+    # bias correction, up to eps), so the steps trace the schedule: 1e-3 for 6 steps, then 4, 3, 2, 1
+    # quarters of it over the last 40 % of 10 steps.
+    config = tiny_config(lr=1e-3, grad_clip_norm=0.0, lr_decay_fraction=0.4)
+    config.train.num_steps = 10
+    tx = state_lib.create_optimizer(config.train)
+    params = {"w": jnp.zeros(3)}
+    opt_state = tx.init(params)
+    grad = {"w": jnp.array([0.5, -2.0, 1.0])}
+    steps = []
+    for _ in range(10):
+        updates, opt_state = tx.update(grad, opt_state, params)
+        steps.append(float(-updates["w"][0]))
+    expected = [1e-3] * 6 + [1e-3 * k / 4 for k in (4, 3, 2, 1)]
+    np.testing.assert_allclose(steps, expected, rtol=1e-4)
+    constant = state_lib.create_optimizer(tiny_config(lr=1e-3, grad_clip_norm=0.0).train)
+    updates, _ = constant.update(grad, constant.init(params), params)
+    np.testing.assert_allclose(-updates["w"], 1e-3 * np.sign(grad["w"]), rtol=1e-4)
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ValueError, match="train.lr_decay_fraction"):
+            state_lib.create_optimizer(tiny_config(lr_decay_fraction=bad).train)
+
+
 def _run(num_devices, host_state, batch, steps, key=1):
     fn, mesh, _ = compiled_step(num_devices)
     state = parallel.replicate(host_state, mesh)

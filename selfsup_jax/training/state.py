@@ -6,6 +6,7 @@ for the structure it restores into, the loop for step 0.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import flax.struct
@@ -41,7 +42,10 @@ def create_optimizer(train_config) -> optax.GradientTransformation:
     """Adam with the configured learning rate, after optional global-norm clipping.
 
     Args:
-      train_config: the config's `train` sub-dict (`lr`, `grad_clip_norm`: 0 = off).
+      train_config: the config's `train` sub-dict (`lr`, `grad_clip_norm`: 0 = off; optional
+        `lr_decay_fraction`: the learning rate falls linearly from `lr` to 0 over this share of the
+        final `num_steps` steps, so the last weights are not one noisy step of a constant-rate walk;
+        0 or absent = constant).
     """
     lr = float(train_config.lr)
     if not lr > 0:
@@ -49,8 +53,25 @@ def create_optimizer(train_config) -> optax.GradientTransformation:
     clip = float(train_config.grad_clip_norm)
     if clip < 0:
         raise ValueError(f"config field 'train.grad_clip_norm' must be >= 0 (0 = off), got {clip}")
-    adam = optax.adam(lr)
+    decay = float(train_config.get("lr_decay_fraction", 0.0))
+    if not 0.0 <= decay <= 1.0:
+        raise ValueError(f"config field 'train.lr_decay_fraction' must be in [0, 1], got {decay}")
+    adam = optax.adam(lr_schedule(lr, int(train_config.num_steps), decay) if decay > 0 else lr)
     return optax.chain(optax.clip_by_global_norm(clip), adam) if clip > 0 else adam
+
+
+def lr_schedule(lr: float, num_steps: int, decay_fraction: float) -> optax.Schedule:
+    """Learning rate of update k (0-based): `lr` up to the last ceil(decay_fraction · num_steps) updates,
+    then falling linearly, reaching lr / (decay steps) at the final update (never 0 within the run)."""
+    if num_steps < 1:
+        raise ValueError(f"lr_schedule: num_steps must be >= 1, got {num_steps}")
+    decay_steps = max(1, int(math.ceil(decay_fraction * num_steps)))
+
+    def schedule(count):
+        # Update `start` still has (almost) the full rate; update num_steps - 1 has lr / decay_steps.
+        remaining = jnp.clip(num_steps - count, 1, decay_steps)
+        return lr * remaining / decay_steps
+    return schedule
 
 
 def create_train_state(params: Any, tx: optax.GradientTransformation) -> TrainState:
