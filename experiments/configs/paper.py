@@ -49,7 +49,8 @@ def get_config(arg=None):
     config.train.eval_every = 2_000  # steps between validation runs
     config.train.checkpoint_every = 2_000  # steps between checkpoints
     config.train.grad_clip_norm = 0.0  # clip gradients to this global norm (0 = off)
-    # Share of the final steps over which the learning rate falls linearly to 0 (0 = constant, the paper).
+    # Share of the final steps over which the learning rate falls linearly towards 0, the last step at
+    # lr / (those steps) (0 = constant, the paper).
     config.train.lr_decay_fraction = 0.0
     config.train.num_devices = 0  # data-parallel devices (0 = all); batch_size must divide evenly
     config.train.num_val_pairs = 256  # validation pairs evaluated at each eval (0 = all of pairs_val)

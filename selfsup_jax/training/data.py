@@ -223,6 +223,14 @@ def intrinsics_of(calibration) -> list[float]:
     return [float(getattr(calibration, n)) for n in _INTRINSICS]
 
 
+def _rotation_pose(R: np.ndarray | None) -> np.ndarray:
+    """(4, 4) pose (R, 0); the identity for None."""
+    T = np.eye(4)
+    if R is not None:
+        T[:3, :3] = R
+    return T
+
+
 def relight_candidates(brightness: dict[str, float], min_share: float) -> set[str]:
     """Drives bright enough to be re-lit towards night: mean brightness (`data.experience.mean_brightness`,
     no pose or label) at least `min_share` of the brightest drive's (0 = every drive)."""
@@ -367,11 +375,7 @@ class PairLoader:
         """(4, 4) pose of the target as loaded relative to the target frame as recorded: (R, 0) for a
         rotated same-frame pair (`view_rotation`), else the identity. Ground truth of what a pair loads
         is this pose times the recorded frames' relative pose (monitoring)."""
-        T = np.eye(4)
-        R = self.view_rotation(row)
-        if R is not None:
-            T[:3, :3] = R
-        return T
+        return _rotation_pose(self.view_rotation(row))
 
     def ground_truth(self, rows: Sequence[Row]) -> np.ndarray:
         """(B, 4, 4) ground-truth T_ts of what `load_rows` loads for `rows` (the effective frames, a
@@ -435,7 +439,7 @@ class PairLoader:
             if R is not None:
                 fields["target_image"][j], fields["target_disparity"][j] = relight_lib.rotate_view(
                     fields["target_image"][j], fields["target_disparity"][j], R, *camera)
-                prior[j] = self.view_pose(row) @ prior[j]
+                prior[j] = _rotation_pose(R) @ prior[j]
         if self.ground_truth_teacher:
             prior, valid = self.ground_truth(drawn), np.ones(len(rows), bool)
         return make_batch(

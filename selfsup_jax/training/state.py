@@ -43,9 +43,9 @@ def create_optimizer(train_config) -> optax.GradientTransformation:
 
     Args:
       train_config: the config's `train` sub-dict (`lr`, `grad_clip_norm`: 0 = off; optional
-        `lr_decay_fraction`: the learning rate falls linearly from `lr` to 0 over this share of the
-        final `num_steps` steps, so the last weights are not one noisy step of a constant-rate walk;
-        0 or absent = constant).
+        `lr_decay_fraction`: the learning rate falls linearly from `lr` towards 0 over this share of
+        the final `num_steps` steps (`lr_schedule`), so the last weights are not one noisy step of a
+        constant-rate walk; 0 or absent = constant).
     """
     lr = float(train_config.lr)
     if not lr > 0:
