@@ -258,7 +258,8 @@ def _run_main_job(config: ml_collections.ConfigDict, workdir: pathlib.Path) -> d
         learned = {}
         paths = {}
         for name, run_dir in learned_runs.items():
-            trained = checkpoints.load_learned(run_dir, eval_config.checkpoint, main_train.model)
+            trained = checkpoints.load_learned(run_dir, eval_config.checkpoint, main_train.model,
+                                               averaged=bool(eval_config.get("averaged_weights", True)))
             if eval_config.export:
                 checkpoints.export_next_to(trained)
             learned[name] = (trained.params, trained.config.model)

@@ -274,3 +274,41 @@ def test_rmse_ratio_compares_the_same_frames():
     success = np.array([True, True, False, False])
     s = report_lib.summarize(success, np.zeros(4), lateral, np.zeros(4), identity_lateral=lateral_identity)
     assert s["lateral_rmse_over_identity"] == pytest.approx(1.0)
+
+
+def test_learned_cell_divisor_takes_one_keypoint_per_smaller_cell_of_the_same_logits():
+    # The extractor with divisor 4 (cells of 16 // 4 = 4 px) against a NumPy softmax expectation over
+    # every 4x4 block of the network's own per-pixel logits.
+    import jax
+
+    from selfsup_jax.extractor.inference import _network_outputs, make_extractor
+    from selfsup_jax.training.state import init_params
+    from training_data import tiny_config
+
+    config = tiny_config()
+    model = config.model
+    assert model.cell_size == 16
+    params = init_params(config, jax.random.key(0))
+    image = np.random.default_rng(3).integers(0, 256, (model.image_height, model.image_width, 3), dtype=np.uint8)
+    small = methods.evaluation_model_config(model, 4)
+    assert small.cell_size == 4 and model.cell_size == 16  # the training's config is left as it is
+    keypoints = np.asarray(make_extractor(params, small)(image).keypoints)
+    out = _network_outputs(params, image, model)  # the network's per-pixel logits
+    logits = np.asarray(out.keypoint_logits[0], np.float64) / float(model.softmax_temperature)
+    expected = []
+    for r in range(0, model.image_height, 4):
+        for c in range(0, model.image_width, 4):
+            block = logits[r:r + 4, c:c + 4]
+            w = np.exp(block - block.max())
+            w /= w.sum()
+            vv, uu = np.mgrid[r:r + 4, c:c + 4]
+            expected.append(((w * uu).sum(), (w * vv).sum()))
+    assert keypoints.shape == (model.image_height * model.image_width // 16, 2)
+    np.testing.assert_allclose(keypoints, np.array(expected), atol=2e-3)
+    assert methods.evaluation_model_config(model, 1) is model
+    assert methods.evaluation_model_config(dict(model), 32)["cell_size"] == 1
+    with pytest.raises(methods.EvaluationError, match="learned_cell_divisor"):
+        methods.evaluation_model_config(model, 0)
+    odd = dict(model, cell_size=9, image_height=27, image_width=45)
+    with pytest.raises(methods.EvaluationError, match="learned_cell_divisor.*do not tile"):
+        methods.evaluation_model_config(odd, 2)  # cells of 4 px on 45x27 images

@@ -147,6 +147,103 @@ def test_learning_rate_decays_linearly_over_the_final_share_of_steps():
             state_lib.create_optimizer(tiny_config(lr_decay_fraction=bad).train)
 
 
+def test_moving_average_follows_the_steps_and_leaves_them_alone():
+    # The average is a_k = d a_(k-1) + (1 - d) p_k from a_0 = p_0 (a NumPy recursion over the parameters
+    # each step returns); the parameters themselves are those of a training without an average.
+    from selfsup_jax.training import step as step_lib
+
+    decay = 0.75
+    config = tiny_config(ema_decay=decay)
+    state, model, tx = state_lib.create_state(config, jax.random.key(0))
+    plain, _, _ = state_lib.create_state(tiny_config(), jax.random.key(0))
+    assert plain.average_params is None and plain.inference_params is plain.params
+    for a, p in zip(jax.tree.leaves(state.average_params), jax.tree.leaves(state.params)):
+        assert np.asarray(a).tobytes() == np.asarray(p).tobytes()
+    mesh = parallel.make_mesh(1)
+    settings = losses.settings_from_config(config)
+    averaged_step = step_lib.make_train_step(model, tx, settings, mesh, ema_decay=decay)
+    plain_step = step_lib.make_train_step(model, tx, settings, mesh)
+    batch = plane_batch(np.random.default_rng(0), 2, 32, 64)
+    expected = [np.asarray(x, np.float64) for x in jax.tree.leaves(state.params)]
+    for k in range(3):
+        key = jax.random.key(k)
+        state, _ = averaged_step(state, parallel.shard_batch(batch, mesh), key)
+        plain, _ = plain_step(plain, parallel.shard_batch(batch, mesh), key)
+        params = [np.asarray(x, np.float64) for x in jax.tree.leaves(state.params)]
+        expected = [decay * a + (1 - decay) * p for a, p in zip(expected, params)]
+        for got, want in zip(jax.tree.leaves(state.average_params), expected):
+            np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-7)
+        for a, b in zip(jax.tree.leaves(state.params), jax.tree.leaves(plain.params)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-8)
+    moved = max(float(np.max(np.abs(np.asarray(a) - np.asarray(p))))
+                for a, p in zip(jax.tree.leaves(state.average_params), jax.tree.leaves(state.params)))
+    assert moved > 0, "the average should lag behind the parameters"
+    assert state.inference_params is state.average_params
+
+    # A step with a non-finite loss leaves the average where it was.
+    params = jax.tree.map(np.array, jax.device_get(state.params))
+    params["keypoint_decoder"]["head"]["bias"][...] = np.nan
+    before = jax.device_get(state.average_params)
+    poisoned, metrics = averaged_step(state.replace(params=params), parallel.shard_batch(batch, mesh),
+                                      jax.random.key(9))
+    assert float(metrics["skipped"]) == 1.0
+    for a, b in zip(jax.tree.leaves(before), jax.tree.leaves(poisoned.average_params)):
+        assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match="train.ema_decay"):
+            state_lib.create_state(tiny_config(ema_decay=bad), jax.random.key(0))
+
+
+def test_checkpoint_with_an_average_loads_it_unless_asked_for_the_last_weights(tmp_path):
+    from selfsup_jax.training import checkpoints
+
+    config = tiny_config(ema_decay=0.5)
+    state, _, _ = state_lib.create_state(config, jax.random.key(0))
+    average = jax.tree.map(lambda x: x + 1.0, state.params)
+    state = state.replace(average_params=average)
+    checkpoints.write_config(tmp_path, config)
+    manager = checkpoints.checkpoint_manager(tmp_path)
+    checkpoints.save(manager, 5, state, {checkpoints.BEST_METRIC: 1.0})
+    manager.close()
+    checkpoints.write_checksums(tmp_path / checkpoints.CHECKPOINT_DIR / "5")
+    for averaged, want in ((True, average), (False, state.params)):
+        got = checkpoints.load_learned(tmp_path, "best", averaged=averaged).params
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+            assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+
+
+def test_checkpoint_written_before_the_average_existed_still_loads_and_resumes(tmp_path):
+    # A state saved as a dataclass with only the four original fields (written here with Orbax
+    # directly, as earlier versions did) reads into today's state, with no average.
+    import flax.struct
+    import orbax.checkpoint as ocp
+
+    from selfsup_jax.training import checkpoints
+
+    @flax.struct.dataclass
+    class EarlierState:
+        step: jax.Array
+        params: object
+        opt_state: object
+        skipped_steps: jax.Array
+
+    config = tiny_config()
+    state, _, _ = state_lib.create_state(config, jax.random.key(0))
+    params = jax.tree.map(lambda x: x + 0.25, state.params)
+    earlier = EarlierState(jnp.asarray(7, jnp.int32), params, state.opt_state, jnp.asarray(1, jnp.int32))
+    checkpoints.write_config(tmp_path, config)
+    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as checkpointer:
+        checkpointer.save((tmp_path / checkpoints.CHECKPOINT_DIR / "7").absolute(),
+                          args=ocp.args.Composite(state=ocp.args.StandardSave(earlier)))
+    loaded = checkpoints.load_learned(tmp_path, "latest")
+    assert loaded.step == 7
+    for a, b in zip(jax.tree.leaves(loaded.params), jax.tree.leaves(params)):
+        assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+    step, resumed = checkpoints.restore_latest(tmp_path, state, warn=lambda message: None)
+    assert step == 7 and int(resumed.skipped_steps) == 1 and resumed.average_params is None
+    assert isinstance(resumed, state_lib.TrainState)
+
+
 def _run(num_devices, host_state, batch, steps, key=1):
     fn, mesh, _ = compiled_step(num_devices)
     state = parallel.replicate(host_state, mesh)

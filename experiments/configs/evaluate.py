@@ -22,6 +22,8 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.methods = ("learned", "learned_sparse", "orb", "sift", "akaze")
     c.associations = ("ground_truth", "stage1")      # keyframe association(s) to report
     c.checkpoint = "best"                 # 'best' or 'latest' checkpoint of the workdir
+    c.averaged_weights = True             # its moving average of the weights where it has one (train.ema_decay)
+    c.learned_cell_divisor = 1            # learned keypoints in cells of model.cell_size / this (divisor² as many)
     c.export = True                       # write the jax.export extractor next to that checkpoint
     c.frame_stride = 1                    # evaluate every n-th repeat frame
     c.max_frames = 0                      # at most this many repeat frames per pair (0 = all)
@@ -128,6 +130,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.localization.num_hypotheses = 64
         c.localization.min_inliers = 6
         c.classical.max_keypoints = 200
+        c.learned_cell_divisor = 1
         c.stage1.matching = pairs_config.get_config("tiny")
         c.stage1.matching.sampling.num_train = 16
         c.stage1.matching.sampling.num_val = 4

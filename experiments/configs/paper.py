@@ -52,6 +52,9 @@ def get_config(arg=None):
     # Share of the final steps over which the learning rate falls linearly towards 0, the last step at
     # lr / (those steps) (0 = constant, the paper).
     config.train.lr_decay_fraction = 0.0
+    # Weight of the old average in a moving average of the parameters, updated after every step (0 = none
+    # kept). Where it is kept it is the network validated, exported and evaluated.
+    config.train.ema_decay = 0.0
     config.train.num_devices = 0  # data-parallel devices (0 = all); batch_size must divide evenly
     config.train.num_val_pairs = 256  # validation pairs evaluated at each eval (0 = all of pairs_val)
     # Training pairs (the first steps' batches) whose target kind and error are logged at each validation

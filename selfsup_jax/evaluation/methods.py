@@ -226,12 +226,41 @@ def _superpoint_detector(config: Any) -> tuple[Any, superpoint.SuperPointSetting
     return variables, settings
 
 
+def evaluation_model_config(model_config: Any, divisor: int) -> Any:
+    """The model config the learned features are extracted with: keypoint cells of side
+    max(1, model.cell_size // `divisor`) (config field 'learned_cell_divisor'), up to divisor² times the
+    keypoints the network was trained with, from the same network and descriptor maps. 1 = as trained.
+
+    The spatial softmax picks one keypoint per cell from the network's per-pixel logits, so smaller
+    cells than in training are only more keypoints of the same features (BUILD_NOTES, "Night").
+    """
+    divisor = int(divisor)
+    if divisor < 1:
+        raise EvaluationError(f"config field 'learned_cell_divisor' must be >= 1 (1 = the training's cells), "
+                              f"got {divisor}")
+    cell = int(model_config.get("cell_size", 16))
+    if divisor == 1:
+        return model_config
+    small = max(1, cell // divisor)
+    height, width = (int(model_config.get(k, 0) or 0) for k in ("image_height", "image_width"))
+    if height % small or width % small:
+        raise EvaluationError(f"config field 'learned_cell_divisor': cells of {small} px (model.cell_size {cell} "
+                              f"// {divisor}) do not tile the {width}x{height} images; choose a divisor of {cell}")
+    if isinstance(model_config, dict):
+        return {**model_config, "cell_size": small}
+    out = model_config.copy_and_resolve_references()
+    with out.unlocked():
+        out.cell_size = small
+    return out
+
+
 def build_methods(config: Any, settings: LocalizationSettings, learned: dict[str, tuple[Any, Any]]):
     """Method objects by name, in table order (unavailable ones map to the reason, a str), and the
     detection caches shared by the variants of each classical detector and of SuperPoint ({method: {...}}).
 
     'learned' in `config.methods` stands for every entry of `learned` ({name: (params, model config)}),
-    matched with `settings.matcher`; 'learned_sparse' adds a row '<name>_sparse' per entry with
+    its keypoints in cells of `config.learned_cell_divisor` (`evaluation_model_config`), matched with
+    `settings.matcher`; 'learned_sparse' adds a row '<name>_sparse' per entry with
     mutual-nearest-neighbour matching of the two frames' own keypoints. 'superpoint' is unavailable
     without its weights file; a file that exists but is not valid SuperPoint weights is an error.
     """
@@ -251,9 +280,10 @@ def build_methods(config: Any, settings: LocalizationSettings, learned: dict[str
             if not learned:
                 raise EvaluationError(f"method '{spec}' needs trained parameters (a workdir with a checkpoint)")
             sparse = spec == "learned_sparse"
+            divisor = int(config.get("learned_cell_divisor", 1))
             for name, (params, model_config) in learned.items():
                 methods[f"{name}_sparse" if sparse else name] = LearnedMethod(
-                    params, model_config, dataclasses.replace(settings, matcher="sparse") if sparse else settings,
+                    params, evaluation_model_config(model_config, divisor), dataclasses.replace(settings, matcher="sparse") if sparse else settings,
                     int(config.batch_size))
             continue
         method = spec.partition(":")[0]

@@ -363,7 +363,8 @@ def evaluate(config: Any, workdir: str | pathlib.Path | None, data_dir: str | pa
     if "learned" in config.methods:
         if not workdir:
             raise EvaluationError("method 'learned' needs --workdir (a training work directory)")
-        trained = checkpoints.load_learned(workdir, config.checkpoint)
+        trained = checkpoints.load_learned(workdir, config.checkpoint,
+                                           averaged=bool(config.get("averaged_weights", True)))
         learned, checkpoint = {"learned": (trained.params, trained.config.model)}, str(trained.path)
         if config.export:
             checkpoints.export_next_to(trained)

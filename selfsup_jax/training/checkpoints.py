@@ -25,6 +25,7 @@ part of the checkpoint: they are neither recorded nor checked.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import pathlib
@@ -42,7 +43,7 @@ from orbax.checkpoint import checkpoint_managers
 
 from selfsup_jax import atomic, plain
 from selfsup_jax.extractor import export
-from selfsup_jax.training.state import create_state
+from selfsup_jax.training.state import TrainState, create_state
 
 CONFIG_FILE = "config.json"
 CHECKPOINT_DIR = "checkpoints"
@@ -279,6 +280,20 @@ def _storage_error(error: BaseException) -> OSError | None:
     return None
 
 
+def _tree(state: Any) -> Any:
+    """What is written of a state: a TrainState as a dict of its fields, those that are None (no moving
+    average kept) left out, so that checkpoints written before a field existed read as they are."""
+    if not isinstance(state, TrainState):
+        return state
+    fields = ((f.name, getattr(state, f.name)) for f in dataclasses.fields(state))
+    return {name: value for name, value in fields if value is not None}
+
+
+def _state(tree: Any, target: Any) -> Any:
+    """The restored `tree` as the type of `target` (a TrainState again where the target is one)."""
+    return TrainState(**tree) if isinstance(target, TrainState) else tree
+
+
 def save(manager: ocp.CheckpointManager, step: int, state: Any, metrics: dict | None = None) -> None:
     """Saves `state` at `step`; `metrics` (with BEST_METRIC) marks a validated checkpoint.
 
@@ -288,7 +303,7 @@ def save(manager: ocp.CheckpointManager, step: int, state: Any, metrics: dict | 
     """
     directory = pathlib.Path(manager.directory)
     try:
-        manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state)), metrics=metrics,
+        manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(_tree(state))), metrics=metrics,
                      force=True)
         manager.wait_until_finished()
     except Exception as e:  # noqa: BLE001 (re-raised below unless it is a storage error)
@@ -307,17 +322,17 @@ def save(manager: ocp.CheckpointManager, step: int, state: Any, metrics: dict | 
 
 def restore(manager: ocp.CheckpointManager, step: int, target: Any) -> Any:
     """Restores the state saved at `step` with the structure, dtypes and shardings of `target`."""
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _tree(target))
     restored = manager.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
-    return restored.state
+    return _state(restored.state, target)
 
 
 def _restore_folder(step_dir: pathlib.Path, target: Any) -> Any:
     """Restores one checkpoint folder without a manager (which would parse every checkpoint's metrics)."""
-    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, target)
+    abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _tree(target))
     with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as checkpointer:
         restored = checkpointer.restore(step_dir, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract)))
-    return restored.state
+    return _state(restored.state, target)
 
 
 def _set_aside(workdir: pathlib.Path, step_dir: pathlib.Path) -> pathlib.Path:
@@ -431,8 +446,11 @@ def _choose(workdir: str | pathlib.Path, which: str) -> tuple[int, pathlib.Path]
     return found[-1]
 
 
-def load_trained(workdir: str | pathlib.Path, which: str = "best") -> Trained:
+def load_trained(workdir: str | pathlib.Path, which: str = "best", averaged: bool = True) -> Trained:
     """Parameters of the best (by validation inliers) or latest checkpoint of a work directory.
+
+    A training with a moving average of its weights (`train.ema_decay`) is read as that average, the
+    network it validated and exported, unless `averaged` is False (then its last weights).
 
     'best' falls back to the latest checkpoint when no checkpoint was validated. Only the checkpoint
     loaded is verified (`verify`); when it is damaged, the CheckpointError names its step, folder and
@@ -456,7 +474,7 @@ def load_trained(workdir: str | pathlib.Path, which: str = "best") -> Trained:
     except Exception as e:  # noqa: BLE001 (TensorStore raises many types for unreadable files)
         # A ValueError: load_learned adds the arrays that do not fit the config, if any.
         raise CheckpointError(f"checkpoint step {step} ({path}) cannot be restored ({_short(e)})") from e
-    return Trained(state.params, config, int(step), path)
+    return Trained(state.inference_params if averaged else state.params, config, int(step), path)
 
 
 def _shape_mismatches(checkpoint_dir: pathlib.Path, config: Any) -> list[str]:
@@ -486,7 +504,8 @@ def _shape_mismatches(checkpoint_dir: pathlib.Path, config: Any) -> list[str]:
     return out
 
 
-def load_learned(workdir: str | pathlib.Path, which: str = "best", requested_model: Any = None) -> Trained:
+def load_learned(workdir: str | pathlib.Path, which: str = "best", requested_model: Any = None,
+                 averaged: bool = True) -> Trained:
     """The trained network of a work directory (`load_trained`), with errors that name the remedy.
 
     Args:
@@ -494,6 +513,7 @@ def load_learned(workdir: str | pathlib.Path, which: str = "best", requested_mod
       which: 'best' or 'latest'.
       requested_model: optional model config the caller expects; any field that differs from the
         saved config.json's model section is an error naming it.
+      averaged: read a checkpoint's moving average of the weights where it has one (`load_trained`).
     """
     workdir = pathlib.Path(workdir)
     config_path = workdir / CONFIG_FILE
@@ -511,7 +531,7 @@ def load_learned(workdir: str | pathlib.Path, which: str = "best", requested_mod
         raise CheckpointError(f"{directory}: no checkpoint found (train first: python -m experiments.train "
                               f"--workdir={workdir} ...)")
     try:
-        return load_trained(workdir, which)
+        return load_trained(workdir, which, averaged)
     except (ValueError, TypeError, KeyError) as e:
         folders = sorted((p for p in directory.iterdir() if p.name.isdigit()), key=lambda p: int(p.name))
         mismatches = _shape_mismatches(folders[-1], saved) if folders else []

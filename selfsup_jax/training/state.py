@@ -30,12 +30,36 @@ class TrainState:
       opt_state: optax state of the optimiser.
       skipped_steps: () int32, steps whose update was dropped because the loss or a gradient was not
         finite.
+      average_params: an exponential moving average of `params` over the steps (`train.ema_decay`), or
+        None when the config keeps none. Where it exists it is the network that is validated, exported
+        and evaluated (`inference_params`): one noisy step of a constant-rate walk matters less.
     """
 
     step: jax.Array
     params: Any
     opt_state: Any
     skipped_steps: jax.Array
+    average_params: Any = None
+
+    @property
+    def inference_params(self) -> Any:
+        """The parameters to validate, export and evaluate: the moving average where one is kept."""
+        return self.params if self.average_params is None else self.average_params
+
+
+def ema_decay(train_config) -> float:
+    """Config field train.ema_decay in [0, 1): the weight of the old average at each step (0 = none kept)."""
+    decay = float(train_config.get("ema_decay", 0.0))
+    if not 0.0 <= decay < 1.0:
+        raise ValueError(f"config field 'train.ema_decay' must be in [0, 1) (0 = no average), got {decay}")
+    return decay
+
+
+def update_average(average: Any, params: Any, decay: float) -> Any:
+    """average + (1 - decay) (params - average), leaf by leaf; None stays None (no average kept)."""
+    if average is None:
+        return None
+    return jax.tree.map(lambda a, p: a + (1.0 - decay) * (p - a), average, params)
 
 
 def create_optimizer(train_config) -> optax.GradientTransformation:
@@ -74,13 +98,15 @@ def lr_schedule(lr: float, num_steps: int, decay_fraction: float) -> optax.Sched
     return schedule
 
 
-def create_train_state(params: Any, tx: optax.GradientTransformation) -> TrainState:
-    """Step 0 state for `params` (float32 parameters) and the optimiser `tx`."""
+def create_train_state(params: Any, tx: optax.GradientTransformation, average: bool = False) -> TrainState:
+    """Step 0 state for `params` (float32 parameters) and the optimiser `tx`; with `average`, a moving
+    average of the parameters that starts at them."""
     return TrainState(
         step=jnp.zeros((), jnp.int32),
         params=params,
         opt_state=tx.init(params),
         skipped_steps=jnp.zeros((), jnp.int32),
+        average_params=jax.tree.map(jnp.copy, params) if average else None,
     )
 
 
@@ -102,4 +128,5 @@ def create_state(config: ml_collections.ConfigDict,
                  key: jax.Array) -> tuple[TrainState, FeatureNet, optax.GradientTransformation]:
     """(TrainState at step 0, model, optimiser) described by a training config."""
     tx = create_optimizer(config.train)
-    return create_train_state(init_params(config, key), tx), feature_net_from_config(config.model), tx
+    state = create_train_state(init_params(config, key), tx, average=ema_decay(config.train) > 0)
+    return state, feature_net_from_config(config.model), tx

@@ -23,6 +23,7 @@ from selfsup_jax import geometry
 from selfsup_jax.features import matching
 from selfsup_jax.training import losses
 from selfsup_jax.training.parallel import batch_sharding, replicated
+from selfsup_jax.training import state as state_lib
 from selfsup_jax.training.state import TrainState
 
 
@@ -162,11 +163,12 @@ def _loss_fn(params, model, batch: Batch, key, settings: losses.LossSettings):
 
 
 def train_step(state: TrainState, batch: Batch, key: jax.Array, *, model: nn.Module,
-               tx: optax.GradientTransformation, settings: losses.LossSettings):
+               tx: optax.GradientTransformation, settings: losses.LossSettings, ema_decay: float = 0.0):
     """One EM step: E-step (RANSAC + SVD) and an optimiser step on the M-step loss.
 
-    A non-finite loss or gradient leaves params and optimiser state exactly as they were; the step
-    counter still advances and `skipped_steps` counts the event.
+    A non-finite loss or gradient leaves params, optimiser state and the parameters' moving average
+    exactly as they were; the step counter still advances and `skipped_steps` counts the event. The
+    moving average (where the state keeps one) moves towards the new parameters by (1 - ema_decay).
 
     Returns:
       (new state, metrics): metrics are () float32 scalars: loss, grad_norm, num_inliers,
@@ -182,11 +184,13 @@ def train_step(state: TrainState, batch: Batch, key: jax.Array, *, model: nn.Mod
     params = optax.apply_updates(state.params, updates)
     keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)
     skipped = jnp.logical_not(finite).astype(jnp.int32)
+    average = state_lib.update_average(state.average_params, params, ema_decay)
     new_state = TrainState(
         step=state.step + 1,
         params=keep(params, state.params),
         opt_state=keep(opt_state, state.opt_state),
         skipped_steps=state.skipped_steps + skipped,
+        average_params=None if average is None else keep(average, state.average_params),
     )
     metrics = dict(aux, loss=loss, grad_norm=grad_norm, skipped=skipped.astype(jnp.float32),
                    skipped_steps=new_state.skipped_steps.astype(jnp.float32))
@@ -211,13 +215,14 @@ def eval_step(params: Any, batch: Batch, key: jax.Array, *, model: nn.Module,
 
 
 def make_train_step(model: nn.Module, tx: optax.GradientTransformation,
-                    settings: losses.LossSettings, mesh: jax.sharding.Mesh):
-    """Jitted `train_step(state, batch, key) -> (state, metrics)` over `mesh`.
+                    settings: losses.LossSettings, mesh: jax.sharding.Mesh, ema_decay: float = 0.0):
+    """Jitted `train_step(state, batch, key) -> (state, metrics)` over `mesh` (`ema_decay`: the moving
+    average's, for a state that keeps one).
 
     The batch must be placed with `parallel.shard_batch` (or be host arrays: jit then places them);
     the state and the metrics are replicated.
     """
-    fn = functools.partial(train_step, model=model, tx=tx, settings=settings)
+    fn = functools.partial(train_step, model=model, tx=tx, settings=settings, ema_decay=float(ema_decay))
     rep = replicated(mesh)
     return jax.jit(fn, in_shardings=(rep, batch_sharding(mesh), rep), out_shardings=(rep, rep),
                    donate_argnums=(0,))

@@ -496,7 +496,7 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
     manager = checkpoints.checkpoint_manager(workdir)
     if start is not None:
         # The resumed step's extractor, written again if a kill or damage left it missing.
-        checkpoints.finish(pathlib.Path(manager.directory) / str(start), state.params, config.model)
+        checkpoints.finish(pathlib.Path(manager.directory) / str(start), state.inference_params, config.model)
         print(f"resuming {workdir} from step {start}", flush=True)
     log = MetricsLog(workdir / METRICS_FILE)
     log.truncate(start)
@@ -504,13 +504,13 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
 
     batch_size = int(train_cfg.batch_size)
     temporal = float(train_cfg.temporal_fraction), int(train_cfg.temporal_max_gap)
-    train_step = step_lib.make_train_step(model, tx, settings, mesh)
+    train_step = step_lib.make_train_step(model, tx, settings, mesh, state_lib.ema_decay(train_cfg))
     monitor = _Monitor(data, settings, step_lib.make_eval_step(model, settings, mesh), mesh, root_key, log,
                        batch_size, seed, temporal)
     last_val: dict = {}
     if start == 0:
         monitor.teacher_record()
-        last_val = monitor(0, state.params)
+        last_val = monitor(0, state.inference_params)
         print(f"step 0 validation (untrained): {last_val}", flush=True)
 
     t0 = time.time()
@@ -534,13 +534,13 @@ def _train_and_evaluate(config: ml_collections.ConfigDict, workdir: pathlib.Path
                            TIME_KEY: {"wall": time.time(), "elapsed": time.time() - t0}})
             validated = step % eval_every == 0 or step == num_steps
             if validated:
-                last_val = monitor(step, state.params)
+                last_val = monitor(step, state.inference_params)
             if validated or step % ckpt_every == 0:
                 checkpoints.save(manager, step, state,
                                  {checkpoints.BEST_METRIC: last_val["median_inliers"]} if validated else None)
                 # The jax.export feature extractor of these parameters, inside the checkpoint's folder,
                 # then the checksums that mark the checkpoint complete.
-                checkpoints.finish(pathlib.Path(manager.directory) / str(step), state.params, config.model)
+                checkpoints.finish(pathlib.Path(manager.directory) / str(step), state.inference_params, config.model)
             progress.update(extra=(f"loss {last_train.get('loss', float('nan')):.4g} "
                                    f"inliers {last_train.get('num_inliers', float('nan')):.1f} "
                                    f"val median inliers {last_val.get('median_inliers', float('nan')):.1f}"))
