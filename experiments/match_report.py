@@ -113,12 +113,10 @@ def main(argv):
     # The initialisation `experiments.train` starts from.
     init_key = jax.random.fold_in(jax.random.key(int(config.train.seed)), 0)
     state, model, _ = state_lib.create_state(config, init_key)
+    params = state.params
     if _WORKDIR.value:
-        manager = checkpoints.checkpoint_manager(pathlib.Path(_WORKDIR.value))
-        step = manager.best_step() or manager.latest_step()
-        if step is None:
-            raise FileNotFoundError(f"--workdir={_WORKDIR.value}: no checkpoint in its 'checkpoints' folder")
-        state = checkpoints.restore(manager, step, state)
+        # The best checkpoint (the latest when none was validated), as the evaluation reads it.
+        params = checkpoints.load_learned(_WORKDIR.value, "best").params
     settings = losses.settings_from_config(config)
     fwd = jax.jit(lambda p, batch, key: step_lib.forward(model, p, batch, step_lib.pair_keys(key, batch.size),
                                                           settings))
@@ -143,7 +141,7 @@ def main(argv):
         if not rows:
             print(f"{name}: no pairs", flush=True)
             continue
-        report[name] = _pair_figures(fwd, state.params, loader, dataset, rows)
+        report[name] = _pair_figures(fwd, params, loader, dataset, rows)
         r = report[name]
         fmt = lambda x, spec: "n/a" if x is None else format(x, spec)
         print(f"{name}: soft-assignment error median {fmt(r['median_error_px'], '.1f')} px, within 2 px "

@@ -306,9 +306,14 @@ def test_learned_cell_divisor_takes_one_keypoint_per_smaller_cell_of_the_same_lo
     assert keypoints.shape == (model.image_height * model.image_width // 16, 2)
     np.testing.assert_allclose(keypoints, np.array(expected), atol=2e-3)
     assert methods.evaluation_model_config(model, 1) is model
-    assert methods.evaluation_model_config(dict(model), 32)["cell_size"] == 1
-    with pytest.raises(methods.EvaluationError, match="learned_cell_divisor"):
-        methods.evaluation_model_config(model, 0)
-    odd = dict(model, cell_size=9, image_height=27, image_width=45)
-    with pytest.raises(methods.EvaluationError, match="learned_cell_divisor.*do not tile"):
-        methods.evaluation_model_config(odd, 2)  # cells of 4 px on 45x27 images
+    assert methods.evaluation_model_config(dict(model), 16)["cell_size"] == 1
+    for bad in (0, 3, 32):
+        with pytest.raises(methods.EvaluationError, match="learned_cell_divisor"):
+            methods.evaluation_model_config(model, bad)
+    # The evaluation's learned method takes the divisor from its config.
+    config = evaluate_config.get_config("tiny")
+    config.methods, config.learned_cell_divisor = ("learned",), 4
+    settings = methods.LocalizationSettings.from_config(config.localization)
+    built, _ = methods.build_methods(config, settings, {"learned": (params, model)})
+    np.testing.assert_allclose(np.asarray(built["learned"].features([image])[0].keypoints), np.array(expected),
+                               atol=2e-3)

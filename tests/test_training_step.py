@@ -147,7 +147,7 @@ def test_learning_rate_decays_linearly_over_the_final_share_of_steps():
             state_lib.create_optimizer(tiny_config(lr_decay_fraction=bad).train)
 
 
-def test_moving_average_follows_the_steps_and_leaves_them_alone():
+def test_moving_average_follows_the_steps_and_leaves_them_alone(tmp_path):
     # The average is a_k = d a_(k-1) + (1 - d) p_k from a_0 = p_0 (a NumPy recursion over the parameters
     # each step returns); the parameters themselves are those of a training without an average.
     from selfsup_jax.training import step as step_lib
@@ -192,9 +192,21 @@ def test_moving_average_follows_the_steps_and_leaves_them_alone():
     for bad in (-0.1, 1.0):
         with pytest.raises(ValueError, match="train.ema_decay"):
             state_lib.create_state(tiny_config(ema_decay=bad), jax.random.key(0))
+    # A state with an average stepped without its decay would only copy the parameters: refused.
+    with pytest.raises(ValueError, match="ema_decay"):
+        plain_step(state, parallel.shard_batch(batch, mesh), jax.random.key(0))
+    # Resuming a work directory with the average switched on or off is refused, naming the field.
+    from selfsup_jax.training import checkpoints, train
+
+    for old_decay, new_decay in ((0.0, 0.9), (0.9, 0.0)):
+        workdir = tmp_path / f"resume_{old_decay}"
+        checkpoints.write_config(workdir, tiny_config(ema_decay=old_decay))
+        with pytest.raises(ValueError, match="train.ema_decay"):
+            train._check_resumable(workdir, tiny_config(ema_decay=new_decay))
+        train._check_resumable(workdir, tiny_config(ema_decay=old_decay))
 
 
-def test_checkpoint_with_an_average_loads_it_unless_asked_for_the_last_weights(tmp_path):
+def test_checkpoint_with_an_average_loads_it_unless_asked_for_the_last_weights(tmp_path, monkeypatch):
     from selfsup_jax.training import checkpoints
 
     config = tiny_config(ema_decay=0.5)
@@ -206,9 +218,15 @@ def test_checkpoint_with_an_average_loads_it_unless_asked_for_the_last_weights(t
     checkpoints.save(manager, 5, state, {checkpoints.BEST_METRIC: 1.0})
     manager.close()
     checkpoints.write_checksums(tmp_path / checkpoints.CHECKPOINT_DIR / "5")
+    written = []
+    monkeypatch.setattr(checkpoints, "write_extractor", lambda path, params, model: written.append(params))
     for averaged, want in ((True, average), (False, state.params)):
-        got = checkpoints.load_learned(tmp_path, "best", averaged=averaged).params
-        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+        trained = checkpoints.load_learned(tmp_path, "best", averaged=averaged)
+        for a, b in zip(jax.tree.leaves(trained.params), jax.tree.leaves(want)):
+            assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
+        # A missing extractor is written from the network the checkpoint validated: the average.
+        checkpoints.export_next_to(trained)
+        for a, b in zip(jax.tree.leaves(written[-1]), jax.tree.leaves(average)):
             assert np.asarray(a).tobytes() == np.asarray(b).tobytes()
 
 

@@ -23,7 +23,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     c.associations = ("ground_truth", "stage1")      # keyframe association(s) to report
     c.checkpoint = "best"                 # 'best' or 'latest' checkpoint of the workdir
     c.averaged_weights = True             # its moving average of the weights where it has one (train.ema_decay)
-    c.learned_cell_divisor = 1            # learned keypoints in cells of model.cell_size / this (divisor² as many)
+    # Learned keypoints in cells of model.cell_size / this: divisor² times the keypoints of the training,
+    # from the same network. 2 on the CPU config (cells of 4 px, 2048 keypoints): 12:00->22:00 Δθ RMSE
+    # 0.411 -> 0.327° on the main job's network, 0.408 -> 0.299 and 0.351 -> 0.289° on two others, success
+    # 89 -> 99 %, for 2.2x the learned matching time; 4 gained nothing more (BUILD_NOTES, "Night").
+    c.learned_cell_divisor = 2
     c.export = True                       # write the jax.export extractor next to that checkpoint
     c.frame_stride = 1                    # evaluate every n-th repeat frame
     c.max_frames = 0                      # at most this many repeat frames per pair (0 = all)

@@ -64,8 +64,9 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         # their noise on runs/s27's network (BUILD_NOTES, "Night: where the learned matches' bias sits").
         c.evaluate.frame_stride = 3
         # The classical methods at the learned keypoint budget too, when that budget is the smaller one
-        # (one keypoint per cell: 512 at 128x256 with 8x8 cells, above the classical 500, so not by default).
-        cell = c.train.model.cell_size
+        # (one keypoint per evaluation cell: 2048 at 128x256 with 4x4 cells, above the classical 500, so
+        # not by default).
+        cell = c.train.model.cell_size // c.evaluate.learned_cell_divisor
         cells = (c.world.camera.height // cell) * (c.world.camera.width // cell)
         # learned_sparse (mutual nearest neighbours, 0.12-0.25 m by day: BUILD_NOTES) is left out to keep
         # the job within 45 minutes with 16384 RANSAC hypotheses; --config.evaluate.methods adds it back.

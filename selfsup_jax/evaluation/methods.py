@@ -228,29 +228,26 @@ def _superpoint_detector(config: Any) -> tuple[Any, superpoint.SuperPointSetting
 
 def evaluation_model_config(model_config: Any, divisor: int) -> Any:
     """The model config the learned features are extracted with: keypoint cells of side
-    max(1, model.cell_size // `divisor`) (config field 'learned_cell_divisor'), up to divisor² times the
-    keypoints the network was trained with, from the same network and descriptor maps. 1 = as trained.
+    model.cell_size / `divisor` (config field 'learned_cell_divisor', a divisor of the cell size), so
+    divisor² times the keypoints the network was trained with, from the same network and descriptor
+    maps. 1 = as trained.
 
     The spatial softmax picks one keypoint per cell from the network's per-pixel logits, so smaller
-    cells than in training are only more keypoints of the same features (BUILD_NOTES, "Night").
+    cells than in training are only more keypoints of the same features (BUILD_NOTES, "Night: more
+    keypoints from the same network").
     """
     divisor = int(divisor)
-    if divisor < 1:
-        raise EvaluationError(f"config field 'learned_cell_divisor' must be >= 1 (1 = the training's cells), "
-                              f"got {divisor}")
     cell = int(model_config.get("cell_size", 16))
+    if divisor < 1 or cell % divisor:
+        raise EvaluationError(f"config field 'learned_cell_divisor' must be a divisor of the training's "
+                              f"model.cell_size ({cell}; 1 = its cells), got {divisor}")
     if divisor == 1:
         return model_config
-    small = max(1, cell // divisor)
-    height, width = (int(model_config.get(k, 0) or 0) for k in ("image_height", "image_width"))
-    if height % small or width % small:
-        raise EvaluationError(f"config field 'learned_cell_divisor': cells of {small} px (model.cell_size {cell} "
-                              f"// {divisor}) do not tile the {width}x{height} images; choose a divisor of {cell}")
     if isinstance(model_config, dict):
-        return {**model_config, "cell_size": small}
+        return {**model_config, "cell_size": cell // divisor}
     out = model_config.copy_and_resolve_references()
     with out.unlocked():
-        out.cell_size = small
+        out.cell_size = cell // divisor
     return out
 
 

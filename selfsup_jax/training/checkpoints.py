@@ -2,10 +2,12 @@
 
 Layout of WORKDIR:
   config.json          the training config (ConfigDict JSON): rebuilds the model
-  checkpoints/<step>/  Orbax checkpoints of the whole `TrainState` (item 'state'); the two latest and
-                       the best one by validation median inlier count are kept. Each also holds the
-                       exported extractor of its parameters (extractor.json + .jaxexport + _weights.npz) and CHECKSUMS.json, the
-                       size and BLAKE2 digest of every file, written once the checkpoint is complete
+  checkpoints/<step>/  Orbax checkpoints of the `TrainState` (item 'state': a dict of its fields that
+                       are not None); the two latest and the best one by validation median inlier count
+                       are kept. Each also holds the exported extractor of the network it validated (its
+                       moving average of the weights where one is kept, else its parameters;
+                       extractor.json + .jaxexport + _weights.npz) and CHECKSUMS.json, the size and
+                       BLAKE2 digest of every file, written once the checkpoint is complete
   checkpoints_corrupt/<step>/  checkpoints found damaged on resume, set aside (never deleted)
   metrics.jsonl        one JSON object per logged step (see `train.py`)
 
@@ -413,6 +415,9 @@ class Trained(NamedTuple):
     config: ml_collections.ConfigDict  # the full training config (config.model builds the network)
     step: int
     path: pathlib.Path  # the checkpoint folder
+    # The network the checkpoint validated and exports (its moving average where it keeps one); None:
+    # `params`.
+    exported_params: Any = None
 
 
 def _resume_hint(workdir: str | pathlib.Path) -> str:
@@ -450,7 +455,8 @@ def load_trained(workdir: str | pathlib.Path, which: str = "best", averaged: boo
     """Parameters of the best (by validation inliers) or latest checkpoint of a work directory.
 
     A training with a moving average of its weights (`train.ema_decay`) is read as that average, the
-    network it validated and exported, unless `averaged` is False (then its last weights).
+    network it validated and exported, unless `averaged` is False (then its last weights; 'best' is
+    still the checkpoint whose average validated best).
 
     'best' falls back to the latest checkpoint when no checkpoint was validated. Only the checkpoint
     loaded is verified (`verify`); when it is damaged, the CheckpointError names its step, folder and
@@ -474,7 +480,8 @@ def load_trained(workdir: str | pathlib.Path, which: str = "best", averaged: boo
     except Exception as e:  # noqa: BLE001 (TensorStore raises many types for unreadable files)
         # A ValueError: load_learned adds the arrays that do not fit the config, if any.
         raise CheckpointError(f"checkpoint step {step} ({path}) cannot be restored ({_short(e)})") from e
-    return Trained(state.inference_params if averaged else state.params, config, int(step), path)
+    return Trained(state.inference_params if averaged else state.params, config, int(step), path,
+                   state.inference_params)
 
 
 def _shape_mismatches(checkpoint_dir: pathlib.Path, config: Any) -> list[str]:
@@ -549,5 +556,6 @@ def export_next_to(trained: Trained) -> pathlib.Path:
     without one stays unverified until the training resumes from it), so a read-only checkpoint with an
     intact extractor is never written to.
     """
-    write_extractor(trained.path, trained.params, trained.config.model)
+    params = trained.params if trained.exported_params is None else trained.exported_params
+    write_extractor(trained.path, params, trained.config.model)
     return pathlib.Path(trained.path) / EXTRACTOR_FILE

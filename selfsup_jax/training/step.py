@@ -184,6 +184,9 @@ def train_step(state: TrainState, batch: Batch, key: jax.Array, *, model: nn.Mod
     params = optax.apply_updates(state.params, updates)
     keep = lambda new, old: jax.tree.map(lambda n, o: jnp.where(finite, n, o), new, old)
     skipped = jnp.logical_not(finite).astype(jnp.int32)
+    if state.average_params is not None and not 0.0 < ema_decay < 1.0:
+        raise ValueError(f"train_step: the state keeps a moving average of the weights but ema_decay is "
+                         f"{ema_decay} (make_train_step(..., ema_decay=config.train.ema_decay))")
     average = state_lib.update_average(state.average_params, params, ema_decay)
     new_state = TrainState(
         step=state.step + 1,

@@ -147,6 +147,13 @@ def _check_resumable(workdir: pathlib.Path, config: ml_collections.ConfigDict) -
         if old[section].to_dict() != config[section].to_dict():
             raise ValueError(f"{path}: the work directory was trained with a different '{section}' config "
                              f"({old[section].to_dict()} vs {config[section].to_dict()}); use a new workdir")
+    # The checkpoints hold a moving average of the weights or not: switching it would leave them unreadable.
+    before, now = state_lib.ema_decay(old.train) > 0, state_lib.ema_decay(config.train) > 0
+    if before != now:
+        raise ValueError(f"{path}: the work directory was trained {'with' if before else 'without'} a moving "
+                         f"average of the weights (config field 'train.ema_decay' {float(old.train.get('ema_decay', 0.0))}"
+                         f" vs {float(config.train.get('ema_decay', 0.0))}); keep it {'on' if before else 'off'} to "
+                         f"resume, or use a new workdir")
 
 
 def with_image_size(config: ml_collections.ConfigDict, image_shape: tuple[int, int],
