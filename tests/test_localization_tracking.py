@@ -159,6 +159,14 @@ def test_track_without_fallback_reports_the_tracked_failure():
                          tracking.TrackingSettings(window=6, fallback=False))
     assert calls == [(0, True), (1, False), (2, False), (3, False)]  # frame 3 tracks from frame 1
     np.testing.assert_array_equal(out.success, [True, True, False, True])
+    assert out.supports == (None,) * 4  # localize_one returned no inliers
+
+    # The inliers a success returns are kept with it; a failure keeps none.
+    def with_support(i, prior):
+        return np.eye(4), i != 2, 5, f"inliers of {i}"
+
+    out = tracking.track(with_support, live, live, teach_vo, repeat_vo, tracking.TrackingSettings(window=6))
+    assert out.supports == ("inliers of 0", "inliers of 1", None, "inliers of 3")
 
 
 def test_tracking_settings_are_validated():

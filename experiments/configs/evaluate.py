@@ -28,6 +28,10 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # 0.411 -> 0.327° on the main job's network, 0.408 -> 0.299 and 0.351 -> 0.289° on two others, success
     # 89 -> 99 %, for 2.2x the learned matching time; 4 gained nothing more (BUILD_NOTES, "Night").
     c.learned_cell_divisor = 2
+    # Learned features from the network on the image and on its mirror image, the mirror's outputs
+    # flipped back and averaged (a mirror-symmetric network: a sideways offset that the network's own
+    # filters give dark, noisy images cancels; twice the extraction time).
+    c.learned_flip_average = False
     c.export = True                       # write the jax.export extractor next to that checkpoint
     c.frame_stride = 1                    # evaluate every n-th repeat frame
     c.max_frames = 0                      # at most this many repeat frames per pair (0 = all)

@@ -100,6 +100,12 @@ def get_config(arg=None):
     # the camera centre (the homography K R K^-1, pose (R, 0) exactly): the true match of a pixel is then
     # not the pixel itself ((0, 0, 0) = unrotated).
     config.train.relight_self_rotation_deg = (0.0, 0.0, 0.0)
+    # The re-lit night's light on the surfaces that the re-lit image's disparity shows (normals of its
+    # 3-D points): the headlight weighted by the cosine of its incidence, and the day radiance re-shaded
+    # by a Lambertian term of a random sun-like direction with a strength drawn in [0, relight_shading]
+    # (the day image keeps its own sun shading, which night removes; 0 = off).
+    config.train.relight_incidence = False
+    config.train.relight_shading = 0.0
     # Only drives whose mean brightness is at least this share of the brightest drive's are re-lit (0 = all).
     config.train.relight_min_brightness = 0.0
     # Ablation (reads ground truth): every pair trains against its ground-truth pose through the

@@ -226,7 +226,7 @@ def _superpoint_detector(config: Any) -> tuple[Any, superpoint.SuperPointSetting
     return variables, settings
 
 
-def evaluation_model_config(model_config: Any, divisor: int) -> Any:
+def evaluation_model_config(model_config: Any, divisor: int, flip_average: bool = False) -> Any:
     """The model config the learned features are extracted with: keypoint cells of side
     model.cell_size / `divisor` (config field 'learned_cell_divisor', a divisor of the cell size), so
     divisor² times the keypoints the network was trained with, from the same network and descriptor
@@ -241,13 +241,15 @@ def evaluation_model_config(model_config: Any, divisor: int) -> Any:
     if divisor < 1 or cell % divisor:
         raise EvaluationError(f"config field 'learned_cell_divisor' must be a divisor of the training's "
                               f"model.cell_size ({cell}; 1 = its cells), got {divisor}")
-    if divisor == 1:
+    if divisor == 1 and not flip_average:
         return model_config
+    changes = {"cell_size": cell // divisor} | ({"flip_average": True} if flip_average else {})
     if isinstance(model_config, dict):
-        return {**model_config, "cell_size": cell // divisor}
+        return {**model_config, **changes}
     out = model_config.copy_and_resolve_references()
     with out.unlocked():
-        out.cell_size = cell // divisor
+        for name, value in changes.items():
+            setattr(out, name, value)
     return out
 
 
@@ -280,7 +282,7 @@ def build_methods(config: Any, settings: LocalizationSettings, learned: dict[str
             divisor = int(config.get("learned_cell_divisor", 1))
             for name, (params, model_config) in learned.items():
                 methods[f"{name}_sparse" if sparse else name] = LearnedMethod(
-                    params, evaluation_model_config(model_config, divisor), dataclasses.replace(settings, matcher="sparse") if sparse else settings,
+                    params, evaluation_model_config(model_config, divisor, bool(config.get("learned_flip_average", False))), dataclasses.replace(settings, matcher="sparse") if sparse else settings,
                     int(config.batch_size))
             continue
         method = spec.partition(":")[0]

@@ -111,6 +111,7 @@ class _Setup:
     consistency: consistency_lib.ConsistencySettings
     tracking: tracking_lib.TrackingSettings
     drive_poses: dict[str, np.ndarray] | None  # stage-1 VO as T_{k,0} per experience (consistency, tracking)
+    observe: Any = None  # run_evaluation's observe(association, pair key, method, Track), or None
 
 
 def _check_inputs(config: Any, dataset: Dataset) -> tuple[tuple[str, ...], list[tuple[int, int]], list[str]]:
@@ -217,6 +218,8 @@ def _evaluate_pair(setup: _Setup, t: int, r: int, methods: dict, frames_out: dic
                 T_est, success, num_inliers = result.T_map_live, result.success, result.num_inliers
                 frames_out[f"{association}/{key}/{name}/tracked"] = result.tracked
                 frames_out[f"{association}/{key}/{name}/track_attempted"] = result.attempted
+                if setup.observe is not None:
+                    setup.observe(association, key, name, result)
             else:
                 T_est, success, num_inliers = _localize_frames(
                     method, map_features, live_features, map_disparity, live_disparity, assoc, live_frames,
@@ -236,7 +239,7 @@ def _evaluate_pair(setup: _Setup, t: int, r: int, methods: dict, frames_out: dic
 def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, Any]] | None = None, *,
                    stage1_dir: str | pathlib.Path | None = None, train_pairs: str | pathlib.Path | None = None,
                    cache_root: str | pathlib.Path | None = None, checkpoint: str | None = None,
-                   data_label: str = "") -> tuple[dict, dict[str, np.ndarray]]:
+                   data_label: str = "", observe=None) -> tuple[dict, dict[str, np.ndarray]]:
     """Evaluates every configured pair, association and method; returns (report, per-frame arrays).
 
     Args:
@@ -248,6 +251,8 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
       train_pairs: the training manifest, for the held-out subset.
       cache_root: root of the disparity / VO caches.
       checkpoint, data_label: recorded in the report.
+      observe: optional `observe(association, pair key, method name, tracking.Track)`, called after each
+        tracked localization of a pair (analysis: `experiments.inlier_residuals` reads the inliers).
     Returns:
       report: JSON-ready dict (pairs, methods, reference_methods, results[association][subset][pair][method]
         metrics (`summarize`; the identity under 'identity'), ...).
@@ -303,7 +308,7 @@ def run_evaluation(config: Any, dataset: Dataset, learned: dict[str, tuple[Any, 
         camera=StereoCamera(*(jnp.float32(getattr(calib, f)) for f in StereoCamera._fields)), T_sv=calib.T_sv,
         # Legacy uint32 keys stack and slice like any array; each live frame's key depends on its index only.
         base_key=jax.random.PRNGKey(int(config.seed)), consistency=consistency, tracking=tracking,
-        drive_poses=drive_poses)
+        drive_poses=drive_poses, observe=observe)
 
     frames_out: dict[str, np.ndarray] = {}
     results = {a: {"all": {}} | ({"held_out": {}} if held_out is not None else {}) for a in names}

@@ -95,7 +95,13 @@ def _network_outputs(params: Any, image: jax.Array, config: Any):
     if image.ndim != 3 or image.shape[-1] != 3:
         raise ValueError(f"extract_features: image must be (H, W, 3), got shape {image.shape}")
     check_image(image.shape[:2], config)
-    return build_model(config).apply({"params": params}, _as_float_image(image)[None])
+    x = _as_float_image(image)[None]
+    if not bool(_get(config, "flip_average", False)):
+        return build_model(config).apply({"params": params}, x)
+    # The network on the image and on its mirror image, the mirror's outputs flipped back and averaged:
+    # what a network with mirror-symmetric filters would give (every output's width axis is axis 2).
+    out = build_model(config).apply({"params": params}, jnp.concatenate([x, x[:, :, ::-1]]))
+    return jax.tree_util.tree_map(lambda a: 0.5 * (a[:1] + a[1:, :, ::-1]), out)
 
 
 def _sparse(out, config: Any) -> Features:

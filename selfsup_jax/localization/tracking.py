@@ -93,7 +93,9 @@ class Track:
 
     T_map_live: (F, 4, 4); success: (F,) bool; num_inliers: (F,) int; attempted: (F,) bool, a tracked
     search was made (a recent accepted localization existed); tracked: (F,) bool, the reported estimate
-    came from it (False: keyframe prior, for lack of a track or as the fallback).
+    came from it (False: keyframe prior, for lack of a track or as the fallback). supports: (F,) the
+    RANSAC inlier `Correspondences` of each successful frame's localization (what its window refit
+    started from), None for a failed frame or where localize_one returned none.
     """
 
     T_map_live: np.ndarray
@@ -101,6 +103,7 @@ class Track:
     num_inliers: np.ndarray
     attempted: np.ndarray
     tracked: np.ndarray
+    supports: tuple = ()
 
 
 @jax.jit
@@ -235,6 +238,7 @@ def track(localize_one: LocalizeOne, teach_frames: np.ndarray, live_frames: np.n
     attempted = np.zeros(n, bool)
     if settings.refit_frames and camera is None:
         raise ValueError("tracking setting 'refit_frames' needs the stereo camera (track(camera=...))")
+    supports: list = [None] * n
     last = None  # index of the last accepted localization
     accepted = []  # (index, inlier correspondences) of the latest accepted localizations, for the refit
     for i in range(n):
@@ -263,9 +267,10 @@ def track(localize_one: LocalizeOne, teach_frames: np.ndarray, live_frames: np.n
         T[i], success[i], inliers[i] = np.asarray(T_i, np.float64), bool(ok), int(count)
         if success[i]:
             last = i
+            supports[i] = support
             if settings.refit_frames:
                 accepted = (accepted + [(i, support)])[-settings.refit_frames:]
-    return Track(T, success, inliers, attempted, tracked)
+    return Track(T, success, inliers, attempted, tracked, tuple(supports))
 
 
 def _result(out: tuple, settings: TrackingSettings) -> tuple:

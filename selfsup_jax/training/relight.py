@@ -10,6 +10,11 @@ The model, in linear light (the 8-bit image is sRGB-decoded first):
   inverse-square fall-off over the distance that the disparity gives (d = fu · b / z);
 - pixels without disparity (the sky, far background, the border that stereo cannot match) get the
   ambient term and a small share of their day brightness (a dark sky), no headlight;
+- optionally, the light falls on surfaces as it would: the headlight by the cosine between each
+  surface normal and the ray (`incidence`; normals from the disparity's 3-D points), and the day
+  radiance re-shaded by a Lambertian term of a random sun-like direction (`shading`). The day image keeps its
+  own sun shading, which differs from face to face of a building and vanishes at night; without this
+  no re-lit pair shows the network a change of that shading;
 - auto exposure raises the exposure towards the day image's mean level, up to a limit, time first,
   then gain; the noise is shot noise (variance ∝ signal · gain) plus read noise amplified by the
   gain, so dark images are noisy as real night images are; the result is sRGB-encoded to 8 bits.
@@ -55,6 +60,12 @@ class NightRelight:
       the part of it that is exposure time, beyond which the gain rises.
     read_noise: σ of the read noise at gain 1 (linear units); full_well: shot noise variance =
       signal · gain / full_well.
+    incidence: weight the headlight by max(0, cos) of its incidence on each surface (off by default).
+    shading: range of the strength a of a re-shading of the day radiance by (1 − a) + a · L / mean(L),
+      L = max(0, n · l) for a direction l drawn `shading_elevation_deg` above the camera's horizon at
+      any azimuth ((0, 0) = off, the default). Pixels without a normal keep both factors at 1. With
+      both off no normals are computed and no parameter is drawn for them, so the night is that of
+      the model without them, draw for draw.
     """
 
     ambient: tuple[float, float] = (1e-4, 3e-3)
@@ -67,6 +78,14 @@ class NightRelight:
     max_exposure_time: tuple[float, float] = (4.0, 10.0)
     read_noise: tuple[float, float] = (0.0006, 0.002)
     full_well: tuple[float, float] = (3000.0, 10000.0)
+    incidence: bool = False
+    shading: tuple[float, float] = (0.0, 0.0)
+    shading_elevation_deg: tuple[float, float] = (10.0, 70.0)
+
+    def __post_init__(self):
+        lo, hi = self.shading
+        if not 0.0 <= lo <= hi <= 1.0:
+            raise ValueError(f"NightRelight: shading must be a range 0 <= lo <= hi <= 1, got {self.shading!r}")
 
     def __call__(self, image: np.ndarray, disparity: np.ndarray, fu: float, fv: float, cu: float, cv: float,
                  baseline: float, rng: np.random.Generator) -> np.ndarray:
@@ -86,6 +105,19 @@ class NightRelight:
         known = np.isfinite(disparity) & (disparity > 0)
         depth = np.where(known, fu * baseline / np.where(known, disparity, 1.0), np.inf)
         distance = depth * ray_norm
+        if self.incidence or self.shading[1] > 0:
+            normal, has_normal = surface_normals(disparity, fu, fv, cu, cv, baseline)
+        if self.shading[1] > 0:
+            strength = _uniform(rng, self.shading)
+            elevation = math.radians(_uniform(rng, self.shading_elevation_deg))
+            azimuth = rng.uniform(0.0, 2.0 * math.pi)
+            # Camera frame: x right, y down, z forward; the light comes from above the horizon.
+            towards = np.array([math.cos(elevation) * math.sin(azimuth), -math.sin(elevation),
+                                math.cos(elevation) * math.cos(azimuth)], np.float32)
+            lambert = np.maximum(normal @ towards, 0.0)
+            mean = float(lambert[has_normal].mean()) if has_normal.any() else 1.0
+            reshade = np.where(has_normal, (1.0 - strength) + strength * lambert / max(mean, 0.05), 1.0)
+            day = day * reshade[..., None].astype(np.float32)
         pitch = math.radians(_uniform(rng, self.pitch_deg))
         beam = np.array([0.0, math.sin(pitch), math.cos(pitch)], np.float32)  # camera y points down
         cos_angle = (ray @ beam) / ray_norm
@@ -95,6 +127,8 @@ class NightRelight:
         spot = edge * edge * (3.0 - 2.0 * edge)  # smoothstep
         with np.errstate(divide="ignore", invalid="ignore"):
             head = np.where(known, _uniform(rng, self.headlight, log=True) * spot / np.maximum(distance, 0.3) ** 2, 0.0)
+        if self.incidence:
+            head = head * np.where(has_normal, np.maximum(-(normal * ray).sum(-1) / ray_norm, 0.0), 1.0)
         ambient = _uniform(rng, self.ambient, log=True)
         light = ambient + head[..., None] * _WARM
         # Without a disparity (the sky, the left border stereo cannot match) there is no headlight.
@@ -109,6 +143,58 @@ class NightRelight:
                     + (_uniform(rng, self.read_noise, log=True) * gain) ** 2)
         signal = signal + np.sqrt(variance) * rng.standard_normal(signal.shape).astype(np.float32)
         return np.round(_srgb_encode(signal) * 255.0).astype(np.uint8)
+
+
+def surface_normals(disparity: np.ndarray, fu: float, fv: float, cu: float, cv: float, baseline: float,
+                    step: int = 2, smooth: int = 5, max_bend_px: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Unit surface normals of a disparity map's 3-D points (camera frame), facing the camera.
+
+    The normal at a pixel is the cross product of the 3-D point differences `step` pixels to either
+    side along v and along u, summed over a `smooth` × `smooth` box before normalising (stereo depth is
+    noisy; a plane's normal is the same at every pixel). A plane's disparity is affine in (u, v), so a
+    difference counts only where its two points and the pixel between them are known and the
+    disparity bends there by at most `max_bend_px` (|d₋ + d₊ − 2 d₀|): no normal spans a depth edge,
+    and a ground plane seen at a grazing angle keeps its normals.
+
+    Returns: (normals (H, W, 3) float32, known (H, W) bool); unknown normals are 0.
+    """
+    disparity = np.asarray(disparity, np.float32)
+    height, width = disparity.shape
+    known = np.isfinite(disparity) & (disparity > 0)
+    disp = np.where(known, disparity, np.nan)
+    z = np.where(known, fu * baseline / np.where(known, disparity, 1.0), np.nan).astype(np.float32)
+    v, u = np.mgrid[:height, :width].astype(np.float32)
+    points = np.stack([(u - cu) / fu * z, (v - cv) / fv * z, z], axis=-1)
+
+    def difference(axis: int):
+        d = np.zeros_like(points)
+        ok = np.zeros((height, width), bool)
+        if axis == 0:
+            a, b = points[2 * step:], points[:-2 * step]
+            da, db, dc = disp[2 * step:], disp[:-2 * step], disp[step:height - step]
+            inner = (slice(step, height - step), slice(None))
+        else:
+            a, b = points[:, 2 * step:], points[:, :-2 * step]
+            da, db, dc = disp[:, 2 * step:], disp[:, :-2 * step], disp[:, step:width - step]
+            inner = (slice(None), slice(step, width - step))
+        with np.errstate(invalid="ignore"):
+            good = np.abs(da + db - 2.0 * dc) <= max_bend_px  # False where any of the three is unknown
+        d[inner] = np.where(good[..., None], a - b, 0.0)
+        ok[inner] = good
+        return d, ok
+
+    dv, ok_v = difference(0)
+    du, ok_u = difference(1)
+    cross = np.cross(dv, du) * (ok_u & ok_v)[..., None]  # (dP/dv) × (dP/du) faces the camera
+    summed = cv2.boxFilter(cross.astype(np.float32), -1, (smooth, smooth), normalize=False,
+                           borderType=cv2.BORDER_CONSTANT)
+    norm = np.linalg.norm(summed, axis=-1)
+    has = (ok_u & ok_v) & (norm > 0)
+    normal = np.where(has[..., None], summed / np.where(has, norm, 1.0)[..., None], 0.0)
+    # Orient towards the camera: n · p < 0 for the pixel's own point.
+    flip = (normal * np.nan_to_num(points)).sum(-1) > 0
+    normal = np.where(flip[..., None], -normal, normal)
+    return normal.astype(np.float32), has
 
 
 def rotation_matrix(rotation_vector) -> np.ndarray:

@@ -124,6 +124,14 @@ def _share(train_cfg, name: str) -> float:
     return value
 
 
+def _night_model(train_cfg) -> relight.NightRelight:
+    """The re-lighting model of `train.relight_incidence` and `train.relight_shading` (a strength <= 1)."""
+    strength = float(train_cfg.get("relight_shading", 0.0))
+    if not 0.0 <= strength <= 1.0:
+        raise ValueError(f"config field 'train.relight_shading' must be in [0, 1] (0 = off), got {strength}")
+    return relight.NightRelight(incidence=bool(train_cfg.get("relight_incidence", False)), shading=(0.0, strength))
+
+
 def _rotation_bounds(train_cfg, name: str) -> tuple[float, float, float]:
     """Config field train.<name>: (pitch, yaw, roll) bounds in [0, 30] degrees ((0, 0, 0) when absent)."""
     value = train_cfg.get(name, (0.0, 0.0, 0.0))
@@ -367,6 +375,9 @@ def _open_data(config: ml_collections.ConfigDict, settings: losses.LossSettings)
               "(train.relight_self_fraction > 0)", file=sys.stderr)
         self_rotation = (0.0, 0.0, 0.0)
     relit = relight_fraction > 0 or relight_cross > 0
+    # The re-lit night's light may fall on the surfaces the disparity shows (headlight incidence, a
+    # re-shading of the day's sun); off, the night model draws as it always did.
+    night_model = _night_model(train_cfg) if relit else None
     # A drive that is already dark is not re-lit again (its own pairs stay as recorded).
     min_share = _share(train_cfg, "relight_min_brightness")
     relit_drives = data_lib.relight_candidates(mean_brightness(dataset), min_share) \
@@ -379,7 +390,7 @@ def _open_data(config: ml_collections.ConfigDict, settings: losses.LossSettings)
     train_loader = data_lib.PairLoader(dataset, read_pairs(pairs_dir / TRAIN_FILE), cache,
                                        with_ground_truth=supervised, source=str(pairs_dir / TRAIN_FILE),
                                        odometry=odometry, teacher=teacher,
-                                       relight=relight.NightRelight() if relit else None,
+                                       relight=night_model,
                                        relight_fraction=relight_fraction, seed=int(train_cfg.seed),
                                        ground_truth_teacher=ground_truth_teacher, relit_drives=relit_drives,
                                        relight_cross_fraction=relight_cross, relight_self_fraction=relight_self,
