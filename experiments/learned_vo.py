@@ -70,7 +70,8 @@ def _run():
     config = evaluate_config.get_config()
     settings = LocalizationSettings.from_config(config.localization)
     tracking = TrackingSettings.from_config(config.tracking)
-    model = evaluation_model_config(trained.config.model, int(config.learned_cell_divisor))
+    model = evaluation_model_config(trained.config.model, int(config.learned_cell_divisor),
+                                    str(config.get("learned_mirror", "")))
     method = LearnedMethod(trained.params, model, settings, batch_size=int(config.batch_size))
     cache = DisparityCache(pathlib.Path(_CACHE.value) / "disparity" if _CACHE.value else None)
     images, disparities = [], []

@@ -85,6 +85,44 @@ def _key(config: Any, input_keys: list[str]) -> str:
     return h.hexdigest()
 
 
+def _is_off(value: Any) -> bool:
+    """False, 0, '', None, or a list / tuple of such: how a switch reads when it is off."""
+    if isinstance(value, (list, tuple)):
+        return all(_is_off(v) for v in value)
+    return value is None or value is False or value == 0 or value == ""
+
+
+def _with_new_fields(saved: dict, requested: dict, prefix: str = "") -> tuple[dict, list[str]] | None:
+    """`saved` with every leaf of `requested` that it lacks added, if all of those are off; and their
+    names. None when a missing leaf is on."""
+    merged, added = dict(saved), []
+    for key, value in requested.items():
+        name = f"{prefix}{key}"
+        if key not in saved:
+            if isinstance(value, dict) or not _is_off(value):
+                return None
+            merged[key] = value
+            added.append(name)
+        elif isinstance(value, dict) and isinstance(saved[key], dict):
+            inner = _with_new_fields(saved[key], value, f"{name}.")
+            if inner is None:
+                return None
+            merged[key], more = inner
+            added += more
+    return merged, added
+
+
+def _new_switches_off(marker: dict, stage: "Stage", input_keys: list[str], key: str) -> list[str]:
+    """Names of the config fields that a finished stage predates, when they are all off and nothing
+    else differs (the stage then ran as they now ask: it is reused); else []."""
+    if marker.get("key") == key or not isinstance(marker.get("config"), dict):
+        return []
+    merged = _with_new_fields(marker["config"], plain_config(stage.config))
+    if merged is None or not merged[1] or _key(merged[0], input_keys) != key:
+        return []
+    return merged[1]
+
+
 def read_marker(folder: pathlib.Path) -> dict | None:
     path = folder / MARKER
     if not path.is_file():
@@ -111,7 +149,10 @@ def run_stages(stages: list[Stage], log: Callable[[str], None] = print) -> dict[
         marker = read_marker(stage.folder)
         prefix = f"[{i}/{len(stages)} {stage.name}]"
         if marker is not None:
-            if marker.get("key") != key:
+            added = _new_switches_off(marker, stage, [records[n]["key"] for n in stage.inputs], key)
+            if added:
+                log(f"{prefix} {stage.folder} predates {', '.join(added)} (off, as it ran)")
+            elif marker.get("key") != key:
                 differences = config_differences(marker.get("config", {}), plain_config(stage.config))
                 why = ("config differs: " + "; ".join(differences[:8])) if differences else \
                     f"its inputs changed ({', '.join(stage.inputs)} were redone or made with another config)"

@@ -257,6 +257,35 @@ def test_only_the_cut_stage_is_redone(tmp_path):
     assert runs == []
 
 
+def test_a_finished_stage_is_reused_under_new_switches_that_are_off(tmp_path):
+    """A stage finished before its config gained fields: reused when each new field is off (False, 0,
+    '', zeros), so the stage ran as asked; redone with a clear error when one is on or a value changed."""
+    runs = []
+
+    def stages(config):
+        def run(name):
+            def fn(folder):
+                runs.append(name)
+                folder.mkdir(parents=True, exist_ok=True)
+                return {}
+            return fn
+        return [pipeline.Stage("a", tmp_path / "a", config, (), run("a")),
+                pipeline.Stage("b", tmp_path / "b", {"x": 1}, ("a",), run("b"))]
+
+    old = {"train": {"lr": 0.1}}
+    pipeline.run_stages(stages(old), log=lambda s: None)
+    runs.clear()
+    logged = []
+    new = {"train": {"lr": 0.1, "relight_shading": 0.0, "bounds": (0.0, 0.0), "teacher": "", "ema": False}}
+    pipeline.run_stages(stages(new), log=logged.append)
+    assert runs == []  # neither a nor the stage after it is redone
+    assert any("predates" in line and "train.relight_shading" in line and "train.bounds" in line for line in logged)
+    with pytest.raises(pipeline.StageError, match="train.relight_shading"):
+        pipeline.run_stages(stages({"train": {"lr": 0.1, "relight_shading": 0.5}}), log=lambda s: None)
+    with pytest.raises(pipeline.StageError, match="train.lr"):
+        pipeline.run_stages(stages({"train": {"lr": 0.2, "relight_shading": 0.0}}), log=lambda s: None)
+
+
 @pytest.mark.slow
 def test_main_job_smoke_with_ablations(tmp_path):
     config = run_config.get_config("smoke")

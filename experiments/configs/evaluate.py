@@ -29,9 +29,11 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
     # 89 -> 99 %, for 2.2x the learned matching time; 4 gained nothing more (BUILD_NOTES, "Night").
     c.learned_cell_divisor = 2
     # Learned features from the network on the image and on its mirror image, the mirror's outputs
-    # flipped back and averaged (a mirror-symmetric network: a sideways offset that the network's own
-    # filters give dark, noisy images cancels; twice the extraction time).
-    c.learned_flip_average = False
+    # flipped back: 'concat' puts both descriptor maps side by side (an ensemble of the network and its
+    # mirror; keypoints and scores averaged), 'mean' averages them (a mirror-symmetric network), '' =
+    # the network alone. The network's own filters shift dark, noisy features sideways; the mirror
+    # shifts them the other way (BUILD_NOTES, "Night: a mirror-symmetric network").
+    c.learned_mirror = "concat"
     c.export = True                       # write the jax.export extractor next to that checkpoint
     c.frame_stride = 1                    # evaluate every n-th repeat frame
     c.max_frames = 0                      # at most this many repeat frames per pair (0 = all)
@@ -139,6 +141,7 @@ def get_config(arg: str | None = None) -> ml_collections.ConfigDict:
         c.localization.min_inliers = 6
         c.classical.max_keypoints = 200
         c.learned_cell_divisor = 1
+        c.learned_mirror = ""
         c.stage1.matching = pairs_config.get_config("tiny")
         c.stage1.matching.sampling.num_train = 16
         c.stage1.matching.sampling.num_val = 4

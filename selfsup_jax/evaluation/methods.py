@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from selfsup_jax.evaluation.errors import EvaluationError
-from selfsup_jax.extractor.inference import make_extractor
+from selfsup_jax.extractor.inference import MIRROR_MODES, make_extractor
 from selfsup_jax.features import superpoint
 from selfsup_jax.localization import classical
 from selfsup_jax.localization.localize import (
@@ -226,7 +226,7 @@ def _superpoint_detector(config: Any) -> tuple[Any, superpoint.SuperPointSetting
     return variables, settings
 
 
-def evaluation_model_config(model_config: Any, divisor: int, flip_average: bool = False) -> Any:
+def evaluation_model_config(model_config: Any, divisor: int, mirror: str = "") -> Any:
     """The model config the learned features are extracted with: keypoint cells of side
     model.cell_size / `divisor` (config field 'learned_cell_divisor', a divisor of the cell size), so
     divisor² times the keypoints the network was trained with, from the same network and descriptor
@@ -235,15 +235,21 @@ def evaluation_model_config(model_config: Any, divisor: int, flip_average: bool 
     The spatial softmax picks one keypoint per cell from the network's per-pixel logits, so smaller
     cells than in training are only more keypoints of the same features (BUILD_NOTES, "Night: more
     keypoints from the same network").
+
+    `mirror` (config field 'learned_mirror'): '' the network alone, 'mean' or 'concat' with the
+    mirrored image as well (`inference.extract_features`; BUILD_NOTES, "Night: a mirror-symmetric
+    network").
     """
     divisor = int(divisor)
     cell = int(model_config.get("cell_size", 16))
     if divisor < 1 or cell % divisor:
         raise EvaluationError(f"config field 'learned_cell_divisor' must be a divisor of the training's "
                               f"model.cell_size ({cell}; 1 = its cells), got {divisor}")
-    if divisor == 1 and not flip_average:
+    if mirror not in MIRROR_MODES:
+        raise EvaluationError(f"config field 'learned_mirror' must be one of {MIRROR_MODES}, got {mirror!r}")
+    if divisor == 1 and not mirror:
         return model_config
-    changes = {"cell_size": cell // divisor} | ({"flip_average": True} if flip_average else {})
+    changes = {"cell_size": cell // divisor} | ({"mirror": mirror} if mirror else {})
     if isinstance(model_config, dict):
         return {**model_config, **changes}
     out = model_config.copy_and_resolve_references()
@@ -282,7 +288,7 @@ def build_methods(config: Any, settings: LocalizationSettings, learned: dict[str
             divisor = int(config.get("learned_cell_divisor", 1))
             for name, (params, model_config) in learned.items():
                 methods[f"{name}_sparse" if sparse else name] = LearnedMethod(
-                    params, evaluation_model_config(model_config, divisor, bool(config.get("learned_flip_average", False))), dataclasses.replace(settings, matcher="sparse") if sparse else settings,
+                    params, evaluation_model_config(model_config, divisor, str(config.get("learned_mirror", ""))), dataclasses.replace(settings, matcher="sparse") if sparse else settings,
                     int(config.batch_size))
             continue
         method = spec.partition(":")[0]

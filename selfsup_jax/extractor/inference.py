@@ -52,6 +52,10 @@ class DenseFeatures(NamedTuple):
     score_map: jax.Array
 
 
+# `mirror` (model config): '' = the network as trained; 'mean' / 'concat' = with its mirror image (`_network_outputs`).
+MIRROR_MODES = ("", "mean", "concat")
+
+
 class ImageSizeError(ValueError):
     """An image does not have the size that the extractor was built for."""
 
@@ -96,12 +100,20 @@ def _network_outputs(params: Any, image: jax.Array, config: Any):
         raise ValueError(f"extract_features: image must be (H, W, 3), got shape {image.shape}")
     check_image(image.shape[:2], config)
     x = _as_float_image(image)[None]
-    if not bool(_get(config, "flip_average", False)):
+    mirror = str(_get(config, "mirror", "") or "")
+    if mirror not in MIRROR_MODES:
+        raise ValueError(f"model config field 'mirror' must be one of {MIRROR_MODES}, got {mirror!r}")
+    if not mirror:
         return build_model(config).apply({"params": params}, x)
-    # The network on the image and on its mirror image, the mirror's outputs flipped back and averaged:
-    # what a network with mirror-symmetric filters would give (every output's width axis is axis 2).
+    # The network on the image and on its mirror image, the mirror's outputs flipped back (every output's
+    # width axis is axis 2): keypoint logits and scores averaged, the block maps averaged ('mean') or
+    # side by side ('concat'). Either way the features of a mirrored image are the mirrored features.
     out = build_model(config).apply({"params": params}, jnp.concatenate([x, x[:, :, ::-1]]))
-    return jax.tree_util.tree_map(lambda a: 0.5 * (a[:1] + a[1:, :, ::-1]), out)
+    mean = jax.tree_util.tree_map(lambda a: 0.5 * (a[:1] + a[1:, :, ::-1]), out)
+    if mirror == "mean":
+        return mean
+    return mean.replace(descriptor_maps=tuple(jnp.concatenate([m[:1], m[1:, :, ::-1]], axis=-1)
+                                              for m in out.descriptor_maps))
 
 
 def _sparse(out, config: Any) -> Features:
@@ -139,9 +151,13 @@ def extract_features(params: Any, image: jax.Array, config: Any) -> Features:
         image_height / image_width when the config has them, and be multiples of 16.
       config: model config (mapping or ConfigDict, the `model` section of experiments/configs/paper.py):
         width, decoder_width, dtype, imagenet_normalize, cell_size (default 16), softmax_temperature
-        (default 1.0), descriptor_eps (default 1e-6), image_height, image_width.
+        (default 1.0), descriptor_eps (default 1e-6), image_height, image_width, mirror (default '': the
+        network alone; 'mean': its outputs averaged with those of the mirrored image flipped back,
+        a mirror-symmetric network; 'concat': the same, but the descriptor block maps of both side by
+        side, twice the channels — an ensemble of the network and its mirror).
     Returns:
-      Features with N = (H / cell) · (W / cell) keypoints and C = `unet.descriptor_dim(width, descriptor_head)`.
+      Features with N = (H / cell) · (W / cell) keypoints and C = `unet.descriptor_dim(width, descriptor_head)`
+      (twice that with mirror='concat').
     """
     return _sparse(_network_outputs(params, image, config), config)
 
