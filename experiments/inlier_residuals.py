@@ -12,16 +12,14 @@ of those inliers in pixels (the live point's true projection minus its matched m
 that the light puts δ px to the right in the live image reads +δ), and each depth bin's linearised
 share of the pose error: one Gauss-Newton step from the true pose on the inliers' (u, v, d) residuals,
 split by correspondence, in degrees about the camera's y axis (the vehicle's heading error is minus
-it) and in centimetres along the camera's x. Those shares add up to the error of a fit of the frame's
+it) and the twist's translation part along the camera's x (cm; the camera centre moves by that plus
+the rotation part × the true translation, a few millimetres for a fraction of a degree). Those shares add up to the error of a fit of the frame's
 own inliers; the refit's actual error over the window is printed next to them. Reads ground-truth poses:
 it measures, it never feeds training or matching.
 """
 
 from __future__ import annotations
 
-import dataclasses
-
-import jax
 import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
@@ -29,7 +27,8 @@ from ml_collections import config_flags
 
 from selfsup_jax.data import load_dataset
 from selfsup_jax.evaluation import runner
-from selfsup_jax.geometry import StereoCamera, points_to_stereo, se3
+from selfsup_jax.evaluation.inlier_residuals import depth_table, frame_residuals
+from selfsup_jax.geometry import StereoCamera
 from selfsup_jax.training import checkpoints
 
 _CONFIG = config_flags.DEFINE_config_file("config", "experiments/configs/evaluate.py", "Evaluation config.",
@@ -40,60 +39,6 @@ _STAGE1 = flags.DEFINE_string("stage1", None, "Stage-1 output (its VO carries th
 _CACHE = flags.DEFINE_string("cache_dir", "", "Cache root.")
 _PAIR = flags.DEFINE_string("pair", None, "teach:repeat experience names.", required=True)
 _METHOD = flags.DEFINE_string("method", "learned", "Method of experiments/configs/evaluate.py's list.")
-
-DEPTH_BINS = (0.0, 5.0, 10.0, 15.0, 30.0, np.inf)
-
-
-@dataclasses.dataclass(frozen=True)
-class FrameResiduals:
-    """One frame's inliers under its true pose: depth (N,) m, residual (N, 3) (u, v, d) px, live u (N,)
-    px, and each inlier's linearised share of the pose correction (N, 6), [translation (m), rotation (rad)] (`se3.exp`'s order)
-    (the left perturbation exp(ξ) T_true that the frame's own inliers pull towards)."""
-
-    depth: np.ndarray
-    residual: np.ndarray
-    live_u: np.ndarray
-    share: np.ndarray
-
-
-def frame_residuals(live_points: np.ndarray, map_points: np.ndarray, T_true: np.ndarray,
-                    camera: StereoCamera) -> FrameResiduals:
-    """Residuals and linearised correction shares of correspondences (live point, its matched map point).
-
-    r(T) = g(T p) − g(q) in (u, v, d) (g the stereo projection); the shares are −H⁻¹ Jᵢᵀ rᵢ at T_true
-    with H = Σ Jᵢᵀ Jᵢ, so that they sum to the Gauss-Newton step of all of them.
-    """
-    p = jnp.asarray(live_points, jnp.float32)
-    reference = points_to_stereo(jnp.asarray(map_points, jnp.float32), camera)
-    T_true = jnp.asarray(T_true, jnp.float32)
-
-    def residual(xi):
-        T = se3.exp(xi) @ T_true
-        return points_to_stereo(p @ T[:3, :3].T + T[:3, 3], camera) - reference
-
-    r = residual(jnp.zeros(6))
-    J = jax.jacfwd(residual)(jnp.zeros(6))  # (N, 3, 6)
-    H = np.einsum("nki,nkj->ij", np.asarray(J, np.float64), np.asarray(J, np.float64))
-    g = np.einsum("nki,nk->ni", np.asarray(J, np.float64), np.asarray(r, np.float64))
-    share = -np.linalg.solve(H + 1e-9 * np.eye(6), g.T).T
-    live_uv = points_to_stereo(p, camera)
-    return FrameResiduals(np.asarray(live_points)[:, 2], np.asarray(r, np.float64), np.asarray(live_uv)[:, 0], share)
-
-
-def depth_table(frames: list[FrameResiduals], bins=DEPTH_BINS) -> list[dict]:
-    """Per depth bin: inliers, their mean (du, dv, dd), and the mean over frames of the bin's share of
-    the rotation about the camera's y axis (degrees) and of the translation along its x (cm)."""
-    depth = np.concatenate([f.depth for f in frames])
-    residual = np.concatenate([f.residual for f in frames])
-    rows = []
-    for lo, hi in zip(bins[:-1], bins[1:]):
-        m = (depth >= lo) & (depth < hi)
-        shares = np.array([f.share[(f.depth >= lo) & (f.depth < hi)].sum(axis=0) for f in frames])
-        rows.append({"depth": (lo, hi), "inliers": int(m.sum()), "share_of_inliers": float(m.mean()),
-                     "mean_residual_px": residual[m].mean(axis=0).tolist() if m.any() else [np.nan] * 3,
-                     "yaw_share_deg": float(np.degrees(shares[:, 4].mean())),
-                     "x_share_cm": float(100 * shares[:, 0].mean())})
-    return rows
 
 
 def main(argv):
@@ -116,11 +61,16 @@ def main(argv):
         trained = checkpoints.load_learned(_WORKDIR.value, config.checkpoint,
                                            averaged=bool(config.get("averaged_weights", True)))
         learned = {"learned": (trained.params, trained.config.model)}
+    if _METHOD.value.startswith("learned") and not _WORKDIR.value:
+        raise app.UsageError(f"--method={_METHOD.value} needs --workdir (a training work directory)")
     tracks = {}
     _, frames = runner.run_evaluation(config, dataset, learned, stage1_dir=_STAGE1.value,
                                       cache_root=_CACHE.value or None,
                                       observe=lambda a, key, name, track: tracks.setdefault((key, name), track))
     key = f"{teach_name}_{repeat_name}"
+    if (key, _METHOD.value) not in tracks:
+        raise SystemExit(f"{_PAIR.value}: no tracked localization of '{_METHOD.value}' (the stage-1 output "
+                         f"{_STAGE1.value} needs the VO of both drives, and --config.tracking.window > 0)")
     track = tracks[(key, _METHOD.value)]
     teach, repeat = dataset[list(dataset.names).index(teach_name)], dataset[list(dataset.names).index(repeat_name)]
     T_world_map, T_world_live = teach.ground_truth(), repeat.ground_truth()

@@ -114,7 +114,12 @@ def _with_new_fields(saved: dict, requested: dict, prefix: str = "") -> tuple[di
 
 def _new_switches_off(marker: dict, stage: "Stage", input_keys: list[str], key: str) -> list[str]:
     """Names of the config fields that a finished stage predates, when they are all off and nothing
-    else differs (the stage then ran as they now ask: it is reused); else []."""
+    else differs (the stage then ran as they now ask: it is reused); else [].
+
+    This rests on the project's rule for a new option: off (False, 0, '', zeros) is the behaviour from
+    before it existed, and the code reads an absent field as off. A field whose off value meant
+    something else would need its own entry here.
+    """
     if marker.get("key") == key or not isinstance(marker.get("config"), dict):
         return []
     merged = _with_new_fields(marker["config"], plain_config(stage.config))

@@ -5,7 +5,7 @@ import pytest
 
 from selfsup_jax.geometry import StereoCamera
 
-from experiments.inlier_residuals import depth_table, frame_residuals
+from selfsup_jax.evaluation.inlier_residuals import depth_table, frame_residuals
 
 CAMERA = StereoCamera(*(np.float32(x) for x in (128.0, 128.0, 127.5, 63.5, 0.24)))
 
@@ -70,4 +70,4 @@ def test_far_matches_shifted_sideways_read_in_their_depth_bin():
     assert rows[0]["yaw_share_deg"] + rows[1]["yaw_share_deg"] == pytest.approx(whole, abs=1e-9)
     # Far points moved right in the map image read as the map camera turned: mostly a rotation, carried
     # by the far bin (0.5 px at f = 128 is 0.22°).
-    assert abs(rows[1]["yaw_share_deg"]) > 0.1
+    assert rows[1]["yaw_share_deg"] > 0.1

@@ -71,3 +71,55 @@ def test_the_evaluation_config_sets_it_and_leaves_the_rest():
         evaluation_model_config(CONFIG, 1, mirror="both")
     with pytest.raises(ValueError, match="mirror"):
         inference.extract_features({}, np.zeros((32, 64, 3), np.uint8), dict(CONFIG, mirror="both"))
+
+
+@pytest.mark.parametrize("mode", ["mean", "concat"])
+def test_a_mirrored_image_gives_the_mirrored_keypoints(params, mode):
+    # Pixel geometry, not just an index reversal: the keypoint of a cell of the mirrored image lies at
+    # u' = W - 1 - u of the image's keypoint in the mirrored cell, with the same descriptor (its halves
+    # swapped for 'concat') and score. Cells of 4 px (divisor 2) so that keypoints fall between pixels.
+    config = evaluation_model_config(CONFIG, 2, mirror=mode)
+    image = np.random.default_rng(2).integers(0, 256, (32, 64, 3), dtype=np.uint8)
+    a = inference.extract_features(params, image, config)
+    b = inference.extract_features(params, image[:, ::-1].copy(), config)
+    rows, cols = 32 // 4, 64 // 4
+    grid = lambda x: np.asarray(x).reshape(rows, cols, *np.shape(x)[1:])
+    ka, kb = grid(a.keypoints), grid(b.keypoints)[:, ::-1]
+    np.testing.assert_allclose(kb[..., 0], 63.0 - ka[..., 0], atol=1e-4)
+    np.testing.assert_allclose(kb[..., 1], ka[..., 1], atol=1e-4)
+    np.testing.assert_allclose(grid(b.scores)[:, ::-1], grid(a.scores), atol=1e-5)
+    da, db = grid(a.descriptors), grid(b.descriptors)[:, ::-1]
+    if mode == "concat":  # each block's channels are (image's, mirror's): swap them block by block
+        parts, start = [], 0
+        for block in inference.extract_dense_features(params, image, CONFIG).descriptor_maps:
+            c = block.shape[-1]
+            parts += [db[..., start + c:start + 2 * c], db[..., start:start + c]]
+            start += 2 * c
+        db = np.concatenate(parts, axis=-1)
+    np.testing.assert_allclose(db, da, atol=1e-4)
+
+
+def test_the_evaluation_localizes_a_frame_against_itself_with_the_mirror(params):
+    from experiments.configs import evaluate as evaluate_config
+    from selfsup_jax.evaluation import methods
+
+    config = evaluate_config.get_config("tiny")
+    config.methods, config.learned_mirror, config.localization.matcher = ("learned",), "concat", "dense"
+    settings = methods.LocalizationSettings.from_config(config.localization)
+    built, _ = methods.build_methods(config, settings, {"learned": (params, CONFIG)})
+    learned = built["learned"]
+    rng = np.random.default_rng(4)
+    image = rng.integers(0, 256, (32, 64, 3), dtype=np.uint8)
+    disparity = (6.0 + 0.05 * np.arange(64)[None, :] + 0.1 * np.arange(32)[:, None]).astype(np.float32)
+    live = learned.features([image], [("live", 0)])
+    mapped = learned.features([image], [("map", 0)])
+    assert mapped[0].descriptor_maps[0].shape[-1] == 2 * inference.extract_dense_features(
+        params, image, CONFIG).descriptor_maps[0].shape[-1]
+    from selfsup_jax.geometry import StereoCamera
+    camera = StereoCamera(*(np.float32(x) for x in (50.0, 50.0, 31.5, 15.5, 0.5)))
+    est = learned.localize(mapped, live, [disparity], [disparity], camera, [np.asarray(jax.random.PRNGKey(0))])
+    assert bool(np.asarray(est.success)[0])
+    # An untrained network's sub-pixel matches: within a few millimetres and a tenth of a degree.
+    T = np.asarray(est.T_ts)[0]
+    np.testing.assert_allclose(T[:3, :3], np.eye(3), atol=5e-3)
+    np.testing.assert_allclose(T[:3, 3], 0.0, atol=0.02)

@@ -134,7 +134,8 @@ def _sparse(out, config: Any) -> Features:
 def extract_dense_features(params: Any, image: jax.Array, config: Any) -> DenseFeatures:
     """`extract_features` plus the block maps and score map, for matching other images against this one.
 
-    Same arguments as `extract_features`. The block maps take about 4 MB per 128x256 image at width ¼.
+    Same arguments as `extract_features`. The block maps take about 4 MB per 128x256 image at width ¼
+    (twice that with mirror='concat').
     """
     out = _network_outputs(params, image, config)
     return DenseFeatures(features=_sparse(out, config),

@@ -63,9 +63,10 @@ class NightRelight:
     incidence: weight the headlight by max(0, cos) of its incidence on each surface (off by default).
     shading: range of the strength a of a re-shading of the day radiance by (1 − a) + a · L / mean(L),
       L = max(0, n · l) for a direction l drawn `shading_elevation_deg` above the camera's horizon at
-      any azimuth ((0, 0) = off, the default). Pixels without a normal keep both factors at 1. With
+      any azimuth ((0, 0) = off, the default); pixels without a normal keep a factor of 1. With
       both off no normals are computed and no parameter is drawn for them, so the night is that of
-      the model without them, draw for draw.
+      the model without them, draw for draw. With `incidence`, a pixel with a disparity but no normal
+      (a depth edge, the border) takes the image's median incidence.
     """
 
     ambient: tuple[float, float] = (1e-4, 3e-3)
@@ -128,7 +129,11 @@ class NightRelight:
         with np.errstate(divide="ignore", invalid="ignore"):
             head = np.where(known, _uniform(rng, self.headlight, log=True) * spot / np.maximum(distance, 0.3) ** 2, 0.0)
         if self.incidence:
-            head = head * np.where(has_normal, np.maximum(-(normal * ray).sum(-1) / ray_norm, 0.0), 1.0)
+            cosine = np.maximum(-(normal * ray).sum(-1) / ray_norm, 0.0)
+            # A pixel without a normal (depth edges, the border) gets the image's median incidence, not a
+            # bright outline at full light.
+            typical = float(np.median(cosine[has_normal])) if has_normal.any() else 1.0
+            head = head * np.where(has_normal, cosine, typical)
         ambient = _uniform(rng, self.ambient, log=True)
         light = ambient + head[..., None] * _WARM
         # Without a disparity (the sky, the left border stereo cannot match) there is no headlight.

@@ -378,6 +378,9 @@ def _open_data(config: ml_collections.ConfigDict, settings: losses.LossSettings)
     # The re-lit night's light may fall on the surfaces the disparity shows (headlight incidence, a
     # re-shading of the day's sun); off, the night model draws as it always did.
     night_model = _night_model(train_cfg) if relit else None
+    if not relit and (train_cfg.get("relight_incidence", False) or float(train_cfg.get("relight_shading", 0.0)) > 0):
+        print("warning: train.relight_incidence / relight_shading are ignored: no pair is re-lit "
+              "(train.relight_fraction, relight_cross_fraction)", file=sys.stderr)
     # A drive that is already dark is not re-lit again (its own pairs stay as recorded).
     min_share = _share(train_cfg, "relight_min_brightness")
     relit_drives = data_lib.relight_candidates(mean_brightness(dataset), min_share) \
