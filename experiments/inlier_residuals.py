@@ -20,7 +20,6 @@ it measures, it never feeds training or matching.
 
 from __future__ import annotations
 
-import jax.numpy as jnp
 import numpy as np
 from absl import app, flags
 from ml_collections import config_flags
@@ -55,14 +54,14 @@ def main(argv):
         with config.unlocked():
             config.tracking.window, config.tracking.refit_frames, config.tracking.refit_threshold_px = 9, 3, 3.0
             config.frame_stride = 3 if config.frame_stride == 1 else config.frame_stride
+    if _METHOD.value.startswith("learned") and not _WORKDIR.value:
+        raise app.UsageError(f"--method={_METHOD.value} needs --workdir (a training work directory)")
     dataset = load_dataset(_DATA.value)
     learned = None
     if _METHOD.value.startswith("learned"):
         trained = checkpoints.load_learned(_WORKDIR.value, config.checkpoint,
                                            averaged=bool(config.get("averaged_weights", True)))
         learned = {"learned": (trained.params, trained.config.model)}
-    if _METHOD.value.startswith("learned") and not _WORKDIR.value:
-        raise app.UsageError(f"--method={_METHOD.value} needs --workdir (a training work directory)")
     tracks = {}
     _, frames = runner.run_evaluation(config, dataset, learned, stage1_dir=_STAGE1.value,
                                       cache_root=_CACHE.value or None,
@@ -72,11 +71,10 @@ def main(argv):
         raise SystemExit(f"{_PAIR.value}: no tracked localization of '{_METHOD.value}' (the stage-1 output "
                          f"{_STAGE1.value} needs the VO of both drives, and --config.tracking.window > 0)")
     track = tracks[(key, _METHOD.value)]
-    teach, repeat = dataset[list(dataset.names).index(teach_name)], dataset[list(dataset.names).index(repeat_name)]
+    teach, repeat = dataset[teach_name], dataset[repeat_name]
     T_world_map, T_world_live = teach.ground_truth(), repeat.ground_truth()
     live_frames, teach_frames = frames[f"ground_truth/{key}/frames"], frames[f"ground_truth/{key}/teach_frames"]
-    calib = teach.calibration
-    camera = StereoCamera(*(jnp.float32(getattr(calib, f)) for f in StereoCamera._fields))
+    camera = StereoCamera.from_calibration(teach.calibration)
     per_frame, refit_yaw = [], []
     for i, support in enumerate(track.supports):
         if support is None:

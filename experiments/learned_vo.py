@@ -27,7 +27,7 @@ from selfsup_jax import cli
 from selfsup_jax.data import load_dataset
 from selfsup_jax.data.disparity import DisparityCache
 from selfsup_jax.evaluation.learned_vo import learned_odometry
-from selfsup_jax.evaluation.methods import LearnedMethod, evaluation_model_config
+from selfsup_jax.evaluation.methods import LearnedMethod, learned_model_config
 from selfsup_jax.geometry import StereoCamera
 from selfsup_jax.localization.localize import LocalizationSettings
 from selfsup_jax.localization.tracking import TrackingSettings
@@ -70,9 +70,8 @@ def _run():
     config = evaluate_config.get_config()
     settings = LocalizationSettings.from_config(config.localization)
     tracking = TrackingSettings.from_config(config.tracking)
-    model = evaluation_model_config(trained.config.model, int(config.learned_cell_divisor),
-                                    str(config.get("learned_mirror", "")))
-    method = LearnedMethod(trained.params, model, settings, batch_size=int(config.batch_size))
+    method = LearnedMethod(trained.params, learned_model_config(config, trained.config.model), settings,
+                           batch_size=int(config.batch_size))
     cache = DisparityCache(pathlib.Path(_CACHE.value) / "disparity" if _CACHE.value else None)
     images, disparities = [], []
     for k in range(n):

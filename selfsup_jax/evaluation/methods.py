@@ -259,12 +259,20 @@ def evaluation_model_config(model_config: Any, divisor: int, mirror: str = "") -
     return out
 
 
+def learned_model_config(config: Any, model_config: Any) -> Any:
+    """`evaluation_model_config` of a network's model config with an evaluation config's
+    `learned_cell_divisor` and `learned_mirror` (1 and '' where it has none)."""
+    return evaluation_model_config(model_config, int(config.get("learned_cell_divisor", 1)),
+                                   str(config.get("learned_mirror", "")))
+
+
 def build_methods(config: Any, settings: LocalizationSettings, learned: dict[str, tuple[Any, Any]]):
     """Method objects by name, in table order (unavailable ones map to the reason, a str), and the
     detection caches shared by the variants of each classical detector and of SuperPoint ({method: {...}}).
 
     'learned' in `config.methods` stands for every entry of `learned` ({name: (params, model config)}),
-    its keypoints in cells of `config.learned_cell_divisor` (`evaluation_model_config`), matched with
+    its keypoints in cells of `config.learned_cell_divisor`, with `config.learned_mirror`
+    (`learned_model_config`), matched with
     `settings.matcher`; 'learned_sparse' adds a row '<name>_sparse' per entry with
     mutual-nearest-neighbour matching of the two frames' own keypoints. 'superpoint' is unavailable
     without its weights file; a file that exists but is not valid SuperPoint weights is an error.
@@ -285,11 +293,10 @@ def build_methods(config: Any, settings: LocalizationSettings, learned: dict[str
             if not learned:
                 raise EvaluationError(f"method '{spec}' needs trained parameters (a workdir with a checkpoint)")
             sparse = spec == "learned_sparse"
-            divisor = int(config.get("learned_cell_divisor", 1))
             for name, (params, model_config) in learned.items():
                 methods[f"{name}_sparse" if sparse else name] = LearnedMethod(
-                    params, evaluation_model_config(model_config, divisor, str(config.get("learned_mirror", ""))), dataclasses.replace(settings, matcher="sparse") if sparse else settings,
-                    int(config.batch_size))
+                    params, learned_model_config(config, model_config),
+                    dataclasses.replace(settings, matcher="sparse") if sparse else settings, int(config.batch_size))
             continue
         method = spec.partition(":")[0]
         args = (spec, settings, int(config.classical.max_keypoints), float(config.classical.ratio),

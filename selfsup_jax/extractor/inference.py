@@ -109,11 +109,11 @@ def _network_outputs(params: Any, image: jax.Array, config: Any):
     # width axis is axis 2): keypoint logits and scores averaged, the block maps averaged ('mean') or
     # side by side ('concat'). Either way the features of a mirrored image are the mirrored features.
     out = build_model(config).apply({"params": params}, jnp.concatenate([x, x[:, :, ::-1]]))
-    mean = jax.tree_util.tree_map(lambda a: 0.5 * (a[:1] + a[1:, :, ::-1]), out)
-    if mirror == "mean":
-        return mean
-    return mean.replace(descriptor_maps=tuple(jnp.concatenate([m[:1], m[1:, :, ::-1]], axis=-1)
-                                              for m in out.descriptor_maps))
+    flipped_back = lambda a: a[1:, :, ::-1]  # noqa: E731
+    mean = lambda a: 0.5 * (a[:1] + flipped_back(a))  # noqa: E731
+    side_by_side = lambda a: jnp.concatenate([a[:1], flipped_back(a)], axis=-1)  # noqa: E731
+    maps = tuple((mean if mirror == "mean" else side_by_side)(m) for m in out.descriptor_maps)
+    return out.replace(keypoint_logits=mean(out.keypoint_logits), scores=mean(out.scores), descriptor_maps=maps)
 
 
 def _sparse(out, config: Any) -> Features:
